@@ -1,0 +1,1 @@
+"""hotfloc_core.io."""

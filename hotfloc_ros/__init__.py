@@ -1,0 +1,1 @@
+"""hotfloc_ros: thin ROS 2 adapters around hotfloc_core."""
