@@ -1,0 +1,261 @@
+"""The typed config tree of hotfloc (one tree; YAML in config/, ROS parameters generated from it).
+
+Load with ``load_config(path)``; every unknown key at any depth raises ConfigError naming the
+dotted path and the nearest valid key. Units are in each field's metadata and error messages.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from hotfloc_core.config_base import from_dict, section, spec, to_dict
+from hotfloc_core.errors import ConfigError
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / 'config' / 'default.yaml'
+
+
+@dataclass
+class PreprocessConfig:
+    """Cleaning and downsampling of an incoming submap (body frame, metres)."""
+
+    min_range_m: float = spec(0.0, lo=0.0, hi=100.0, unit='m')
+    crop_radius_m: float = spec(30.0, lo=1.0, hi=500.0, unit='m')
+    voxel_size_m: float = spec(0.4, lo=0.01, hi=10.0, unit='m')
+    max_points: int = spec(20000, lo=16, hi=2_000_000, unit='points')
+    min_points: int = spec(64, lo=1, hi=100_000, unit='points')
+    max_input_points: int = spec(5_000_000, lo=1000, hi=100_000_000, unit='points')
+
+
+@dataclass
+class BackboneConfig:
+    """HOTFormerLoc-lite backbone (octree transformer with relay tokens)."""
+
+    coordinates: str = spec('cartesian', choices=('cartesian', 'cylindrical'))
+    octree_depth: int = spec(6, lo=3, hi=10)
+    stem_down: int = spec(1, lo=0, hi=3)
+    channels: list[int] = spec([64, 128, 64], lo=8, hi=1024)
+    num_heads: list[int] = spec([4, 8, 4], lo=1, hi=64)
+    num_blocks: list[int] = spec([2, 4], lo=1, hi=32)
+    patch_size: int = spec(32, lo=4, hi=512, unit='tokens')
+    dilation: int = spec(4, lo=1, hi=16)
+    mlp_ratio: float = spec(2.0, lo=0.5, hi=8.0)
+    drop_path: float = spec(0.1, lo=0.0, hi=0.9)
+
+    def validate(self, path: str) -> None:
+        if len(self.channels) != len(self.num_heads):
+            raise ConfigError(f'{path}.num_heads: needs one entry per channels entry '
+                              f'({len(self.channels)}), got {len(self.num_heads)}')
+        for c, h in zip(self.channels, self.num_heads):
+            if c % h:
+                raise ConfigError(f'{path}.num_heads: {h} heads do not divide {c} channels')
+
+
+@dataclass
+class PoolingConfig:
+    """Pyramid attention pooling to the global descriptor."""
+
+    pooled_tokens: list[int] = spec([48, 16], lo=1, hi=1024, unit='tokens')
+    global_dim: int = spec(256, lo=16, hi=4096)
+    mixer_depth: int = spec(4, lo=0, hi=16)
+
+
+@dataclass
+class MSGVConfig:
+    """Learnable multi-scale geometric verification (levels ordered fine -> coarse)."""
+
+    num_correspondences: list[int] = spec([512, 256, 128], lo=4, hi=4096)
+    sigma_d_m: list[float] = spec([5.0, 5.0, 5.0], lo=0.01, hi=100.0, unit='m')
+    feat_dim: int = spec(64, lo=8, hi=1024)
+    power_iterations: int = spec(5, lo=1, hi=100)
+    max_points_per_level: int = spec(1024, lo=16, hi=100_000, unit='points')
+    soft_matching: bool = spec(True)
+    temperature: float = spec(0.1, lo=1e-4, hi=10.0)
+
+
+@dataclass
+class SGVConfig:
+    """SpectralGV handcrafted re-ranker."""
+
+    level: int = spec(0, lo=0, hi=8)
+    d_thresh_m: float = spec(1.6, lo=0.01, hi=100.0, unit='m')
+    max_points: int = spec(1024, lo=16, hi=100_000, unit='points')
+    power_iterations: int = spec(5, lo=1, hi=100)
+
+
+@dataclass
+class RegistrationConfig:
+    """Coarse-to-fine registration head (GeoTransformer + patches + Sinkhorn + LGR)."""
+
+    hidden_dim: int = spec(64, lo=8, hi=1024)
+    num_heads: int = spec(4, lo=1, hi=32)
+    blocks: list[str] = spec(['self', 'cross', 'self', 'cross'], choices=None)
+    sigma_d_m: float = spec(4.8, lo=0.01, hi=100.0, unit='m')
+    sigma_a_deg: float = spec(15.0, lo=0.1, hi=180.0, unit='deg')
+    angle_k: int = spec(3, lo=1, hi=16)
+    coarse_dim: int = spec(128, lo=8, hi=1024)
+    fine_dim: int = spec(64, lo=8, hi=1024)
+    num_correspondences: int = spec(128, lo=1, hi=4096)
+    patch_mode: str = spec('parent', choices=('parent', 'nearest'))
+    patch_size: int = spec(64, lo=4, hi=1024, unit='points')
+    sinkhorn_iterations: int = spec(50, lo=1, hi=500)
+    confidence_threshold: float = spec(0.05, lo=0.0, hi=1.0)
+    mutual_topk: int = spec(2, lo=1, hi=16)
+    acceptance_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
+    correspondence_threshold: int = spec(3, lo=3, hi=100)
+    refinement_steps: int = spec(5, lo=1, hi=50)
+
+
+@dataclass
+class ModelConfig:
+    """The whole network; ``name`` selects the shipped preset (cpu-small or paper)."""
+
+    name: str = spec('cpu-small')
+    backbone: BackboneConfig = section(BackboneConfig)
+    pooling: PoolingConfig = section(PoolingConfig)
+    msgv: MSGVConfig = section(MSGVConfig)
+    registration: RegistrationConfig = section(RegistrationConfig)
+
+
+@dataclass
+class RetrievalConfig:
+    top_k: int = spec(20, lo=1, hi=1000, unit='candidates')
+    index: str = spec('flat', choices=('flat', 'ivf'))
+    ivf_threshold: int = spec(100_000, lo=1000, unit='entries')
+
+
+@dataclass
+class AcceptConfig:
+    """Gates a registration must pass for the pose to be published."""
+
+    max_registrations: int = spec(3, lo=1, hi=100, unit='candidates')
+    min_inliers: int = spec(12, lo=3, hi=100_000, unit='correspondences')
+    min_inlier_ratio: float = spec(0.05, lo=0.0, hi=1.0)
+    min_rerank_score: float = spec(0.0, lo=0.0, hi=1.0)
+
+
+@dataclass
+class RuntimeConfig:
+    device: str = spec('cpu')
+    num_threads: int = spec(2, lo=1, hi=256, unit='threads')
+
+    def validate(self, path: str) -> None:
+        if not (self.device == 'cpu' or self.device.startswith('cuda')
+                or self.device == 'mps'):
+            raise ConfigError(f"{path}.device: '{self.device}' is not cpu, cuda[:N] or mps")
+
+
+@dataclass
+class BuildConfig:
+    """`hotfloc build-map` options."""
+
+    keyframe_spacing_m: float = spec(0.0, lo=0.0, hi=1000.0, unit='m')
+    batch_size: int = spec(4, lo=1, hi=256, unit='clouds')
+    max_pose_gap_s: float = spec(1.0, lo=0.0, hi=3600.0, unit='s')
+
+
+@dataclass
+class EvalConfig:
+    """`hotfloc evaluate` protocol."""
+
+    recall_radii_m: list[float] = spec([3.0, 10.0, 30.0], lo=0.1, hi=1000.0, unit='m')
+    success_rte_m: float = spec(2.0, lo=0.01, hi=100.0, unit='m')
+    success_rre_deg: float = spec(5.0, lo=0.01, hi=180.0, unit='deg')
+
+
+@dataclass
+class NodeConfig:
+    """ROS node wiring (only hotfloc_ros reads these)."""
+
+    map_path: str = spec('')
+    weights: str = spec('')
+    cloud_topic: str = spec('cloud')
+    odom_topic: str = spec('odom')
+    map_frame: str = spec('map')
+    reliability: str = spec('best_effort', choices=('best_effort', 'reliable'))
+    publish_rate_limit: float = spec(0.0, lo=0.0, hi=1000.0, unit='Hz')
+    input_mode: str = spec('submap', choices=('submap', 'scans'))
+    accumulate_distance_m: float = spec(20.0, lo=0.1, hi=1000.0, unit='m')
+
+
+@dataclass
+class HotflocConfig:
+    """Root of the config tree (config/default.yaml)."""
+
+    reranker: str = spec('msgv', choices=('msgv', 'sgv', 'none'))
+    preprocess: PreprocessConfig = section(PreprocessConfig)
+    model: ModelConfig = section(ModelConfig)
+    sgv: SGVConfig = section(SGVConfig)
+    retrieval: RetrievalConfig = section(RetrievalConfig)
+    accept: AcceptConfig = section(AcceptConfig)
+    runtime: RuntimeConfig = section(RuntimeConfig)
+    build: BuildConfig = section(BuildConfig)
+    eval: EvalConfig = section(EvalConfig)
+    node: NodeConfig = section(NodeConfig)
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> HotflocConfig:
+    """Load the YAML config tree (default: config/default.yaml) and apply nested overrides."""
+    data: dict[str, Any] = {}
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    if path is not None or p.exists():
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except FileNotFoundError as exc:
+            raise ConfigError(f'{p}: config file not found') from exc
+        except yaml.YAMLError as exc:
+            raise ConfigError(f'{p}: invalid YAML: {exc}') from exc
+    if overrides:
+        data = _merge(data, overrides)
+    return from_dict(HotflocConfig, data)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out.get(k) or {}, v) if isinstance(v, dict) else v
+    return out
+
+
+def dump_config(cfg: HotflocConfig) -> str:
+    """YAML text of a config tree (round-trips through load_config)."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def model_config_from_dict(data: dict) -> ModelConfig:
+    """ModelConfig from a dict (e.g. the metadata stored with weights)."""
+    return from_dict(ModelConfig, data, 'model')
+
+
+def dump_commented(cfg: HotflocConfig) -> str:
+    """YAML of the config tree with a comment per key giving its unit, range and choices."""
+    import dataclasses
+
+    lines = ['# hotfloc default configuration (generated by `hotfloc info --dump-config`).',
+             '# Every key is optional; unknown keys are errors. Units are in the comments.']
+
+    def walk(obj: Any, indent: int) -> None:
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            pad = '  ' * indent
+            if dataclasses.is_dataclass(value):
+                doc = (type(value).__doc__ or '').strip().splitlines()
+                lines.append(f'{pad}{f.name}:' + (f'  # {doc[0]}' if doc else ''))
+                walk(value, indent + 1)
+                continue
+            meta = f.metadata
+            notes = []
+            if meta.get('unit'):
+                notes.append(meta['unit'])
+            if meta.get('lo') is not None or meta.get('hi') is not None:
+                notes.append(f"range [{meta.get('lo', '')}, {meta.get('hi') or ''}]")
+            if meta.get('choices'):
+                notes.append('one of ' + '|'.join(map(str, meta['choices'])))
+            text = yaml.safe_dump({f.name: value}, default_flow_style=True).strip()[1:-1]
+            lines.append(f'{pad}{text}' + (f"  # {', '.join(notes)}" if notes else ''))
+
+    walk(cfg, 0)
+    return '\n'.join(lines) + '\n'
