@@ -30,7 +30,8 @@ def _module(name: str):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog='hotfloc', description='HOTFLoc++ global LiDAR localisation: simulate, build maps, evaluate.')
+        prog='hotfloc',
+        description='HOTFLoc++ global LiDAR localisation: simulate, build maps, evaluate.')
     parser.add_argument('--version', action='version', version=f'hotfloc {__version__}')
     parser.add_argument('-v', '--verbose', action='store_true', help='debug logging')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
