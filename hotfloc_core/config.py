@@ -182,6 +182,69 @@ class NodeConfig:
 
 
 @dataclass
+class TrainAugmentConfig:
+    """Training augmentation, metric units, body frame (folded into ground-truth transforms)."""
+
+    jitter_sigma_m: float = spec(0.05, lo=0.0, hi=1.0, unit='m')
+    jitter_clip_m: float = spec(0.15, lo=0.0, hi=3.0, unit='m')
+    max_removal_fraction: float = spec(0.2, lo=0.0, hi=0.9)
+    translation_m: float = spec(5.0, lo=0.0, hi=50.0, unit='m')
+    translation_z_m: float = spec(0.5, lo=0.0, hi=10.0, unit='m')
+    yaw_deg: float = spec(180.0, lo=0.0, hi=180.0, unit='deg')
+    occlusion_prob: float = spec(0.5, lo=0.0, hi=1.0)
+    occlusion_min_deg: float = spec(10.0, lo=0.0, hi=180.0, unit='deg')
+    occlusion_max_deg: float = spec(45.0, lo=0.0, hi=180.0, unit='deg')
+
+
+@dataclass
+class TrainStageConfig:
+    """One training stage: steps are optimiser steps; validation runs after each epoch."""
+
+    epochs: int = spec(10, lo=0, hi=100_000)
+    steps_per_epoch: int = spec(50, lo=1, hi=1_000_000, unit='steps')
+    batch_pairs: int = spec(8, lo=2, hi=1024, unit='positive pairs')
+    lr: float = spec(8e-4, lo=1e-7, hi=1.0)
+    warmup_steps: int = spec(20, lo=0, hi=1_000_000, unit='steps')
+    lr_milestones: list[float] = spec([0.7], lo=0.0, hi=1.0)
+    lr_gamma: float = spec(0.1, lo=1e-4, hi=1.0)
+
+
+@dataclass
+class TrainConfig:
+    """`hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 joint), losses."""
+
+    data: list[str] = spec([])
+    val_data: list[str] = spec([])
+    cache_dir: str = spec('cache/train')
+    out_dir: str = spec('runs/train')
+    seed: int = spec(0, lo=0)
+    device: str = spec('cpu')
+    num_threads: int = spec(2, lo=1, hi=256, unit='threads')
+    max_points: int = spec(8192, lo=64, hi=1_000_000, unit='points')
+    positive_radius_m: float = spec(5.0, lo=0.1, hi=500.0, unit='m')
+    negative_radius_m: float = spec(20.0, lo=0.1, hi=5000.0, unit='m')
+    registration_radius_m: float = spec(6.0, lo=0.1, hi=500.0, unit='m')
+    overlap_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
+    tsap_tau: float = spec(0.01, lo=1e-5, hi=10.0)
+    positives_per_query: int = spec(4, lo=1, hi=1024)
+    triplet_margin: float = spec(0.2, lo=0.0, hi=2.0)
+    rerank_triplets: int = spec(4, lo=0, hi=1024, unit='anchors')
+    registration_pairs: int = spec(2, lo=0, hi=1024, unit='pairs')
+    lambda_rr: float = spec(1.0, lo=0.0, hi=100.0)
+    lambda_cm: float = spec(1.0, lo=0.0, hi=100.0)
+    lambda_fm: float = spec(1.0, lo=0.0, hi=100.0)
+    weight_decay: float = spec(1e-4, lo=0.0, hi=1.0)
+    checkpoint_every_s: float = spec(180.0, lo=1.0, hi=86400.0, unit='s')
+    val_queries: int = spec(48, lo=1, hi=100_000, unit='submaps')
+    val_registrations: int = spec(16, lo=0, hi=100_000, unit='pairs')
+    val_top_k: int = spec(10, lo=1, hi=100, unit='candidates')
+    val_radius_m: float = spec(3.0, lo=0.1, hi=500.0, unit='m')
+    stage1: TrainStageConfig = section(TrainStageConfig)
+    stage2: TrainStageConfig = section(TrainStageConfig)
+    augment: TrainAugmentConfig = section(TrainAugmentConfig)
+
+
+@dataclass
 class HotflocConfig:
     """Root of the config tree (config/default.yaml)."""
 
@@ -195,6 +258,7 @@ class HotflocConfig:
     build: BuildConfig = section(BuildConfig)
     eval: EvalConfig = section(EvalConfig)
     node: NodeConfig = section(NodeConfig)
+    train: TrainConfig = section(TrainConfig)
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> HotflocConfig:
