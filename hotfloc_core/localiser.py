@@ -1,0 +1,263 @@
+"""The global localisation pipeline (DESIGN.md section 1), shared by the node and `evaluate`.
+
+preprocess -> encode -> retrieve top-k -> re-rank -> register candidates in re-ranked order until
+one passes the gates -> pose T_map_query = T_map_cand @ T_cand_query, covariance in the map frame.
+
+When no registration passes the gates the result has ``accepted=False``, ``T_map_query`` and
+``covariance`` None, and ``registration`` / ``matched_index`` hold the first attempt (the
+re-ranked top-1, the pair the paper's protocol scores) so evaluation can still measure it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hotfloc_core.errors import InputError, RegistrationError
+from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EncodedQuery:
+    """A preprocessed and encoded query, reusable across re-rankers.
+
+    levels: the query's S LevelFeatures, fine -> coarse, body frame, on the localiser's device.
+    global_desc: (D,) float32 unit-norm global descriptor (numpy, CPU).
+    timings_ms: {'preprocess': ms, 'encode': ms}.
+    """
+
+    stamp_ns: int
+    levels: list[LevelFeatures]
+    global_desc: np.ndarray
+    num_points: int
+    timings_ms: dict[str, float]
+
+
+def covariance_to_map(cov_cand: np.ndarray, T_map_cand: np.ndarray) -> np.ndarray:
+    """Rotate a 6x6 (x, y, z, rot x, rot y, rot z) covariance from the candidate to the map frame.
+
+    Position and rotation errors expressed in the candidate frame map to the map frame by
+    R_map_cand on both blocks: cov_map = A cov A^T with A = blockdiag(R, R).
+    """
+    A = np.zeros((6, 6))
+    A[:3, :3] = A[3:, 3:] = T_map_cand[:3, :3]
+    cov = A @ np.asarray(cov_cand, dtype=np.float64) @ A.T
+    return 0.5 * (cov + cov.T)
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+class Localiser:
+    """Localise submaps against a map database.
+
+    network: HOTFLoc (``encode``, ``registration.register``), in eval mode on ``device``.
+    database: MapDatabase (``search``, ``levels``, ``pose``, ``stamp``, ``len``).
+    rerankers: {name: Reranker} with ``rerank(q_levels, cand_levels_list, scores) -> (order,
+        scores)``; the names accepted by ``localise(..., reranker=name)``.
+    preprocessor: callable (N, 3) float32 -> (M, 3) float32 (hotfloc_core.preprocess).
+    """
+
+    def __init__(self, network, database, rerankers: dict, preprocessor, *, top_k: int = 20,
+                 default_reranker: str = 'msgv', max_registrations: int = 3,
+                 min_inliers: int = 12, min_inlier_ratio: float = 0.05,
+                 min_rerank_score: float = 0.0, device: str | torch.device = 'cpu') -> None:
+        if default_reranker not in rerankers:
+            raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
+        self.network = network
+        self.rerankers = dict(rerankers)
+        self.preprocessor = preprocessor
+        self.top_k = int(top_k)
+        self.default_reranker = default_reranker
+        self.max_registrations = int(max_registrations)
+        self.min_inliers = int(min_inliers)
+        self.min_inlier_ratio = float(min_inlier_ratio)
+        self.min_rerank_score = float(min_rerank_score)
+        self.device = torch.device(device)
+        self._db_lock = threading.Lock()
+        self._database = database
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_config(cls, cfg, map_path: str | Path, weights: str | Path | None = None,
+                    device: str | None = None, rerankers: tuple[str, ...] | None = None
+                    ) -> Localiser:
+        """Load the network (``weights`` or the shipped default), open ``map_path`` checking the
+        model fingerprint, and build every re-ranker in ``rerankers`` (default: all three)."""
+        from hotfloc_core.database import MapDatabase
+        from hotfloc_core.model.network import load_network
+        from hotfloc_core.preprocess import Preprocessor
+        from hotfloc_core.rerank import make_reranker
+
+        dev = device or cfg.runtime.device
+        if str(dev) == 'cpu':
+            torch.set_num_threads(cfg.runtime.num_threads)
+        network = load_network(weights, dev)
+        network.eval()
+        database = MapDatabase.open(map_path, expected_fingerprint=network.fingerprint())
+        names = rerankers or ('none', 'sgv', 'msgv')
+        built = {n: make_reranker(n, network, cfg) for n in dict.fromkeys((*names, cfg.reranker))}
+        a = cfg.accept
+        return cls(network, database, built, Preprocessor.from_config(cfg.preprocess),
+                   top_k=cfg.retrieval.top_k, default_reranker=cfg.reranker,
+                   max_registrations=a.max_registrations, min_inliers=a.min_inliers,
+                   min_inlier_ratio=a.min_inlier_ratio, min_rerank_score=a.min_rerank_score,
+                   device=dev)
+
+    # ------------------------------------------------------------------ database
+    @property
+    def database(self):
+        with self._db_lock:
+            return self._database
+
+    def swap_database(self, database):
+        """Atomically replace the map (thread-safe); calls in flight finish on the old one.
+        Returns the previous database."""
+        with self._db_lock:
+            old, self._database = self._database, database
+        log.info('map database swapped (%d entries)', len(database))
+        return old
+
+    # ------------------------------------------------------------------ stages
+    def encode(self, submap: Submap) -> EncodedQuery:
+        """Preprocess and encode one submap (stages 1-2). Raises InputError on unusable input."""
+        t0 = time.perf_counter()
+        points = self.preprocessor(np.asarray(submap.points))
+        t_pre = _ms(t0)
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            cloud = torch.as_tensor(points, dtype=torch.float32, device=self.device)
+            enc = self.network.encode([cloud])
+            levels = enc.cloud(0)
+            desc = enc.global_desc[0].detach().float().cpu().numpy()
+        t_enc = _ms(t1)
+        return EncodedQuery(int(submap.stamp_ns), levels, desc, int(len(points)),
+                            {'preprocess': t_pre, 'encode': t_enc})
+
+    def localise(self, submap: Submap, reranker: str | None = None) -> LocalisationResult:
+        """Run the whole pipeline on one submap (body frame). Never publishes an ungated pose."""
+        t0 = time.perf_counter()
+        query = self.encode(submap)
+        result = self.localise_encoded(query, reranker)
+        result.timings_ms['total'] = _ms(t0)
+        return result
+
+    def localise_encoded(self, query: EncodedQuery, reranker: str | None = None,
+                         database=None) -> LocalisationResult:
+        """Stages 3-7 for an already encoded query (``reranker`` None = the default).
+
+        timings_ms holds preprocess and encode (copied from the query), retrieve, rerank,
+        register and total (sum of all stages for this query and re-ranker).
+        """
+        name = reranker or self.default_reranker
+        if name not in self.rerankers:
+            raise InputError(f"reranker '{name}' is not one of {sorted(self.rerankers)}")
+        db = database if database is not None else self.database
+        timings = dict(query.timings_ms)
+        with torch.inference_mode():
+            t = time.perf_counter()
+            k = min(self.top_k, len(db))
+            indices, scores = db.search(query.global_desc, k)
+            indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+            scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+            keep = indices >= 0
+            indices, scores = indices[keep], scores[keep]
+            cand_levels = [[lv.to(self.device) for lv in db.levels(int(i))] for i in indices]
+            timings['retrieve'] = _ms(t)
+
+            t = time.perf_counter()
+            order, rr_scores = self._rerank(name, query.levels, cand_levels, scores)
+            timings['rerank'] = _ms(t)
+
+            candidates = [
+                Candidate(index=int(indices[j]), T_map_cand=np.asarray(db.pose(int(indices[j])),
+                                                                       dtype=np.float64),
+                          retrieval_score=float(scores[j]),
+                          rerank_score=None if rr_scores is None else float(rr_scores[j]),
+                          stamp_ns=int(db.stamp(int(indices[j]))))
+                for j in order]
+            t = time.perf_counter()
+            result = self._register(query, candidates, [cand_levels[j] for j in order])
+            timings['register'] = _ms(t)
+        timings['total'] = sum(timings[s] for s in
+                               ('preprocess', 'encode', 'retrieve', 'rerank', 'register'))
+        result.timings_ms = timings
+        return result
+
+    def _rerank(self, name: str, q_levels, cand_levels, scores: np.ndarray):
+        """-> (order (k,) int64 positions into the retrieval list, scores aligned with positions
+        or None for 'none')."""
+        if len(cand_levels) == 0:
+            return np.zeros(0, np.int64), None
+        rr = self.rerankers[name]
+        order, rr_scores = rr.rerank(q_levels, cand_levels,
+                                     torch.as_tensor(scores, dtype=torch.float32))
+        order = np.asarray(torch.as_tensor(order).cpu(), dtype=np.int64).reshape(-1)
+        if name == 'none':
+            return order, None
+        rr_scores = np.asarray(torch.as_tensor(rr_scores).detach().cpu(), dtype=np.float64)
+        # Scores from the reranker are in its returned (sorted) order; realign to positions.
+        aligned = np.empty(len(order))
+        aligned[order] = rr_scores.reshape(-1)[:len(order)]
+        return order, aligned
+
+    def _gate(self, reg, cand: Candidate) -> str:
+        """'' when the registration passes every gate, else the reasons."""
+        reasons = []
+        if reg.inlier_count < self.min_inliers:
+            reasons.append(f'inliers {reg.inlier_count} < {self.min_inliers}')
+        if reg.inlier_ratio < self.min_inlier_ratio:
+            reasons.append(f'inlier ratio {reg.inlier_ratio:.3f} < {self.min_inlier_ratio:.3f}')
+        if cand.rerank_score is not None and cand.rerank_score < self.min_rerank_score:
+            reasons.append(f'rerank score {cand.rerank_score:.3f} < {self.min_rerank_score:.3f}')
+        if not np.isfinite(reg.T_cand_query).all():
+            reasons.append('non-finite transform')
+        return ', '.join(reasons)
+
+    def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels
+                  ) -> LocalisationResult:
+        first = None
+        reasons = []
+        for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
+                                                  cand_levels)):
+            try:
+                reg = self.network.registration.register(query.levels, levels)
+            except (RegistrationError, InputError) as exc:
+                reasons.append(f'#{rank} (map {cand.index}): {exc}')
+                continue
+            if first is None:
+                first = (cand, reg)
+            why = self._gate(reg, cand)
+            if not why:
+                T_map_query = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
+                return LocalisationResult(
+                    query.stamp_ns, True, T_map_query,
+                    covariance_to_map(reg.covariance, cand.T_map_cand), candidates, reg,
+                    cand.index, {}, reason='')
+            reasons.append(f'#{rank} (map {cand.index}): {why}')
+        if not candidates:
+            reasons.append('map returned no candidates')
+        return LocalisationResult(
+            query.stamp_ns, False, None, None, candidates,
+            first[1] if first else None, first[0].index if first else None, {},
+            reason='; '.join(reasons) or 'no registration attempted')
+
+
+def estimate_pose(result: LocalisationResult, database) -> np.ndarray | None:
+    """Query pose of the registration the localiser settled on, accepted or not (for scoring)."""
+    if result.T_map_query is not None:
+        return result.T_map_query
+    if result.registration is None or result.matched_index is None:
+        return None
+    T_map_cand = np.asarray(database.pose(result.matched_index), dtype=np.float64)
+    return T_map_cand @ np.asarray(result.registration.T_cand_query, dtype=np.float64)
+
