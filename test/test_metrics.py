@@ -65,7 +65,7 @@ def test_success_thresholds_are_strict_and_configurable():
     m = compute_metrics(near, DB_XY, [3.0], success_rte_m=2.5)
     assert m['success_rate_all'] == pytest.approx(1.0)
     m = compute_metrics(near, DB_XY, [3.0], success_rre_deg=4.0)
-    assert m['success_rate_all'] == pytest.approx(0.5)  # rotation now fails the first
+    assert m['success_rate_all'] == 0.0  # rotation fails the first, translation the second
 
 
 def test_queries_far_from_map_are_skipped_and_distance_is_planar():
