@@ -1,0 +1,30 @@
+"""Apply parameter changes to a running Localiser without reloading the network or the map."""
+
+from __future__ import annotations
+
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def apply_live_config(localiser, cfg, changed: set[str]) -> None:
+    """Copy the live-tunable parts of ``cfg`` (gates, top_k, re-ranker, preprocessing) onto
+    ``localiser``. ``changed`` holds the dotted config paths that changed; sections that need a
+    rebuilt object (preprocess, sgv) are rebuilt only when one of their keys changed."""
+    a = cfg.accept
+    localiser.top_k = cfg.retrieval.top_k
+    localiser.max_registrations = a.max_registrations
+    localiser.min_inliers = a.min_inliers
+    localiser.min_inlier_ratio = a.min_inlier_ratio
+    localiser.min_rerank_score = a.min_rerank_score
+    if any(d.startswith('preprocess.') for d in changed):
+        from hotfloc_core.preprocess import Preprocessor
+        localiser.preprocessor = Preprocessor.from_config(cfg.preprocess)
+    rebuild_sgv = any(d.startswith('sgv.') for d in changed)
+    if cfg.reranker not in localiser.rerankers or (rebuild_sgv and 'sgv' in localiser.rerankers):
+        from hotfloc_core.rerank import make_reranker
+        names = {cfg.reranker} | ({'sgv'} if rebuild_sgv else set())
+        for name in names:
+            localiser.rerankers[name] = make_reranker(name, localiser.network, cfg)
+    localiser.default_reranker = cfg.reranker
+    log.info('applied parameter changes: %s', ', '.join(sorted(changed)))
