@@ -1,0 +1,247 @@
+"""HOTFormerLoc-lite: octree transformer with relay tokens, S levels fine -> coarse.
+
+Layout (S = len(channels), default 3; octree depth D, stem_down s, level-0 depth L = D - s):
+- stem: per-point MLP on (normalised xyz, offset inside its depth-D cell) -> max-pool into the
+  depth-D octants -> s stride-2 octree convs -> level 0 (depth L, channels[0]).
+- level 0 ("OctFormer" level): num_blocks[0] windowed transformer blocks (window patch_size,
+  dilation alternating 1 / dilation), each preceded by a conditional positional encoding (CPE).
+- pyramid: level 1 = Downsample(level 0) at depth L - 1; level j + 1 = Downsample(initial level j).
+- relay tokens: one per window per pyramid level, max-pooled window features + ADaPE (MLP of the
+  window's centroid mean and covariance), projected to a shared width.
+- num_blocks[1] HOTFormer blocks: relay-token self-attention across all windows and levels of a
+  cloud (RTSA), then per level a CPE + windowed attention over [relay token, window tokens]
+  (H-OSA).
+Windows never mix clouds, so a batch gives the same result as encoding its clouds one by one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from hotfloc_core.errors import ConfigError
+from hotfloc_core.model.layers import (
+    ConditionalPosEnc,
+    OctreeDownsample,
+    TransformerBlock,
+    init_linear,
+)
+from hotfloc_core.octree import (
+    Octree,
+    OctreeLevel,
+    WindowPartition,
+    build_octree,
+    window_partition,
+)
+
+
+@dataclass
+class BackboneOutput:
+    """feats[s]: (K_s, channels[s]) float32 for octree level ``levels[s]`` (fine -> coarse)."""
+
+    feats: list[Tensor]
+    levels: list[OctreeLevel]
+    octree: Octree
+
+
+class PointStem(nn.Module):
+    """Per-point MLP -> max-pool into depth-D octants -> ``stem_down`` stride-2 convs."""
+
+    def __init__(self, out_dim: int, stem_down: int) -> None:
+        super().__init__()
+        widths = [max(8, out_dim // 2 ** (stem_down - i)) for i in range(stem_down + 1)]
+        widths[-1] = out_dim
+        self.point_mlp = nn.Sequential(nn.Linear(6, widths[0]), nn.LayerNorm(widths[0]),
+                                       nn.GELU(), nn.Linear(widths[0], widths[0]))
+        self.pool_norm = nn.LayerNorm(widths[0])
+        self.downs = nn.ModuleList(OctreeDownsample(widths[i], widths[i + 1], bias=False, act=True)
+                                   for i in range(stem_down))
+
+    def forward(self, octree: Octree) -> Tensor:
+        finest = octree.levels[octree.max_depth]
+        cell_units = 2 ** (finest.depth - 1)
+        local = (octree.points_norm - finest.centroid_norm[finest.point_index]) * cell_units
+        h = self.point_mlp(torch.cat([octree.points_norm, local], 1))
+        idx = finest.point_index[:, None].expand(-1, h.shape[1])
+        x = h.new_zeros(len(finest), h.shape[1]).scatter_reduce(0, idx, h, 'amax',
+                                                                include_self=False)
+        x = self.pool_norm(x)
+        depth = finest.depth
+        for down in self.downs:
+            lv = octree.levels[depth]
+            x = down(x, lv.parent, lv.child_slot, len(octree.levels[depth - 1]))
+            depth -= 1
+        return x
+
+
+def window_stats(part: WindowPartition, pos: Tensor) -> Tensor:
+    """(W, 9) ADaPE input: mean (3) and unbiased covariance upper triangle (6) of ``pos`` (K, 3)
+    per window (zeros where a window has fewer than 2 tokens)."""
+    pw = part.to_windows(pos)  # (W, T, 3), zeros in padding
+    valid = part.valid.unsqueeze(-1).to(pos.dtype)
+    n = valid.sum(1).clamp(min=1)  # (W, 1)
+    mean = pw.sum(1) / n
+    d = (pw - mean[:, None]) * valid
+    cov = d.transpose(1, 2) @ d / (n - 1).clamp(min=1)[:, :, None]
+    iu = torch.triu_indices(3, 3, device=pos.device)
+    cov = cov[:, iu[0], iu[1]] * (n > 1).to(pos.dtype)
+    return torch.cat([mean, cov], 1)
+
+
+def dense_layout(batch: Tensor, batch_size: int) -> WindowPartition:
+    """One 'window' per cloud holding all rows of that cloud (rows need not be sorted)."""
+    order = torch.argsort(batch, stable=True)
+    counts = torch.bincount(batch, minlength=batch_size)
+    size = int(counts.max())
+    start = torch.cumsum(counts, 0) - counts
+    sorted_batch = batch[order]
+    rank = torch.arange(batch.shape[0], device=batch.device) - start[sorted_batch]
+    slot = torch.empty_like(batch)
+    slot[order] = sorted_batch * size + rank
+    valid = torch.zeros(batch_size * size, dtype=torch.bool, device=batch.device)
+    valid[slot] = True
+    return WindowPartition(slot, valid.view(batch_size, size),
+                           torch.arange(batch_size, device=batch.device), size, 1)
+
+
+class HOTFormerBackbone(nn.Module):
+    """Octree transformer backbone; ``forward(clouds) -> BackboneOutput``.
+
+    clouds: list of (N_i, 3) float32 metres, body frame (already preprocessed).
+    """
+
+    def __init__(self, channels: list[int], num_heads: list[int], num_blocks: list[int],
+                 octree_depth: int = 6, stem_down: int = 1, patch_size: int = 32,
+                 dilation: int = 4, mlp_ratio: float = 2.0, drop_path: float = 0.1,
+                 coordinates: str = 'cartesian', cpe_taps: int = 27) -> None:
+        super().__init__()
+        if len(channels) < 2 or len(num_heads) != len(channels) or len(num_blocks) != 2:
+            raise ConfigError('backbone: need >= 2 channels entries, one head count per entry '
+                              'and num_blocks = [level-0 blocks, HOTFormer blocks]')
+        self.channels = list(channels)
+        self.num_levels = len(channels)
+        self.octree_depth = octree_depth
+        self.level0_depth = octree_depth - stem_down
+        if self.level0_depth - (self.num_levels - 1) < 1:
+            raise ConfigError(f'backbone: octree_depth {octree_depth} - stem_down {stem_down} '
+                              f'leaves no room for {self.num_levels} levels')
+        self.patch_size = patch_size
+        self.dilation = dilation
+        self.coordinates = coordinates
+        self.cpe_taps = cpe_taps
+        n0, n1 = num_blocks
+        rates = torch.linspace(0, drop_path, n0 + n1).tolist()
+        self.stem = PointStem(channels[0], stem_down)
+        self.level0_cpe = nn.ModuleList(ConditionalPosEnc(channels[0], cpe_taps)
+                                        for _ in range(n0))
+        self.level0_blocks = nn.ModuleList(
+            TransformerBlock(channels[0], num_heads[0], mlp_ratio, rates[i]) for i in range(n0))
+        self.downs = nn.ModuleList(OctreeDownsample(channels[j], channels[j + 1])
+                                   for j in range(self.num_levels - 1))
+        pyr = channels[1:]
+        pyr_heads = num_heads[1:]
+        self.rt_dim = max(pyr)
+        rt_heads = pyr_heads[pyr.index(self.rt_dim)]
+        self.adape = nn.Sequential(nn.Linear(9, self.rt_dim), nn.GELU(),
+                                   nn.Linear(self.rt_dim, self.rt_dim))
+        self.adape_proj = nn.ModuleList(nn.Linear(self.rt_dim, c) for c in pyr)
+        self.rt_up_init = nn.ModuleList(self._proj(c, self.rt_dim) for c in pyr)
+        self.rtsa = nn.ModuleList(
+            TransformerBlock(self.rt_dim, rt_heads, mlp_ratio, rates[n0 + i]) for i in range(n1))
+        self.rt_down = nn.ModuleList(
+            nn.ModuleList(self._proj(self.rt_dim, c) for c in pyr) for _ in range(n1))
+        self.rt_up = nn.ModuleList(
+            nn.ModuleList(self._proj(c, self.rt_dim) for c in pyr) for _ in range(n1))
+        self.hosa_cpe = nn.ModuleList(
+            nn.ModuleList(ConditionalPosEnc(c, cpe_taps) for c in pyr) for _ in range(n1))
+        self.hosa = nn.ModuleList(
+            nn.ModuleList(TransformerBlock(c, h, mlp_ratio, rates[n0 + i])
+                          for c, h in zip(pyr, pyr_heads)) for i in range(n1))
+        self.out_norms = nn.ModuleList(nn.LayerNorm(c) for c in channels)
+        init_linear(self)
+
+    @staticmethod
+    def _proj(a: int, b: int) -> nn.Module:
+        return nn.Identity() if a == b else nn.Linear(a, b)
+
+    @classmethod
+    def from_config(cls, cfg) -> HOTFormerBackbone:
+        """From a ``BackboneConfig``."""
+        return cls(list(cfg.channels), list(cfg.num_heads), list(cfg.num_blocks),
+                   cfg.octree_depth, cfg.stem_down, cfg.patch_size, cfg.dilation, cfg.mlp_ratio,
+                   cfg.drop_path, cfg.coordinates, getattr(cfg, 'cpe_taps', 27))
+
+    @property
+    def level_depths(self) -> list[int]:
+        return [self.level0_depth - s for s in range(self.num_levels)]
+
+    def build_octree(self, clouds: list[Tensor]) -> Octree:
+        return build_octree(clouds, self.octree_depth, self.level_depths[-1], self.coordinates)
+
+    def forward(self, clouds: list[Tensor]) -> BackboneOutput:
+        octree = self.build_octree(clouds)
+        B = octree.batch_size
+        levels = [octree.levels[d] for d in self.level_depths]
+        x = self.stem(octree)
+        x = self._level0(x, octree, levels[0], B)
+        feats = [x]
+        # Pyramid levels from the initial features of the next finer level.
+        pyramid = []
+        cur = x
+        for j, down in enumerate(self.downs):
+            fine = levels[j]
+            cur = down(cur, fine.parent, fine.child_slot, len(levels[j + 1]))
+            pyramid.append(cur)
+        pyramid = self._hotformer(pyramid, octree, levels[1:], B)
+        feats.extend(pyramid)
+        feats = [norm(f) for norm, f in zip(self.out_norms, feats)]
+        return BackboneOutput(feats, levels, octree)
+
+    def _level0(self, x: Tensor, octree: Octree, level: OctreeLevel, B: int) -> Tensor:
+        if not self.level0_blocks:
+            return x
+        nbr = octree.neighbours(level.depth, self.cpe_taps)
+        parts = {d: window_partition(level.batch, B, self.patch_size, d)
+                 for d in {1, self.dilation}}
+        masks = {d: p.attention_mask() for d, p in parts.items()}
+        for i, (cpe, block) in enumerate(zip(self.level0_cpe, self.level0_blocks)):
+            dil = 1 if i % 2 == 0 else self.dilation
+            part = parts[dil]
+            x = cpe(x, nbr)
+            xw = block(part.to_windows(x), masks[dil], part.window_batch, B)
+            x = part.from_windows(xw)
+        return x
+
+    def _hotformer(self, xs: list[Tensor], octree: Octree, levels: list[OctreeLevel],
+                   B: int) -> list[Tensor]:
+        parts = [window_partition(lv.batch, B, self.patch_size, 1) for lv in levels]
+        masks = [p.attention_mask(extra_tokens=1) for p in parts]
+        nbrs = [octree.neighbours(lv.depth, self.cpe_taps) for lv in levels]
+        # Relay-token initialisation: masked max-pool per window + ADaPE.
+        rts = []
+        for j, (x, part, lv) in enumerate(zip(xs, parts, levels)):
+            xw = part.to_windows(x).masked_fill(~part.valid[..., None], float('-inf'))
+            pooled = xw.amax(1)
+            pooled = torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
+            ada = self.adape_proj[j](self.adape(window_stats(part, lv.centroid_norm)))
+            rts.append(self.rt_up_init[j](pooled + ada))
+        sizes = [r.shape[0] for r in rts]
+        rt_layout = dense_layout(torch.cat([p.window_batch for p in parts]), B)
+        rt_mask = rt_layout.attention_mask()
+        rt = torch.cat(rts, 0)
+        for i, rtsa in enumerate(self.rtsa):
+            rt = rt_layout.from_windows(
+                rtsa(rt_layout.to_windows(rt), rt_mask, rt_layout.window_batch, B))
+            new_rts, new_xs = [], []
+            for j, rt_j in enumerate(torch.split(rt, sizes)):
+                part = parts[j]
+                x = self.hosa_cpe[i][j](xs[j], nbrs[j])
+                tokens = torch.cat([self.rt_down[i][j](rt_j)[:, None], part.to_windows(x)], 1)
+                tokens = self.hosa[i][j](tokens, masks[j], part.window_batch, B)
+                new_xs.append(part.from_windows(tokens[:, 1:]))
+                new_rts.append(self.rt_up[i][j](tokens[:, 0]))
+            xs = new_xs
+            rt = torch.cat(new_rts, 0)
+        return xs

@@ -1,0 +1,139 @@
+"""Building blocks of the octree transformer (plain PyTorch, CPU-friendly, device-agnostic).
+
+Token tensors are (K, C) float32 rows in octree level order; windowed tensors are (W, T, C).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def init_linear(module: nn.Module) -> None:
+    """Truncated-normal(0.02) weights and zero biases for every Linear, unit LayerNorms."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
+class DropPath(nn.Module):
+    """Stochastic depth on a residual branch: drops the branch for a random subset of clouds.
+
+    ``forward(x (R, ...), batch (R,) int64 or None)``: the same decision applies to all rows of
+    one cloud (or to the whole tensor when batch is None).
+    """
+
+    def __init__(self, p: float) -> None:
+        super().__init__()
+        self.p = float(p)
+
+    def forward(self, x: Tensor, batch: Tensor | None = None,
+                batch_size: int = 1) -> Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = (torch.rand(batch_size, device=x.device) >= self.p).to(x.dtype) / (1 - self.p)
+        if batch is None:
+            return x * keep[0]
+        return x * keep[batch].view(-1, *([1] * (x.ndim - 1)))
+
+
+class Mlp(nn.Module):
+    """Linear(C -> ratio C) + GELU + Linear(-> C)."""
+
+    def __init__(self, dim: int, ratio: float, out_dim: int | None = None) -> None:
+        super().__init__()
+        hidden = max(1, int(round(dim * ratio)))
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, out_dim or dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+class OctreeDWConv(nn.Module):
+    """Depth-wise octree conv over a neighbour table (gather-accumulate, no bias).
+
+    weight: (taps, C). ``forward(x (K, C), neighbours (K, taps) int64 with K = empty)``.
+    """
+
+    def __init__(self, channels: int, taps: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(taps, channels) * (1.0 / taps))
+
+    def forward(self, x: Tensor, neighbours: Tensor) -> Tensor:
+        padded = torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
+        out = padded.index_select(0, neighbours[:, 0]) * self.weight[0]
+        for k in range(1, neighbours.shape[1]):
+            out = out + padded.index_select(0, neighbours[:, k]) * self.weight[k]
+        return out
+
+
+class ConditionalPosEnc(nn.Module):
+    """CPE: x + LN(DWConv(x)) over the octree neighbourhood."""
+
+    def __init__(self, channels: int, taps: int) -> None:
+        super().__init__()
+        self.conv = OctreeDWConv(channels, taps)
+        self.norm = nn.LayerNorm(channels)
+
+    def forward(self, x: Tensor, neighbours: Tensor) -> Tensor:
+        return x + self.norm(self.conv(x, neighbours))
+
+
+class OctreeDownsample(nn.Module):
+    """Stride-2 2x2x2 octree conv: children at depth d+1 -> parents at depth d, then LayerNorm.
+
+    ``forward(x (K_fine, Cin), parent (K_fine,) int64, child_slot (K_fine,) int64 in 0..7,
+    num_parents)`` -> (K_coarse, Cout). Empty children contribute zero.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, bias: bool = True, act: bool = False) -> None:
+        super().__init__()
+        self.linear = nn.Linear(8 * in_dim, out_dim, bias=bias)
+        self.norm = nn.LayerNorm(out_dim)
+        self.act = act
+
+    def forward(self, x: Tensor, parent: Tensor, child_slot: Tensor, num_parents: int) -> Tensor:
+        buf = x.new_zeros(num_parents * 8, x.shape[1]).index_copy(0, parent * 8 + child_slot, x)
+        out = self.norm(self.linear(buf.view(num_parents, 8 * x.shape[1])))
+        return F.gelu(out) if self.act else out
+
+
+class WindowAttention(nn.Module):
+    """Multi-head self-attention inside windows: (W, T, C) with a (W, 1, 1, T) bool key mask."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
+        W, T, C = x.shape
+        qkv = self.qkv(x).view(W, T, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=mask)
+        return self.proj(out.transpose(1, 2).reshape(W, T, C))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-LN windowed transformer block: x + Attn(LN(x)); x + MLP(LN(x)), on (W, T, C)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, drop_path: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = WindowAttention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = Mlp(dim, mlp_ratio)
+        self.drop_path = DropPath(drop_path)
+
+    def forward(self, x: Tensor, mask: Tensor | None, window_batch: Tensor,
+                batch_size: int) -> Tensor:
+        """x: (W, T, C); window_batch (W,) cloud of each window (for stochastic depth)."""
+        x = x + self.drop_path(self.attn(self.norm1(x), mask), window_batch, batch_size)
+        return x + self.drop_path(self.mlp(self.norm2(x)), window_batch, batch_size)

@@ -1,0 +1,196 @@
+"""HOTFLoc: backbone + pyramid pooling (+ MSGV and registration heads); weights I/O.
+
+``HOTFLoc.encode(clouds)`` turns a list of preprocessed clouds ((N_i, 3) float32 metres, body
+frame) into an ``Encoding``: S LevelFeatures fine -> coarse (octant centroids in metres, features,
+parent links, batch ids) and a (B, 256) unit-norm global descriptor.
+
+Weights are safetensors files; the metadata holds the model config JSON (``model_config``), the
+fingerprint (``fingerprint``) and whatever the caller adds. Never pickle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from hotfloc_core.config import ModelConfig, model_config_from_dict
+from hotfloc_core.errors import ConfigError, HotflocError, ModelError
+from hotfloc_core.model.backbone import HOTFormerBackbone
+from hotfloc_core.model.pooling import PyramidAttnPool
+from hotfloc_core.types import Encoding, LevelFeatures
+
+log = logging.getLogger(__name__)
+
+DEFAULT_WEIGHTS_NAME = 'cpu-small.safetensors'
+PACKAGE = 'hotfloc_ros'
+
+
+class HOTFLoc(nn.Module):
+    """The whole network. Attributes: backbone, pooling, msgv, registration, level_dims."""
+
+    def __init__(self, backbone: HOTFormerBackbone, pooling: PyramidAttnPool,
+                 msgv: nn.Module | None = None, registration: nn.Module | None = None,
+                 model_cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.pooling = pooling
+        self.msgv = msgv
+        self.registration = registration
+        self.model_cfg = model_cfg if model_cfg is not None else ModelConfig()
+        self.level_dims: list[int] = list(backbone.channels)
+
+    @classmethod
+    def from_config(cls, model_cfg: ModelConfig, heads: bool = True) -> HOTFLoc:
+        """Build from a ``ModelConfig``; ``heads=False`` skips the MSGV / registration heads."""
+        backbone = HOTFormerBackbone.from_config(model_cfg.backbone)
+        level_dims = list(backbone.channels)
+        pooling = PyramidAttnPool.from_config(model_cfg.pooling, level_dims)
+        msgv = registration = None
+        if heads:
+            from hotfloc_core.model.msgv import MSGV
+            from hotfloc_core.model.registration import RegistrationHead
+
+            msgv = MSGV.from_config(model_cfg.msgv, level_dims)
+            registration = RegistrationHead.from_config(model_cfg.registration, level_dims)
+        return cls(backbone, pooling, msgv, registration, model_cfg)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def forward(self, clouds: list[Tensor]) -> Encoding:
+        """Encode with autograd (training); clouds: list of (N_i, 3) float32 metres."""
+        device = self.device
+        clouds = [torch.as_tensor(c, dtype=torch.float32).to(device) for c in clouds]
+        out = self.backbone(clouds)
+        batches = [lv.batch for lv in out.levels]
+        global_desc = self.pooling(out.feats, batches, out.octree.batch_size)
+        levels = []
+        for s, (lv, f) in enumerate(zip(out.levels, out.feats)):
+            parent = lv.parent if s + 1 < len(out.levels) else torch.full_like(lv.parent, -1)
+            levels.append(LevelFeatures(lv.centroid_m, f, parent, lv.batch))
+        return Encoding(levels, global_desc)
+
+    def encode(self, clouds: list[Tensor | np.ndarray]) -> Encoding:
+        """Batched inference (eval mode, no autograd) -> Encoding (B = len(clouds))."""
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.inference_mode():
+                return self.forward(clouds)
+        finally:
+            self.train(was_training)
+
+    def config_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self.model_cfg), sort_keys=True)
+
+    def fingerprint(self) -> str:
+        """sha256 over the model config JSON and every tensor of the state dict (name + bytes)."""
+        h = hashlib.sha256(self.config_json().encode())
+        for name, t in sorted(self.state_dict().items()):
+            h.update(name.encode())
+            h.update(str(tuple(t.shape)).encode())
+            h.update(t.detach().to('cpu', torch.float32).contiguous().numpy().tobytes())
+        return h.hexdigest()
+
+
+def save_network(net: HOTFLoc, path: str | Path, metadata: dict | None = None) -> None:
+    """Write weights + model config + fingerprint to a safetensors file (atomic rename)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in
+            (metadata or {}).items()}
+    meta['model_config'] = net.config_json()
+    meta['fingerprint'] = net.fingerprint()
+    tensors = {k: v.detach().to('cpu').contiguous() for k, v in net.state_dict().items()}
+    tmp = path.with_name(path.name + '.tmp')
+    save_file(tensors, str(tmp), metadata=meta)
+    tmp.replace(path)
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The metadata dict of a safetensors weights file (ModelError if unreadable)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework='pt') as f:
+            return dict(f.metadata() or {})
+    except FileNotFoundError as exc:
+        raise ModelError(f'weights file not found: {path}') from exc
+    except Exception as exc:  # safetensors raises SafetensorError / OSError on corrupt files
+        raise ModelError(f'{path}: not a readable safetensors weights file ({exc})') from exc
+
+
+def load_network(path: str | Path | None = None, device: str | torch.device = 'cpu',
+                 heads: bool = True) -> HOTFLoc:
+    """Load a network saved by ``save_network``; ``path=None`` = ``default_weights_path()``."""
+    from safetensors.torch import load_file
+
+    if path is None:
+        path = default_weights_path()
+        if not path.is_file():
+            raise ModelError(f'no trained weights found at {path} (train with `hotfloc train` '
+                             'or pass a weights path)')
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f'weights file not found: {path}')
+    meta = read_metadata(path)
+    if 'model_config' not in meta:
+        raise ModelError(f'{path}: no model_config in the metadata (not a hotfloc weights file)')
+    try:
+        cfg = model_config_from_dict(json.loads(meta['model_config']))
+    except (json.JSONDecodeError, ConfigError) as exc:
+        raise ModelError(f'{path}: invalid model_config in the metadata: {exc}') from exc
+    try:
+        state = load_file(str(path), device='cpu')
+    except Exception as exc:
+        raise ModelError(f'{path}: cannot read the tensors ({exc})') from exc
+    try:
+        net = HOTFLoc.from_config(cfg, heads=heads)
+    except HotflocError as exc:
+        raise ModelError(f'{path}: cannot build the stored model config: {exc}') from exc
+    if not heads:
+        state = {k: v for k, v in state.items() if k.startswith(('backbone.', 'pooling.'))}
+    missing, unexpected = _compare_keys(net, state)
+    if missing or unexpected:
+        raise ModelError(f'{path}: weights do not match the model config '
+                         f'(missing {missing[:5]}, unexpected {unexpected[:5]})')
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise ModelError(f'{path}: weights do not match the model config: {exc}') from exc
+    if heads and meta.get('fingerprint') and meta['fingerprint'] != net.fingerprint():
+        raise ModelError(f'{path}: fingerprint mismatch (file corrupted or edited)')
+    net.eval()
+    log.info('loaded %s (%s)', path, meta.get('fingerprint', '')[:12])
+    return net.to(device)
+
+
+def _compare_keys(net: nn.Module, state: dict) -> tuple[list[str], list[str]]:
+    own = set(net.state_dict())
+    return sorted(own - set(state)), sorted(set(state) - own)
+
+
+def default_weights_path() -> Path:
+    """``weights/cpu-small.safetensors`` in the source tree, else in the installed share dir."""
+    source = Path(__file__).resolve().parents[2] / 'weights' / DEFAULT_WEIGHTS_NAME
+    if source.is_file():
+        return source
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = Path(get_package_share_directory(PACKAGE)) / 'weights' / DEFAULT_WEIGHTS_NAME
+        if share.is_file():
+            return share
+    except Exception:  # not installed with ament, or ament_index_python missing
+        pass
+    return source
