@@ -1,0 +1,138 @@
+"""Geometric Transformer on the coarse level (GeoTransformer, Qin et al. 2022), one cloud pair.
+
+Self blocks use geometric structure embeddings (pairwise distance + triplet angle, sinusoidal) as
+relative position terms; cross blocks are plain multi-head attention between the two clouds
+(query cloud updated first, then the candidate attends to the updated query). Post-LayerNorm.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from hotfloc_core.errors import ConfigError
+
+BLOCK_TYPES = ('self', 'cross')
+
+
+def sinusoidal_embedding(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """(…) float -> (…, dim) with [sin, cos] interleaved per frequency 10000^(-2m/dim)."""
+    m = torch.arange(0, dim, 2, dtype=torch.float32, device=x.device)
+    freqs = torch.exp(-m * (math.log(10000.0) / dim))
+    angles = x.to(torch.float32)[..., None] * freqs
+    return torch.stack([torch.sin(angles), torch.cos(angles)], dim=-1).flatten(-2)
+
+
+class GeometricStructureEmbedding(nn.Module):
+    """xyz (N, 3) metres -> (N, N, dim) embedding of distances and angles between nodes."""
+
+    def __init__(self, dim: int, sigma_d_m: float, sigma_a_deg: float, angle_k: int) -> None:
+        super().__init__()
+        self.dim, self.sigma_d, self.sigma_a, self.angle_k = dim, sigma_d_m, sigma_a_deg, angle_k
+        self.proj_d = nn.Linear(dim, dim)
+        self.proj_a = nn.Linear(dim, dim)
+
+    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
+        xyz = xyz.to(torch.float32)
+        dist = torch.cdist(xyz, xyz)  # (N, N)
+        emb = self.proj_d(sinusoidal_embedding(dist / self.sigma_d, self.dim))
+        k = min(self.angle_k, len(xyz) - 1)
+        if k > 0:
+            knn = dist.topk(k + 1, dim=1, largest=False).indices[:, 1:]  # (N, k)
+            ref = xyz[knn] - xyz[:, None]  # (N, k, 3) to the k nearest neighbours
+            anc = xyz[None, :] - xyz[:, None]  # (N, N, 3) x_j - x_i
+            ref_b, anc_b = ref[:, None], anc[:, :, None]  # (N, 1, k, 3), (N, N, 1, 3)
+            sin = torch.linalg.cross(ref_b.expand(-1, len(xyz), -1, -1),
+                                     anc_b.expand(-1, -1, k, -1)).norm(dim=-1)
+            cos = (ref_b * anc_b).sum(-1)
+            angle_deg = torch.rad2deg(torch.atan2(sin, cos))  # (N, N, k)
+            a_emb = self.proj_a(sinusoidal_embedding(angle_deg / self.sigma_a, self.dim))
+            emb = emb + a_emb.amax(dim=2)
+        return emb
+
+
+class _FeedForward(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim))
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(x + self.net(x))
+
+
+class GeometricSelfAttention(nn.Module):
+    """Self attention with relative geometric embedding: logits q_i.(k_j + W_p r_ij)/sqrt(d_h)."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.h, self.dh = num_heads, dim // num_heads
+        self.q, self.k, self.v, self.p = (nn.Linear(dim, dim) for _ in range(4))
+        self.out = nn.Linear(dim, dim)
+        self.norm = nn.LayerNorm(dim)
+        self.ffn = _FeedForward(dim)
+
+    def forward(self, x: torch.Tensor, geo: torch.Tensor) -> torch.Tensor:
+        """x (N, dim), geo (N, N, dim) -> (N, dim)."""
+        N = x.shape[0]
+        q = self.q(x).view(N, self.h, self.dh)
+        k = self.k(x).view(N, self.h, self.dh)
+        v = self.v(x).view(N, self.h, self.dh)
+        p = self.p(geo).view(N, N, self.h, self.dh)
+        logits = torch.einsum('ihd,jhd->hij', q, k) + torch.einsum('ihd,ijhd->hij', q, p)
+        attn = torch.softmax(logits / math.sqrt(self.dh), dim=-1)
+        o = torch.einsum('hij,jhd->ihd', attn, v).reshape(N, -1)
+        return self.ffn(self.norm(x + self.out(o)))
+
+
+class CrossAttention(nn.Module):
+    """Plain multi-head attention from ``x`` (N, dim) to ``memory`` (M, dim)."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
+        self.norm = nn.LayerNorm(dim)
+        self.ffn = _FeedForward(dim)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        o, _ = self.attn(x[None], memory[None], memory[None], need_weights=False)
+        return self.ffn(self.norm(x + o[0]))
+
+
+class GeometricTransformer(nn.Module):
+    """in_dim -> hidden -> blocks -> out_dim, per-node L2 normalised output."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_heads: int,
+                 blocks: list[str], sigma_d_m: float, sigma_a_deg: float, angle_k: int) -> None:
+        super().__init__()
+        if hidden_dim % num_heads:
+            raise ConfigError(f'registration.num_heads: {num_heads} does not divide '
+                              f'hidden_dim {hidden_dim}')
+        bad = [b for b in blocks if b not in BLOCK_TYPES]
+        if bad:
+            raise ConfigError(f'registration.blocks: {bad} not in {list(BLOCK_TYPES)}')
+        self.blocks = list(blocks)
+        self.embedding = GeometricStructureEmbedding(hidden_dim, sigma_d_m, sigma_a_deg, angle_k)
+        self.in_proj = nn.Linear(in_dim, hidden_dim)
+        self.layers = nn.ModuleList(
+            GeometricSelfAttention(hidden_dim, num_heads) if b == 'self'
+            else CrossAttention(hidden_dim, num_heads) for b in self.blocks)
+        self.out_proj = nn.Linear(hidden_dim, out_dim)
+
+    def forward(self, xyz_q: torch.Tensor, feats_q: torch.Tensor, xyz_p: torch.Tensor,
+                feats_p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """xyz (N, 3) metres in each cloud's body frame, feats (N, in_dim) -> (N, out_dim) unit."""
+        geo_q = self.embedding(xyz_q) if 'self' in self.blocks else None
+        geo_p = self.embedding(xyz_p) if 'self' in self.blocks else None
+        q, p = self.in_proj(feats_q), self.in_proj(feats_p)
+        for kind, layer in zip(self.blocks, self.layers):
+            if kind == 'self':
+                q, p = layer(q, geo_q), layer(p, geo_p)
+            else:
+                q = layer(q, p)
+                p = layer(p, q)
+        q = nn.functional.normalize(self.out_proj(q), dim=1)
+        p = nn.functional.normalize(self.out_proj(p), dim=1)
+        return q, p

@@ -1,0 +1,140 @@
+"""Weighted Kabsch (Procrustes) and local-to-global registration (LGR, GeoTransformer style).
+
+Convention: ``src`` points are query body-frame points, ``dst`` candidate body-frame points; the
+returned transforms are ``T_dst_src`` (4x4 float64) with ``dst ~= R @ src + t``. All math runs in
+float64 on the device of the inputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+def _kabsch_from_moments(src_centroid: torch.Tensor, dst_centroid: torch.Tensor,
+                         cross_cov: torch.Tensor) -> torch.Tensor:
+    """(…, 3) centroids and (…, 3, 3) H = sum w (s - cs)(d - cd)^T -> (…, 4, 4) T_dst_src."""
+    U, _, Vh = torch.linalg.svd(cross_cov)
+    V = Vh.transpose(-1, -2)
+    d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
+    R = V @ D @ U.transpose(-1, -2)
+    t = dst_centroid - (R @ src_centroid[..., None])[..., 0]
+    T = torch.zeros(R.shape[:-2] + (4, 4), dtype=R.dtype, device=R.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def weighted_kabsch(src: torch.Tensor, dst: torch.Tensor,
+                    w: torch.Tensor | None = None) -> torch.Tensor:
+    """Closed-form argmin_{R,t} sum_i w_i ||R src_i + t - dst_i||^2.
+
+    src, dst: (…, N, 3) paired points (metres); w: (…, N) non-negative weights (default uniform).
+    Returns (…, 4, 4) float64 T_dst_src (proper rotation, det +1). All-zero weights give uniform.
+    """
+    src = src.to(torch.float64)
+    dst = dst.to(torch.float64)
+    if w is None:
+        w = torch.ones(src.shape[:-1], dtype=torch.float64, device=src.device)
+    w = w.to(torch.float64)
+    w_sum = w.sum(-1, keepdim=True)
+    w = torch.where(w_sum > 0, w / w_sum.clamp(min=1e-300), torch.full_like(w, 1.0 / w.shape[-1]))
+    cs = (w[..., None] * src).sum(-2)
+    cd = (w[..., None] * dst).sum(-2)
+    H = ((src - cs[..., None, :]) * w[..., None]).transpose(-1, -2) @ (dst - cd[..., None, :])
+    return _kabsch_from_moments(cs, cd, H)
+
+
+def weighted_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted Kabsch over every (k, l) pair of two point sets, weighted by a matrix.
+
+    src: (B, K, 3); dst: (B, L, 3); w: (B, K, L) weight of pair (src k, dst l), zero = unused.
+    Returns (B, 4, 4) float64 T_dst_src. Equivalent to ``weighted_kabsch`` on the K*L flattened
+    pairs but costs O(K L) instead of materialising them.
+    """
+    src = src.to(torch.float64)
+    dst = dst.to(torch.float64)
+    w = w.to(torch.float64)
+    w = w / w.sum((1, 2), keepdim=True).clamp(min=1e-300)
+    w_src = w.sum(2)  # (B, K)
+    w_dst = w.sum(1)  # (B, L)
+    cs = (w_src[..., None] * src).sum(1)
+    cd = (w_dst[..., None] * dst).sum(1)
+    H = (src - cs[:, None]).transpose(1, 2) @ w @ (dst - cd[:, None])
+    return _kabsch_from_moments(cs, cd, H)
+
+
+def transform_points(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """Apply (…, 4, 4) T to (…, N, 3) points (float64 result)."""
+    T = T.to(torch.float64)
+    return pts.to(torch.float64) @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+
+
+@dataclass
+class LGRResult:
+    """Output of ``local_to_global``.
+
+    T_dst_src: (4, 4) float64. src, dst: (M, 3) float64 global correspondence set; weights (M,)
+    float64 confidences; inliers (M,) bool under the final transform (residual < tau_a);
+    num_hypotheses: patches that proposed a transform.
+    """
+
+    T_dst_src: torch.Tensor
+    src: torch.Tensor
+    dst: torch.Tensor
+    weights: torch.Tensor
+    inliers: torch.Tensor
+    num_hypotheses: int
+
+
+def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
+                    corr_weights: torch.Tensor, acceptance_radius_m: float,
+                    correspondence_threshold: int = 3, refinement_steps: int = 5,
+                    hypothesis_chunk: int = 64) -> LGRResult:
+    """Local-to-global registration over B patch pairs.
+
+    src_patches: (B, K, 3) query patch points; dst_patches: (B, L, 3) candidate patch points
+    (metres, padded entries arbitrary); corr_weights: (B, K, L) confidence of each selected fine
+    correspondence, 0 where not selected. Every patch with >= ``correspondence_threshold``
+    correspondences proposes a weighted-Kabsch transform; the one with most global inliers
+    (residual < ``acceptance_radius_m`` over all correspondences) wins and is refined
+    ``refinement_steps`` times on its inliers (weights = confidence x inlier).
+    Without correspondences the result is the identity with an empty set.
+    """
+    dev = src_patches.device
+    w = corr_weights.detach().to(torch.float64)
+    b_idx, k_idx, l_idx = torch.nonzero(w > 0, as_tuple=True)
+    src = src_patches.detach().to(torch.float64)[b_idx, k_idx]
+    dst = dst_patches.detach().to(torch.float64)[b_idx, l_idx]
+    weights = w[b_idx, k_idx, l_idx]
+    eye = torch.eye(4, dtype=torch.float64, device=dev)
+    if weights.numel() == 0:
+        return LGRResult(eye, src, dst, weights, torch.zeros(0, dtype=torch.bool, device=dev), 0)
+
+    tau2 = float(acceptance_radius_m) ** 2
+    counts = (w > 0).sum((1, 2))
+    proposing = torch.nonzero(counts >= correspondence_threshold, as_tuple=True)[0]
+    if proposing.numel() > 0:
+        hyps = weighted_kabsch_dense(src_patches[proposing], dst_patches[proposing], w[proposing])
+        best_count, T = -1, eye
+        for start in range(0, hyps.shape[0], hypothesis_chunk):
+            chunk = hyps[start:start + hypothesis_chunk]  # (H, 4, 4)
+            res = ((transform_points(chunk, src[None]) - dst[None]) ** 2).sum(-1)  # (H, M)
+            n_in = (res < tau2).sum(1)
+            i = int(torch.argmax(n_in))
+            if int(n_in[i]) > best_count:
+                best_count, T = int(n_in[i]), chunk[i]
+    else:
+        T = weighted_kabsch(src, dst, weights)
+
+    for _ in range(refinement_steps):
+        inl = ((transform_points(T, src) - dst) ** 2).sum(-1) < tau2
+        if int(inl.sum()) < 3:
+            break
+        T = weighted_kabsch(src, dst, weights * inl)
+    inliers = ((transform_points(T, src) - dst) ** 2).sum(-1) < tau2
+    return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()))

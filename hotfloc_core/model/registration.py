@@ -1,0 +1,210 @@
+"""Coarse-to-fine registration head (HOTFLoc++ section "Coarse-to-Fine Registration").
+
+Pipeline for one (query, candidate) pair, levels ordered fine -> coarse:
+1. decoders: coarse = levels[-1] (superpoints) -> coarse_dim,
+   fine = levels[fine_level] -> fine_dim;
+2. Geometric Transformer on the superpoints, per-node L2 normalisation;
+3. Gaussian correlation + dual normalisation, global top N_c superpoint pairs;
+4. patches: fine octants per superpoint (octree parents or nearest centroid), fixed size + mask;
+5. per patch pair, cost F_q F_p^T / sqrt(d_fine) -> Sinkhorn with learnable dustbin;
+6. mutual top-k with confidence > gamma_z -> fine correspondences;
+7. LGR: weighted Kabsch per patch, the hypothesis with most global inliers, refined N_r times;
+8. covariance from the inlier geometry.
+
+``register(..., ideal=True)`` bypasses the learned layers (steps 1-2): the input features are used
+as they are (coarse L2-normalised), which tests the geometric back end with oracle features.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+from hotfloc_core.config import RegistrationConfig
+from hotfloc_core.errors import InputError, RegistrationError
+from hotfloc_core.model.covariance import registration_covariance
+from hotfloc_core.model.geotransformer import GeometricTransformer
+from hotfloc_core.model.lgr import local_to_global, transform_points, weighted_kabsch
+from hotfloc_core.model.registration_matching import coarse_matches, fine_correspondence_weights
+from hotfloc_core.model.registration_patches import Patches, build_patches, gather_padded
+from hotfloc_core.model.sinkhorn import LearnableSinkhorn, log_sinkhorn
+from hotfloc_core.types import LevelFeatures, RegistrationResult
+
+log = logging.getLogger(__name__)
+
+__all__ = ['RegistrationHead', 'weighted_kabsch', 'local_to_global', 'log_sinkhorn']
+
+# Covariance reported when registration found fewer than 3 inliers (metres^2 / rad^2).
+FAILED_COVARIANCE = 1e6
+
+
+def _decoder(in_dim: int, out_dim: int) -> nn.Module:
+    """MLP(in -> 2 in -> out) with GELU (the reference's coarse / fine decoders)."""
+    return nn.Sequential(nn.Linear(in_dim, 2 * in_dim), nn.GELU(), nn.Linear(2 * in_dim, out_dim))
+
+
+class RegistrationHead(nn.Module):
+    """Coarse-to-fine registration of a query against a candidate from their level features."""
+
+    def __init__(self, level_dims: list[int], hidden_dim: int = 64, num_heads: int = 4,
+                 blocks: list[str] | None = None, sigma_d_m: float = 4.8,
+                 sigma_a_deg: float = 15.0, angle_k: int = 3, coarse_dim: int = 128,
+                 fine_dim: int = 64, num_correspondences: int = 128, patch_mode: str = 'parent',
+                 patch_size: int = 64, sinkhorn_iterations: int = 50,
+                 confidence_threshold: float = 0.05, mutual_topk: int = 2,
+                 acceptance_radius_m: float = 1.6, correspondence_threshold: int = 3,
+                 refinement_steps: int = 5, fine_level: int = 0, matching_radius_m: float = 1.6,
+                 positive_overlap: float = 0.1, num_gt_patches: int = 128) -> None:
+        super().__init__()
+        if len(level_dims) < 2:
+            raise RegistrationError(f'registration needs >= 2 levels, got {len(level_dims)}')
+        if not 0 <= fine_level < len(level_dims) - 1:
+            raise RegistrationError(f'registration.fine_level {fine_level} must be below the '
+                                    f'coarsest level {len(level_dims) - 1}')
+        self.level_dims = list(level_dims)
+        self.fine_level = int(fine_level)
+        self.fine_dim = int(fine_dim)
+        self.num_correspondences = int(num_correspondences)
+        self.patch_mode = patch_mode
+        self.patch_size = int(patch_size)
+        self.confidence_threshold = float(confidence_threshold)
+        self.mutual_topk = int(mutual_topk)
+        self.acceptance_radius_m = float(acceptance_radius_m)
+        self.correspondence_threshold = int(correspondence_threshold)
+        self.refinement_steps = int(refinement_steps)
+        self.matching_radius_m = float(matching_radius_m)
+        self.positive_overlap = float(positive_overlap)
+        self.num_gt_patches = int(num_gt_patches)
+        self.coarse_decoder = _decoder(level_dims[-1], coarse_dim)
+        self.fine_decoder = _decoder(level_dims[fine_level], fine_dim)
+        self.transformer = GeometricTransformer(
+            coarse_dim, hidden_dim, coarse_dim, num_heads,
+            list(blocks or ['self', 'cross', 'self', 'cross']), sigma_d_m, sigma_a_deg, angle_k)
+        self.optimal_transport = LearnableSinkhorn(sinkhorn_iterations)
+
+    @classmethod
+    def from_config(cls, cfg: RegistrationConfig, level_dims: list[int]) -> RegistrationHead:
+        return cls(level_dims, hidden_dim=cfg.hidden_dim, num_heads=cfg.num_heads,
+                   blocks=list(cfg.blocks), sigma_d_m=cfg.sigma_d_m, sigma_a_deg=cfg.sigma_a_deg,
+                   angle_k=cfg.angle_k, coarse_dim=cfg.coarse_dim, fine_dim=cfg.fine_dim,
+                   num_correspondences=cfg.num_correspondences, patch_mode=cfg.patch_mode,
+                   patch_size=cfg.patch_size, sinkhorn_iterations=cfg.sinkhorn_iterations,
+                   confidence_threshold=cfg.confidence_threshold, mutual_topk=cfg.mutual_topk,
+                   acceptance_radius_m=cfg.acceptance_radius_m,
+                   correspondence_threshold=cfg.correspondence_threshold,
+                   refinement_steps=cfg.refinement_steps, fine_level=cfg.fine_level,
+                   matching_radius_m=cfg.matching_radius_m, positive_overlap=cfg.positive_overlap,
+                   num_gt_patches=cfg.num_gt_patches)
+
+    # ------------------------------------------------------------------ features
+    def _check_levels(self, levels: list[LevelFeatures], name: str) -> None:
+        if len(levels) != len(self.level_dims):
+            raise InputError(f'{name}: expected {len(self.level_dims)} levels, got {len(levels)}')
+        for s, lv in enumerate(levels):
+            if len(lv) > 0 and int(lv.batch.max()) > 0:
+                raise InputError(f'{name}: level {s} holds several clouds; pass one cloud '
+                                 '(Encoding.cloud(b))')
+        fine, coarse = levels[self.fine_level], levels[-1]
+        if len(fine) < 3 or len(coarse) < 1:
+            raise RegistrationError(f'{name}: too few octants (fine {len(fine)}, coarse '
+                                    f'{len(coarse)})')
+
+    def decode(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
+               ideal: bool = False) -> tuple[torch.Tensor, ...]:
+        """Coarse (unit, (N, coarse_dim)) and fine ((n, fine_dim)) features of both clouds.
+
+        Returns (coarse_q, coarse_p, fine_q, fine_p). ``ideal`` skips the learned layers.
+        """
+        cq, cp = query_levels[-1], cand_levels[-1]
+        fq, fp = query_levels[self.fine_level], cand_levels[self.fine_level]
+        if ideal:
+            return (nn.functional.normalize(cq.feats.float(), dim=1),
+                    nn.functional.normalize(cp.feats.float(), dim=1), fq.feats.float(),
+                    fp.feats.float())
+        coarse_q, coarse_p = self.transformer(cq.xyz, self.coarse_decoder(cq.feats), cp.xyz,
+                                              self.coarse_decoder(cp.feats))
+        return coarse_q, coarse_p, self.fine_decoder(fq.feats), self.fine_decoder(fp.feats)
+
+    def patches(self, levels: list[LevelFeatures]) -> Patches:
+        """Fine-octant patches of every superpoint of one cloud (``patch_mode``)."""
+        return build_patches(levels, self.fine_level, self.patch_size, self.patch_mode)
+
+    def patch_assignment(self, fine_q: torch.Tensor, fine_p: torch.Tensor, index_q: torch.Tensor,
+                         mask_q: torch.Tensor, index_p: torch.Tensor,
+                         mask_p: torch.Tensor) -> torch.Tensor:
+        """Sinkhorn log assignment (B, K + 1, K + 1) of B patch pairs given fine features
+        (n, d) and patch index / mask rows (B, K)."""
+        f_q = gather_padded(fine_q, index_q)  # (B, K, d)
+        f_p = gather_padded(fine_p, index_p)
+        scores = f_q @ f_p.transpose(1, 2) / math.sqrt(f_q.shape[-1])
+        return self.optimal_transport(scores, mask_q, mask_p)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def register(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
+                 ideal: bool = False) -> RegistrationResult:
+        """Estimate T_cand_query for one pair (single clouds, batch index 0, any device).
+
+        Raises RegistrationError on degenerate input (too few octants). If no correspondence
+        survives, returns inlier_count 0, the identity and a huge covariance.
+        """
+        self._check_levels(query_levels, 'query')
+        self._check_levels(cand_levels, 'candidate')
+        was_training = self.training
+        self.eval()
+        try:
+            coarse_q, coarse_p, fine_q, fine_p = self.decode(query_levels, cand_levels, ideal)
+        finally:
+            self.train(was_training)
+        pq, pp = self.patches(query_levels), self.patches(cand_levels)
+        idx_q, idx_p, _ = coarse_matches(coarse_q, coarse_p, pq.valid, pp.valid,
+                                         self.num_correspondences)
+        fine_xyz_q = query_levels[self.fine_level].xyz
+        fine_xyz_p = cand_levels[self.fine_level].xyz
+        if idx_q.numel() == 0:
+            return self._failed(0)
+        log_assign = self.patch_assignment(fine_q, fine_p, pq.index[idx_q], pq.mask[idx_q],
+                                           pp.index[idx_p], pp.mask[idx_p])
+        weights = fine_correspondence_weights(log_assign, pq.mask[idx_q], pp.mask[idx_p],
+                                              self.mutual_topk, self.confidence_threshold)
+        lgr = local_to_global(gather_padded(fine_xyz_q, pq.index[idx_q]),
+                              gather_padded(fine_xyz_p, pp.index[idx_p]), weights,
+                              self.acceptance_radius_m, self.correspondence_threshold,
+                              self.refinement_steps)
+        n_corr, n_in = int(lgr.weights.numel()), int(lgr.inliers.sum())
+        if n_in < 3:
+            return self._failed(n_corr)
+        T = lgr.T_dst_src.cpu().numpy()
+        inl = lgr.inliers.cpu().numpy()
+        cov = registration_covariance(lgr.src.cpu().numpy()[inl], lgr.dst.cpu().numpy()[inl], T)
+        return RegistrationResult(T_cand_query=T, inlier_count=n_in, inlier_ratio=n_in / n_corr,
+                                  correspondences=n_corr,
+                                  fitness=self._fitness(fine_xyz_q, fine_xyz_p, lgr.T_dst_src),
+                                  covariance=cov)
+
+    def _fitness(self, xyz_q: torch.Tensor, xyz_p: torch.Tensor, T: torch.Tensor) -> float:
+        """Fraction of query fine octants with a candidate octant within tau_a after T."""
+        moved = transform_points(T, xyz_q).cpu().numpy()
+        dist, _ = cKDTree(xyz_p.detach().cpu().numpy().astype(np.float64)).query(moved, k=1)
+        return float(np.mean(dist < self.acceptance_radius_m))
+
+    @staticmethod
+    def _failed(correspondences: int) -> RegistrationResult:
+        log.debug('registration found < 3 inliers (%d correspondences)', correspondences)
+        return RegistrationResult(T_cand_query=np.eye(4), inlier_count=0, inlier_ratio=0.0,
+                                  correspondences=correspondences, fitness=0.0,
+                                  covariance=np.eye(6) * FAILED_COVARIANCE)
+
+    # ------------------------------------------------------------------ training
+    def training_losses(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
+                        T_cand_query_gt: torch.Tensor) -> dict[str, torch.Tensor]:
+        """{'coarse': overlap-aware circle loss, 'fine': Sinkhorn NLL} for one pair (see
+        ``registration_losses.registration_losses``)."""
+        from hotfloc_core.model.registration_losses import registration_losses
+
+        return registration_losses(self, query_levels, cand_levels, T_cand_query_gt)

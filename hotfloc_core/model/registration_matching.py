@@ -1,0 +1,49 @@
+"""Coarse superpoint matching and fine correspondence selection for the registration head."""
+
+from __future__ import annotations
+
+import torch
+
+
+def coarse_matches(feats_q: torch.Tensor, feats_p: torch.Tensor, valid_q: torch.Tensor,
+                   valid_p: torch.Tensor, num_correspondences: int
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Top-N_c superpoint pairs by dual-normalised Gaussian correlation.
+
+    feats_q: (Nq, C), feats_p: (Np, C) unit-norm coarse features; valid_q (Nq,), valid_p (Np,)
+    bool (nodes with fine members). G_ij = exp(-(2 - 2 f_i.f_j)), then
+    G~_ij = (G_ij / sum_k G_ik)(G_ij / sum_k G_kj); the global top entries (not mutual).
+    Returns (idx_q (n,), idx_p (n,), score (n,)) with n = min(N_c, valid pairs).
+    """
+    sim = feats_q @ feats_p.T
+    g = torch.exp(-(2.0 - 2.0 * sim))
+    g = g * (valid_q[:, None] & valid_p[None, :])
+    row = g.sum(1, keepdim=True).clamp(min=1e-12)
+    col = g.sum(0, keepdim=True).clamp(min=1e-12)
+    g = (g / row) * (g / col)
+    n = min(int(num_correspondences), int(valid_q.sum()) * int(valid_p.sum()))
+    if n == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=feats_q.device)
+        return empty, empty, torch.zeros(0, dtype=g.dtype, device=g.device)
+    score, flat = g.flatten().topk(n)
+    return flat // g.shape[1], flat % g.shape[1], score
+
+
+def fine_correspondence_weights(log_assign: torch.Tensor, row_mask: torch.Tensor,
+                                col_mask: torch.Tensor, topk: int,
+                                threshold: float) -> torch.Tensor:
+    """Confidence of selected fine correspondences per patch pair (0 where not selected).
+
+    log_assign: (B, K + 1, L + 1) Sinkhorn output; the dustbin is dropped and Z = exp(.).
+    An entry is kept when it is among the top-k of its row AND of its column (mutual), exceeds
+    ``threshold`` (gamma_z) and both points are real. Returns (B, K, L) float.
+    """
+    z = torch.exp(log_assign[:, :-1, :-1])
+    B, K, L = z.shape
+    kr, kc = min(topk, L), min(topk, K)
+    row_sel = torch.zeros_like(z, dtype=torch.bool)
+    row_sel.scatter_(2, z.topk(kr, dim=2).indices, True)
+    col_sel = torch.zeros_like(z, dtype=torch.bool)
+    col_sel.scatter_(1, z.topk(kc, dim=1).indices, True)
+    sel = row_sel & col_sel & (z > threshold) & row_mask[:, :, None] & col_mask[:, None, :]
+    return z * sel

@@ -1,0 +1,67 @@
+"""Log-domain Sinkhorn optimal transport with a learnable dustbin (SuperGlue style).
+
+Used by the registration head to turn a patch-pair cost matrix into a soft assignment. Works on any
+device; every tensor stays on the device of ``scores``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+_NEG = -1e12  # log-weight of masked entries (finite so that logsumexp never sees all -inf)
+
+
+def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tensor | None = None,
+                 col_mask: torch.Tensor | None = None, iterations: int = 50) -> torch.Tensor:
+    """Log-domain Sinkhorn on a batch of score matrices augmented with a dustbin row and column.
+
+    scores: (B, M, N) float similarity (higher = more likely match).
+    alpha: scalar tensor, the dustbin score (learnable in ``LearnableSinkhorn``).
+    row_mask: (B, M) bool, True for real rows (default all True); col_mask: (B, N) likewise.
+    Returns (B, M + 1, N + 1) log assignment, shifted so that each valid real row (and column) of
+    ``exp(result)`` sums to ~1 including its dustbin entry; masked rows/columns hold ~-1e12.
+    """
+    B, M, N = scores.shape
+    dev, dt = scores.device, scores.dtype
+    if row_mask is None:
+        row_mask = torch.ones(B, M, dtype=torch.bool, device=dev)
+    if col_mask is None:
+        col_mask = torch.ones(B, N, dtype=torch.bool, device=dev)
+    ones_b = torch.ones(B, 1, dtype=torch.bool, device=dev)
+    rows = torch.cat([row_mask, ones_b], dim=1)  # (B, M + 1)
+    cols = torch.cat([col_mask, ones_b], dim=1)  # (B, N + 1)
+
+    a = alpha.to(dt).reshape(1, 1, 1)
+    padded = torch.cat([scores, a.expand(B, M, 1)], dim=2)
+    padded = torch.cat([padded, a.expand(B, 1, N + 1)], dim=1)
+    padded = padded.masked_fill(~(rows[:, :, None] & cols[:, None, :]), _NEG)
+
+    m = row_mask.to(dt).sum(1).clamp(min=1.0)  # (B,) valid rows
+    n = col_mask.to(dt).sum(1).clamp(min=1.0)  # (B,) valid columns
+    norm = -torch.log(m + n)  # (B,)
+    log_mu = torch.cat([norm[:, None].expand(B, M), (torch.log(n) + norm)[:, None]], dim=1)
+    log_nu = torch.cat([norm[:, None].expand(B, N), (torch.log(m) + norm)[:, None]], dim=1)
+    log_mu = log_mu.masked_fill(~rows, _NEG)
+    log_nu = log_nu.masked_fill(~cols, _NEG)
+
+    u = torch.zeros_like(log_mu)
+    v = torch.zeros_like(log_nu)
+    for _ in range(iterations):
+        u = log_mu - torch.logsumexp(padded + v[:, None, :], dim=2)
+        v = log_nu - torch.logsumexp(padded + u[:, :, None], dim=1)
+    return padded + u[:, :, None] + v[:, None, :] - norm[:, None, None]
+
+
+class LearnableSinkhorn(nn.Module):
+    """Sinkhorn with one learnable dustbin score ``alpha`` (init 1.0) for the whole model."""
+
+    def __init__(self, iterations: int = 50, alpha_init: float = 1.0) -> None:
+        super().__init__()
+        self.iterations = int(iterations)
+        self.alpha = nn.Parameter(torch.tensor(float(alpha_init)))
+
+    def forward(self, scores: torch.Tensor, row_mask: torch.Tensor | None = None,
+                col_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, M, N) scores -> (B, M + 1, N + 1) log assignment (see ``log_sinkhorn``)."""
+        return log_sinkhorn(scores, self.alpha, row_mask, col_mask, self.iterations)
