@@ -51,6 +51,10 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     acceptance_radius_m: 1.6  # m, range [0.01, 50.0]
     correspondence_threshold: 3  # range [3, 100]
     refinement_steps: 5  # range [1, 50]
+    fine_level: 0  # range [0, 8]
+    matching_radius_m: 1.6  # m, range [0.01, 50.0]
+    positive_overlap: 0.1  # range [0.0, 1.0]
+    num_gt_patches: 128  # patch pairs, range [1, 4096]
 sgv:  # SpectralGV handcrafted re-ranker.
   level: 0  # range [0, 8]
   d_thresh_m: 1.6  # m, range [0.01, 100.0]
