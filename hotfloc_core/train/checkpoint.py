@@ -1,0 +1,113 @@
+"""Resumable training checkpoints in safetensors (no pickle).
+
+One file holds: model tensors (``model.<name>``), Adam state tensors (``optim.<param>.<key>``),
+the torch CPU RNG state (``rng.torch``), and JSON metadata: progress (stage, epoch, step, ...),
+optimiser param groups and scalar state, the numpy generator state and the model config.
+Writes are atomic (temporary file + rename).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from hotfloc_core.errors import ModelError
+
+FORMAT = 'hotfloc-train-checkpoint-v1'
+
+
+@dataclass
+class Checkpoint:
+    """What ``load_checkpoint`` returns besides loading the model weights in place."""
+
+    progress: dict[str, Any]
+    optimizer_state: dict[str, Any]
+    numpy_rng_state: dict[str, Any]
+    torch_rng_state: torch.Tensor
+    model_config: dict[str, Any]
+
+
+def save_checkpoint(path: str | Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+                    progress: dict[str, Any], rng: np.random.Generator,
+                    model_config: dict[str, Any] | None = None) -> None:
+    """Atomically write model, optimiser, RNG states and ``progress`` (JSON-able) to ``path``."""
+    tensors: dict[str, torch.Tensor] = {}
+    for name, t in model.state_dict().items():
+        tensors[f'model.{name}'] = t.detach().cpu().clone().contiguous()
+    opt = optimizer.state_dict()
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, st in opt['state'].items():
+        for key, value in st.items():
+            if torch.is_tensor(value):
+                tensors[f'optim.{pid}.{key}'] = value.detach().cpu().clone().contiguous()
+            else:
+                scalars.setdefault(str(pid), {})[key] = value
+    tensors['rng.torch'] = torch.get_rng_state().clone()
+    meta = {
+        'format': FORMAT,
+        'progress': progress,
+        'param_groups': opt['param_groups'],
+        'optim_scalars': scalars,
+        'numpy_rng': rng.bit_generator.state,
+        'model_config': model_config or {},
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + '.tmp')
+    save_file(tensors, str(tmp), metadata={'hotfloc_checkpoint': json.dumps(meta)})
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, model: torch.nn.Module,
+                    device: str | torch.device = 'cpu') -> Checkpoint:
+    """Load model weights in place (strict) and return the rest of the checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f'{path}: checkpoint not found')
+    try:
+        with safe_open(str(path), framework='pt', device=str(device)) as fh:
+            meta_text = (fh.metadata() or {}).get('hotfloc_checkpoint')
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except Exception as exc:  # safetensors raises several exception types on corrupt files
+        raise ModelError(f'{path}: unreadable checkpoint ({exc})') from exc
+    if not meta_text:
+        raise ModelError(f'{path}: not a hotfloc training checkpoint (no metadata)')
+    meta = json.loads(meta_text)
+    if meta.get('format') != FORMAT:
+        raise ModelError(f'{path}: unknown checkpoint format {meta.get("format")!r}')
+    model_state = {k[len('model.'):]: v for k, v in tensors.items() if k.startswith('model.')}
+    missing = set(model.state_dict()) ^ set(model_state)
+    if missing:
+        raise ModelError(f'{path}: checkpoint does not match the model ({len(missing)} tensors '
+                         f'differ, e.g. {sorted(missing)[:3]})')
+    model.load_state_dict(model_state, strict=True)
+    state: dict[int, dict[str, Any]] = {}
+    for k, v in tensors.items():
+        if k.startswith('optim.'):
+            _, pid, key = k.split('.', 2)
+            state.setdefault(int(pid), {})[key] = v
+    for pid, scal in meta['optim_scalars'].items():
+        state.setdefault(int(pid), {}).update(scal)
+    return Checkpoint(
+        progress=meta['progress'],
+        optimizer_state={'state': state, 'param_groups': meta['param_groups']},
+        numpy_rng_state=meta['numpy_rng'],
+        torch_rng_state=tensors['rng.torch'].cpu(),
+        model_config=meta.get('model_config', {}),
+    )
+
+
+def restore_rng(ckpt: Checkpoint) -> np.random.Generator:
+    """Set the torch CPU RNG and return a numpy generator in the checkpointed state."""
+    torch.set_rng_state(ckpt.torch_rng_state.to(torch.uint8))
+    rng = np.random.default_rng()
+    rng.bit_generator.state = ckpt.numpy_rng_state
+    return rng
