@@ -80,6 +80,7 @@ eval:  # `hotfloc evaluate` protocol.
   recall_radii_m: [3.0, 10.0, 30.0]  # m, range [0.1, 1000.0]
   success_rte_m: 2.0  # m, range [0.01, 100.0]
   success_rre_deg: 5.0  # deg, range [0.01, 180.0]
+  pr_success_radius_m: 0.0  # m, range [0.0, 1000.0]
 node:  # ROS node wiring (only hotfloc_ros reads these).
   map_path: ''
   weights: ''

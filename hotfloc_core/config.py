@@ -168,6 +168,8 @@ class EvalConfig:
     recall_radii_m: list[float] = spec([3.0, 10.0, 30.0], lo=0.1, hi=1000.0, unit='m')
     success_rte_m: float = spec(2.0, lo=0.01, hi=100.0, unit='m')
     success_rre_deg: float = spec(5.0, lo=0.01, hi=180.0, unit='deg')
+    # SR 'succ' counts queries whose top-1 is within this radius (0 = largest recall radius).
+    pr_success_radius_m: float = spec(0.0, lo=0.0, hi=1000.0, unit='m')
 
 
 @dataclass
