@@ -32,6 +32,7 @@ class EncodedQuery:
     levels: the query's S LevelFeatures, fine -> coarse, body frame, on the localiser's device.
     global_desc: (D,) float32 unit-norm global descriptor (numpy, CPU).
     timings_ms: {'preprocess': ms, 'encode': ms}.
+    points: (M, 3) float32 preprocessed body-frame points when asked for (``keep_points``).
     """
 
     stamp_ns: int
@@ -39,6 +40,7 @@ class EncodedQuery:
     global_desc: np.ndarray
     num_points: int
     timings_ms: dict[str, float]
+    points: np.ndarray | None = None
 
 
 def covariance_to_map(cov_cand: np.ndarray, T_map_cand: np.ndarray) -> np.ndarray:
@@ -128,7 +130,7 @@ class Localiser:
         return old
 
     # ------------------------------------------------------------------ stages
-    def encode(self, submap: Submap) -> EncodedQuery:
+    def encode(self, submap: Submap, keep_points: bool = False) -> EncodedQuery:
         """Preprocess and encode one submap (stages 1-2). Raises InputError on unusable input."""
         t0 = time.perf_counter()
         points = self.preprocessor(np.asarray(submap.points))
@@ -141,7 +143,8 @@ class Localiser:
             desc = enc.global_desc[0].detach().float().cpu().numpy()
         t_enc = _ms(t1)
         return EncodedQuery(int(submap.stamp_ns), levels, desc, int(len(points)),
-                            {'preprocess': t_pre, 'encode': t_enc})
+                            {'preprocess': t_pre, 'encode': t_enc},
+                            points if keep_points else None)
 
     def localise(self, submap: Submap, reranker: str | None = None) -> LocalisationResult:
         """Run the whole pipeline on one submap (body frame). Never publishes an ungated pose."""

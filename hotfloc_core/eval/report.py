@@ -1,0 +1,148 @@
+"""Metrics JSON (DESIGN.md section 3), the Markdown report and the console table."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from pathlib import Path
+
+from hotfloc_core.eval.metrics import compute_metrics, radius_key
+from hotfloc_core.eval.peers import PEER_NAMES
+from hotfloc_core.eval.runner import EvalRun
+
+STAGE_ORDER = ('preprocess', 'encode', 'retrieve', 'rerank', 'register')
+
+
+def build_payload(run: EvalRun, *, radii_m: list[float], map_path: str, queries: str,
+                  weights: str, config: dict, version: str, success_rte_m: float = 2.0,
+                  success_rre_deg: float = 5.0, pr_success_radius_m: float | None = None,
+                  model_fingerprint: str = '', extra: dict | None = None) -> dict:
+    """The evaluate JSON: top-level map, queries, weights, config, hotfloc_version, results.
+
+    results.<reranker> and results.peers.<peer> each hold compute_metrics' object.
+    """
+    results: dict = {}
+    for method, records in run.records.items():
+        m = compute_metrics(records, run.db_xy, radii_m, success_rte_m, success_rre_deg,
+                            pr_success_radius_m)
+        if method in PEER_NAMES:
+            results.setdefault('peers', {})[method] = m
+        else:
+            results[method] = m
+    payload = {
+        'map': str(map_path), 'queries': str(queries), 'weights': str(weights),
+        'config': config, 'hotfloc_version': version,
+        'model_fingerprint': model_fingerprint,
+        'created_utc': _dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds'),
+        'protocol': {'recall_radii_m': [float(r) for r in radii_m],
+                     'success_rte_m': success_rte_m, 'success_rre_deg': success_rre_deg,
+                     'pr_success_radius_m': pr_success_radius_m or max(radii_m),
+                     'distance': '2-D (map x/y)',
+                     'peers_register_ranking_of': run.pair_method},
+        'num_inputs': run.num_inputs, 'input_errors': run.input_errors,
+        'results': results,
+    }
+    if extra:
+        payload.update(extra)
+    return payload
+
+
+def _json_safe(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def write_json(payload: dict, path: str | Path) -> Path:
+    """Write the payload (NaN/inf become null) atomically via a temporary file."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + '.tmp')
+    tmp.write_text(json.dumps(_json_safe(payload), indent=2, allow_nan=False) + '\n')
+    tmp.replace(p)
+    return p
+
+
+def method_rows(payload: dict) -> list[tuple[str, dict]]:
+    """(label, metrics) rows: re-rankers in none/sgv/msgv order, then peers."""
+    res = payload['results']
+    rows = [(m, res[m]) for m in ('none', 'sgv', 'msgv') if m in res]
+    rows += [(m, v) for m, v in res.items() if m not in ('none', 'sgv', 'msgv', 'peers')]
+    rows += [(f'peer: {m}', v) for m, v in res.get('peers', {}).items()]
+    return rows
+
+
+def _pct(x) -> str:
+    return '-' if x is None else f'{100 * x:.1f}'
+
+
+def _num(x, fmt: str = '.2f') -> str:
+    return '-' if x is None or (isinstance(x, float) and not math.isfinite(x)) else \
+        format(x, fmt)
+
+
+def results_table(payload: dict) -> str:
+    """Markdown table of every method (percentages for recalls and success rates)."""
+    radii = [radius_key(r) for r in payload['protocol']['recall_radii_m']]
+    head = (['method'] + [f'R@1 {r} m' for r in radii] + [f'R@5 {r} m' for r in radii]
+            + ['SR succ', 'SR all', 'RTE m', 'RRE deg', 'total ms', 'queries'])
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for label, m in method_rows(payload):
+        total = m.get('runtime_ms', {}).get('total', {}).get('mean')
+        cells = ([label] + [_pct(m['recall_at_1'].get(r)) for r in radii]
+                 + [_pct(m['recall_at_5'].get(r)) for r in radii]
+                 + [_pct(m['success_rate_succ']), _pct(m['success_rate_all']),
+                    _num(m['rte_m']), _num(m['rre_deg']), _num(total, '.0f'),
+                    str(m['num_queries'])])
+        lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
+def runtime_table(payload: dict) -> str:
+    """Markdown table of per-stage mean +- std milliseconds per method."""
+    stages = list(STAGE_ORDER) + ['total']
+    lines = ['| method | ' + ' | '.join(stages) + ' |', '|' + '---|' * (len(stages) + 1)]
+    for label, m in method_rows(payload):
+        rt = m.get('runtime_ms', {})
+        cells = [f"{rt[s]['mean']:.1f} ± {rt[s]['std']:.1f}" if s in rt else '-'
+                 for s in stages]
+        lines.append(f'| {label} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
+def write_markdown(payload: dict, path: str | Path, plots: list[Path] | None = None) -> Path:
+    """The human report: sources, protocol, results and runtime tables, plots."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    pr = payload['protocol']
+    lines = [
+        '# hotfloc evaluation report', '',
+        f"- map: `{payload['map']}`", f"- queries: `{payload['queries']}`",
+        f"- weights: `{payload['weights']}` (fingerprint `{payload.get('model_fingerprint')}`)",
+        f"- hotfloc {payload['hotfloc_version']}, {payload.get('created_utc', '')}",
+        f"- {payload['num_inputs']} queries read, {len(payload['input_errors'])} unusable", '',
+        '## Protocol', '',
+        f"Recall@N: a top-N candidate within r metres ({pr['distance']}), r in "
+        f"{', '.join(radius_key(r) for r in pr['recall_radii_m'])} m; queries with no map entry "
+        f"within {radius_key(min(pr['recall_radii_m']))} m are skipped. Registration success: "
+        f"RTE < {pr['success_rte_m']:g} m and RRE < {pr['success_rre_deg']:g} deg; SR succ over "
+        f"queries whose top-1 is within {radius_key(pr['pr_success_radius_m'])} m, SR all over "
+        'all queries. RTE/RRE are means over all estimated poses. Peers fpfh_ransac and '
+        f"kiss_matcher register exactly the pairs ranked by `{pr['peers_register_ranking_of']}`.",
+        '', '## Results (percent)', '', results_table(payload), '',
+        '## Runtime (ms, mean ± std per query)', '', runtime_table(payload), '',
+        '## Gates', '', '| method | accepted | precision of accepted |', '|---|---|---|',
+    ]
+    for label, m in method_rows(payload):
+        lines.append(f"| {label} | {_pct(m.get('accepted_rate'))} | "
+                     f"{_pct(m.get('accepted_precision'))} |")
+    if plots:
+        lines += ['', '## Plots', '']
+        lines += [f'![{q.stem}]({q.name})' for q in plots]
+    p.write_text('\n'.join(lines) + '\n')
+    return p

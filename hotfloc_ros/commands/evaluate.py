@@ -1,0 +1,143 @@
+"""`hotfloc evaluate QUERIES --map MAP`: replay queries through the Localiser, paper metrics."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+RERANKER_CHOICES = ('msgv', 'sgv', 'none', 'all')
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument('queries', help='query bag (rosbag2 dir / .mcap / .db3) or folder dataset')
+    p.add_argument('--map', required=True, help='map database directory (hotfloc build-map)')
+    p.add_argument('--cloud-topic', default=None, help='PointCloud2 topic (bags; auto if one)')
+    p.add_argument('--gt-topic', default=None,
+                   help='ground-truth pose topic (PoseStamped/Odometry/TF; bags; auto if one)')
+    p.add_argument('--reranker', choices=RERANKER_CHOICES, default=None,
+                   help='re-ranker to evaluate; all = none, sgv and msgv sharing one encoding '
+                        '(default: config reranker)')
+    p.add_argument('--radii', default=None,
+                   help='comma-separated recall radii in metres (default: eval.recall_radii_m)')
+    p.add_argument('--json', default=None, help='write the metrics JSON here')
+    p.add_argument('--report', default=None,
+                   help='write report.md, metrics.json and PNG plots into this directory')
+    p.add_argument('--peers', nargs='?', const='all', default=None,
+                   help='also run peers: all or a comma list of scan_context,fpfh_ransac,'
+                        'kiss_matcher (needs the map source, see --map-source)')
+    p.add_argument('--map-source', default=None,
+                   help='bag/folder the map was built from (peers; default: the manifest source)')
+    p.add_argument('--weights', default=None, help='weights file (default: shipped weights)')
+    p.add_argument('--config', default=None, help='YAML config (default: config/default.yaml)')
+    p.add_argument('--device', default=None, help='torch device (default: runtime.device)')
+    p.add_argument('--limit', type=int, default=None, help='evaluate only the first N queries')
+    p.add_argument('--via-ros', action='store_true',
+                   help='replay through a live localiser node (rclpy) instead of in-process')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def parse_radii(text: str | None, default: list[float]) -> list[float]:
+    from hotfloc_core.errors import InputError
+
+    if not text:
+        return [float(r) for r in default]
+    try:
+        radii = [float(t) for t in text.split(',') if t.strip()]
+    except ValueError as exc:
+        raise InputError(f'--radii: expected comma-separated metres, got {text!r}') from exc
+    if not radii or any(r <= 0 for r in radii):
+        raise InputError(f'--radii: radii must be positive metres, got {text!r}')
+    return radii
+
+
+def parse_peers(text: str | None) -> list[str]:
+    from hotfloc_core.errors import InputError
+    from hotfloc_core.eval.peers import PEER_NAMES
+
+    if not text:
+        return []
+    names = list(PEER_NAMES) if text == 'all' else [t.strip() for t in text.split(',') if t]
+    bad = [n for n in names if n not in PEER_NAMES]
+    if bad:
+        raise InputError(f'--peers: unknown {bad}; choose from {list(PEER_NAMES)} or all')
+    return names
+
+
+def manifest_source(database) -> str | None:
+    """The source path recorded in the map manifest, if any."""
+    manifest = getattr(database, 'manifest', None) or {}
+    src = manifest.get('source') if isinstance(manifest, dict) else None
+    if isinstance(src, dict):
+        src = src.get('path')
+    return str(src) if src else None
+
+
+def run(args: argparse.Namespace) -> int:
+    from hotfloc_core import __version__
+    from hotfloc_core.config import load_config
+    from hotfloc_core.config_base import to_dict
+    from hotfloc_core.errors import InputError
+    from hotfloc_core.eval.ground_truth import load_map_clouds
+    from hotfloc_core.eval.report import build_payload, results_table, write_json, write_markdown
+    from hotfloc_core.eval.runner import RERANKERS, PeerOptions, run_evaluation
+    from hotfloc_core.io import open_source
+    from hotfloc_core.localiser import Localiser
+
+    cfg = load_config(args.config)
+    radii = parse_radii(args.radii, cfg.eval.recall_radii_m)
+    peers = parse_peers(args.peers)
+    choice = args.reranker or cfg.reranker
+    rerankers = list(RERANKERS) if choice == 'all' else [choice]
+    queries = open_source(args.queries, args.cloud_topic, args.gt_topic,
+                          cfg.build.max_pose_gap_s)
+    if args.via_ros:
+        from hotfloc_core.eval.runner import run_from_poses
+        from hotfloc_ros.replay_ros import replay_via_ros
+
+        if len(rerankers) != 1 or peers:
+            raise InputError('--via-ros evaluates one re-ranker and no peers')
+        localiser = Localiser.from_config(cfg, args.map, args.weights, device=args.device,
+                                          rerankers=tuple(rerankers))
+        poses = replay_via_ros(queries=args.queries, map_path=args.map, weights=args.weights,
+                               config=cfg, reranker=rerankers[0], cloud_topic=args.cloud_topic,
+                               gt_topic=args.gt_topic)
+        run_data = run_from_poses(localiser.database, queries, poses, rerankers[0],
+                                  limit=args.limit)
+    else:
+        localiser = Localiser.from_config(cfg, args.map, args.weights, device=args.device,
+                                          rerankers=tuple(rerankers))
+        map_clouds = None
+        if peers:
+            source = args.map_source or manifest_source(localiser.database)
+            if not source or not Path(source).exists():
+                raise InputError(f'--peers needs the map source clouds; pass --map-source '
+                                 f'(manifest source: {source!r})')
+            map_clouds = load_map_clouds(source, localiser.database, localiser.preprocessor)
+        run_data = run_evaluation(localiser, queries, rerankers, peers, map_clouds,
+                                  PeerOptions(sc_max_radius_m=cfg.preprocess.crop_radius_m),
+                                  limit=args.limit, total=len(queries),
+                                  progress=not args.no_progress)
+    payload = build_payload(
+        run_data, radii_m=radii, map_path=args.map, queries=args.queries,
+        weights=args.weights or 'shipped default', config=to_dict(cfg), version=__version__,
+        success_rte_m=cfg.eval.success_rte_m, success_rre_deg=cfg.eval.success_rre_deg,
+        pr_success_radius_m=cfg.eval.pr_success_radius_m or None,
+        model_fingerprint=localiser.network.fingerprint(),
+        extra={'via_ros': bool(args.via_ros)})
+    print(results_table(payload))
+    if args.json:
+        write_json(payload, args.json)
+        log.info('metrics JSON written to %s', args.json)
+    if args.report:
+        from hotfloc_core.eval.plots import write_plots
+
+        out = Path(args.report)
+        write_json(payload, out / 'metrics.json')
+        plots = write_plots(run_data, out, radii, cfg.eval.success_rte_m,
+                            cfg.eval.success_rre_deg)
+        write_markdown(payload, out / 'report.md', plots)
+        log.info('report written to %s', out / 'report.md')
+    return 0
