@@ -1,0 +1,136 @@
+"""On-disk format of the map database (see docs/database.md): names, npy streaming, checksums.
+
+A map is a directory holding ``manifest.json`` and one ``.npy`` file per array. Arrays are
+streamed: a fixed-size npy header is reserved, rows are appended, and the header is rewritten
+with the final shape at the end. Checksums are sha256 over each array's data bytes (the part
+after the npy header); the manifest carries its own sha256 over its other keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_NAME = 'hotfloc-map'
+SCHEMA_VERSION = 1
+MANIFEST = 'manifest.json'
+NPY_HEADER_BYTES = 256
+HASH_CHUNK_BYTES = 8 << 20
+
+# Array name -> (dtype, row shape); level arrays are per level s (see level_array_specs).
+BASE_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
+    'poses': ('<f8', (4, 4)),
+    'stamps': ('<i8', ()),
+}
+
+
+def level_array_specs(s: int, dim: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Arrays of pyramid level ``s`` (feature dim ``dim``): feats, xyz, parent, offsets."""
+    return {
+        f'level{s}_feats': ('<f2', (dim,)),
+        f'level{s}_xyz': ('<f4', (3,)),
+        f'level{s}_parent': ('<i8', ()),
+        f'level{s}_offsets': ('<i8', ()),
+    }
+
+
+def all_array_specs(descriptor_dim: int, level_dims: list[int]
+                    ) -> dict[str, tuple[str, tuple[int, ...]]]:
+    specs = {'global_desc': ('<f4', (int(descriptor_dim),)), **BASE_ARRAYS}
+    for s, d in enumerate(level_dims):
+        specs.update(level_array_specs(s, int(d)))
+    return specs
+
+
+def npy_header(dtype: str, shape: tuple[int, ...]) -> bytes:
+    """npy v1.0 header padded to exactly NPY_HEADER_BYTES bytes."""
+    text = f"{{'descr': '{dtype}', 'fortran_order': False, 'shape': {tuple(shape)!r}, }}"
+    magic = b'\x93NUMPY\x01\x00'
+    pad = NPY_HEADER_BYTES - len(magic) - 2 - len(text) - 1
+    if pad < 0:
+        raise ValueError(f'npy header for shape {shape} exceeds {NPY_HEADER_BYTES} bytes')
+    body = (text + ' ' * pad + '\n').encode('latin1')
+    return magic + len(body).to_bytes(2, 'little') + body
+
+
+class ArrayStream:
+    """Append-only writer of one .npy array (rows of ``row_shape``), hashing as it writes."""
+
+    def __init__(self, path: Path, dtype: str, row_shape: tuple[int, ...]) -> None:
+        self.path = path
+        self.dtype = np.dtype(dtype)
+        self.row_shape = tuple(row_shape)
+        self.rows = 0
+        self._sha = hashlib.sha256()
+        self._fh = open(path, 'wb')  # noqa: SIM115 - closed in finish()/close()
+        self._fh.write(b'\0' * NPY_HEADER_BYTES)
+
+    def write(self, rows: np.ndarray) -> None:
+        arr = np.ascontiguousarray(rows, dtype=self.dtype)
+        if arr.shape[1:] != self.row_shape:
+            raise ValueError(f'{self.path.name}: rows of shape {arr.shape[1:]}, '
+                             f'expected {self.row_shape}')
+        data = arr.tobytes()
+        self._fh.write(data)
+        self._sha.update(data)
+        self.rows += arr.shape[0]
+
+    def finish(self) -> dict[str, Any]:
+        """Write the final header, fsync, close; returns the manifest entry of the array."""
+        shape = (self.rows, *self.row_shape)
+        self._fh.seek(0)
+        self._fh.write(npy_header(self.dtype.str, shape))
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        return {'file': self.path.name, 'dtype': self.dtype.str, 'shape': list(shape),
+                'sha256': self._sha.hexdigest()}
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+def data_sha256(path: Path, offset: int) -> str:
+    """sha256 of a file's bytes after ``offset`` (read in chunks; no memory growth)."""
+    sha = hashlib.sha256()
+    with open(path, 'rb') as fh:
+        fh.seek(offset)
+        while chunk := fh.read(HASH_CHUNK_BYTES):
+            sha.update(chunk)
+    return sha.hexdigest()
+
+
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of a manifest without its ``manifest_sha256`` key."""
+    body = {k: v for k, v in manifest.items() if k != 'manifest_sha256'}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def exchange_paths(a: Path, b: Path) -> bool:
+    """Atomically swap two existing paths (Linux renameat2 RENAME_EXCHANGE); False if n/a."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6', use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    return rc == 0

@@ -1,0 +1,279 @@
+"""rosbag2 readers (sqlite3 and mcap; bag directories or single storage files), no ROS needed.
+
+Uses ``rosbags.highlevel.AnyReader`` with the bag's embedded message definitions (falling back to
+the ROS 2 Jazzy typestore). A bare ``.mcap`` / ``.db3`` file (or a bag directory that lost its
+metadata.yaml) is read through a temporary directory holding a link to it and a generated
+metadata.yaml. Stamps are ``header.stamp`` in ns (the record time when the header stamp is 0).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hotfloc_core.errors import InputError
+from hotfloc_core.geometry import interpolate_pose, make_transform, quat_to_matrix
+from hotfloc_core.io.pointcloud2 import decode_pointcloud2
+
+log = logging.getLogger(__name__)
+
+CLOUD_TYPE = 'sensor_msgs/msg/PointCloud2'
+POSE_TYPES = ('geometry_msgs/msg/PoseStamped', 'geometry_msgs/msg/PoseWithCovarianceStamped',
+              'nav_msgs/msg/Odometry', 'tf2_msgs/msg/TFMessage')
+PREFERRED_POSE_TOPICS = ('/gt_pose', '/ground_truth', '/pose')
+STORAGE_SUFFIXES = {'.mcap': 'mcap', '.db3': 'sqlite3'}
+
+
+def normalise_type(msgtype: str) -> str:
+    """'pkg/Type' or 'pkg/msg/Type' -> 'pkg/msg/Type'."""
+    parts = msgtype.split('/')
+    return f'{parts[0]}/msg/{parts[1]}' if len(parts) == 2 else msgtype
+
+
+def is_bag(path: str | Path) -> bool:
+    p = Path(path)
+    if p.is_file():
+        return p.suffix in STORAGE_SUFFIXES
+    return p.is_dir() and ((p / 'metadata.yaml').is_file() or bool(_storage_files(p)))
+
+
+def _storage_files(directory: Path) -> list[Path]:
+    return sorted(f for f in directory.iterdir() if f.suffix in STORAGE_SUFFIXES)
+
+
+@contextlib.contextmanager
+def open_bag(path: str | Path) -> Iterator[Any]:
+    """Open a rosbag2 directory or single .mcap/.db3 file; yields an opened AnyReader."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.typesys import Stores, get_typestore
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f'{p}: no such bag file or directory')
+    with contextlib.ExitStack() as stack:
+        bag_dir = p
+        if p.is_file() or not (p / 'metadata.yaml').is_file():
+            bag_dir = stack.enter_context(_synthesised_bag_dir(p))
+        try:
+            reader = stack.enter_context(
+                AnyReader([bag_dir], default_typestore=get_typestore(Stores.ROS2_JAZZY)))
+        except (AnyReaderError, Exception) as exc:
+            raise InputError(f'{p}: cannot read rosbag2: {exc}') from exc
+        yield reader
+
+
+@contextlib.contextmanager
+def _synthesised_bag_dir(path: Path) -> Iterator[Path]:
+    """A temporary bag directory: a link to the storage file plus a generated metadata.yaml."""
+    import yaml
+    from rosbags.rosbag2.storage_mcap import McapReader
+    from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+
+    files = [path] if path.is_file() else _storage_files(path)
+    if len(files) != 1 or files[0].suffix not in STORAGE_SUFFIXES:
+        raise InputError(f'{path}: not a rosbag2 (no metadata.yaml and not exactly one '
+                         f'.mcap/.db3 file)')
+    storage_file = files[0].resolve()
+    storage_id = STORAGE_SUFFIXES[storage_file.suffix]
+    plugin = McapReader if storage_id == 'mcap' else Sqlite3Reader
+    try:
+        storage = plugin(storage_file)
+        storage.open()
+        conns = list(storage.connections)
+        storage.close()
+    except Exception as exc:
+        raise InputError(f'{storage_file}: cannot read {storage_id} storage: {exc}') from exc
+    counts: dict[tuple[str, str], int] = {}
+    for c in conns:
+        key = (c.topic, normalise_type(c.msgtype))
+        counts[key] = counts.get(key, 0) + int(c.msgcount or 0)
+    meta = {'rosbag2_bagfile_information': {
+        'version': 9, 'storage_identifier': storage_id,
+        'relative_file_paths': [storage_file.name],
+        'duration': {'nanoseconds': 0}, 'starting_time': {'nanoseconds_since_epoch': 0},
+        'message_count': sum(counts.values()), 'compression_format': '', 'compression_mode': '',
+        'topics_with_message_count': [
+            {'message_count': n, 'topic_metadata': {
+                'name': topic, 'type': msgtype, 'serialization_format': 'cdr',
+                'offered_qos_profiles': []}}
+            for (topic, msgtype), n in counts.items()],
+    }}
+    with tempfile.TemporaryDirectory(prefix='hotfloc-bag-') as tmp:
+        tmp_dir = Path(tmp)
+        (tmp_dir / storage_file.name).symlink_to(storage_file)
+        (tmp_dir / 'metadata.yaml').write_text(yaml.safe_dump(meta))
+        yield tmp_dir
+
+
+def list_topics(path: str | Path) -> dict[str, str]:
+    """{topic: 'pkg/msg/Type'} of a bag."""
+    with open_bag(path) as reader:
+        return {c.topic: normalise_type(c.msgtype) for c in reader.connections}
+
+
+def _topic_error(path: Path, what: str, asked: str | None, found: list[str], flag: str) -> str:
+    head = f'{what} topic {asked!r} not found in {path}' if asked else \
+        f'{path}: cannot choose the {what} topic'
+    listing = ', '.join(found) if found else 'none'
+    return f'{head}; {what} topics found: {listing}; pass {flag} TOPIC'
+
+
+def resolve_cloud_topic(path: str | Path, topic: str | None,
+                        topics: dict[str, str] | None = None) -> str:
+    """The PointCloud2 topic to read: ``topic`` if present, else the only one in the bag."""
+    topics = list_topics(path) if topics is None else topics
+    found = sorted(t for t, ty in topics.items() if ty == CLOUD_TYPE)
+    if topic is not None and topics.get(topic) == CLOUD_TYPE:
+        return topic
+    if topic is None and len(found) == 1:
+        return found[0]
+    raise InputError(_topic_error(Path(path), 'PointCloud2', topic, found, '--cloud-topic'))
+
+
+def resolve_pose_topic(path: str | Path, topic: str | None,
+                       topics: dict[str, str] | None = None) -> str:
+    """The pose topic: ``topic`` (``/tf:child`` selects a TF child frame), else the only pose
+    topic, else the first of /gt_pose, /ground_truth, /pose present."""
+    topics = list_topics(path) if topics is None else topics
+    found = sorted(t for t, ty in topics.items() if ty in POSE_TYPES)
+    if topic is not None:
+        if topics.get(topic.split(':', 1)[0]) in POSE_TYPES:
+            return topic
+    elif len(found) == 1:
+        return found[0]
+    else:
+        for preferred in PREFERRED_POSE_TOPICS:
+            if preferred in found:
+                log.info('using pose topic %s (of %s); pass --pose-topic to choose', preferred,
+                         ', '.join(found))
+                return preferred
+    listing = [f'{t} ({topics[t].rsplit("/", 1)[-1]})' for t in found]
+    raise InputError(_topic_error(Path(path), 'pose', topic, listing, '--pose-topic'))
+
+
+def stamp_ns(header: Any, fallback_ns: int) -> int:
+    ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    return ns if ns > 0 else int(fallback_ns)
+
+
+def iter_cloud_messages(path: str | Path, topic: str | None = None
+                        ) -> Iterator[tuple[int, np.ndarray, str]]:
+    """Yield ``(stamp_ns, points (N, 3) float32, frame_id)`` of a PointCloud2 topic, bag order."""
+    with open_bag(path) as reader:
+        topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
+        topic = resolve_cloud_topic(path, topic, topics)
+        conns = [c for c in reader.connections if c.topic == topic]
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            yield stamp_ns(msg.header, t_ns), decode_pointcloud2(msg), str(msg.header.frame_id)
+
+
+def count_messages(path: str | Path, topic: str) -> int:
+    with open_bag(path) as reader:
+        return sum(int(c.msgcount or 0) for c in reader.connections if c.topic == topic)
+
+
+def read_clouds(path: str | Path, topic: str | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(stamp_ns, points (N, 3) float32 body frame)`` of a PointCloud2 topic."""
+    for stamp, points, _ in iter_cloud_messages(path, topic):
+        yield stamp, points
+
+
+def _pose_to_matrix(pose: Any) -> np.ndarray:
+    q = pose.orientation
+    p = pose.position
+    return make_transform(quat_to_matrix([q.x, q.y, q.z, q.w]), [p.x, p.y, p.z])
+
+
+def _transform_to_matrix(tf: Any) -> np.ndarray:
+    q, t = tf.rotation, tf.translation
+    return make_transform(quat_to_matrix([q.x, q.y, q.z, q.w]), [t.x, t.y, t.z])
+
+
+def read_poses(path: str | Path, topic: str | None = None, child_frame: str | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of a topic as ``(stamps (M,) int64 ns sorted, T_map_body (M, 4, 4) float64)``.
+
+    PoseStamped, PoseWithCovarianceStamped, Odometry, or TFMessage (``child_frame`` or a
+    ``/tf:child`` topic selects the transform whose child_frame_id is the body). Messages are
+    sorted by stamp (out-of-order input is fine) and duplicate stamps keep the first message.
+    """
+    stamps: list[int] = []
+    mats: list[np.ndarray] = []
+    with open_bag(path) as reader:
+        topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
+        topic = resolve_pose_topic(path, topic, topics)
+        name, _, child = topic.partition(':')
+        child = child_frame or child or None
+        msgtype = topics[name]
+        if msgtype == 'tf2_msgs/msg/TFMessage' and not child:
+            raise InputError(f'{name} is a TF topic: give the body frame as --pose-topic '
+                             f'{name}:CHILD_FRAME')
+        conns = [c for c in reader.connections if c.topic == name]
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            for stamp, T in _poses_of(msg, msgtype, child, t_ns):
+                stamps.append(stamp)
+                mats.append(T)
+    if not stamps:
+        raise InputError(f'{path}: no poses on {topic}')
+    order = np.argsort(np.asarray(stamps, dtype=np.int64), kind='stable')
+    st = np.asarray(stamps, dtype=np.int64)[order]
+    poses = np.stack(mats)[order]
+    keep = np.concatenate([[True], np.diff(st) > 0])
+    return st[keep], poses[keep]
+
+
+def _poses_of(msg: Any, msgtype: str, child: str | None, t_ns: int
+              ) -> Iterator[tuple[int, np.ndarray]]:
+    if msgtype == 'geometry_msgs/msg/PoseStamped':
+        yield stamp_ns(msg.header, t_ns), _pose_to_matrix(msg.pose)
+    elif msgtype in ('geometry_msgs/msg/PoseWithCovarianceStamped', 'nav_msgs/msg/Odometry'):
+        yield stamp_ns(msg.header, t_ns), _pose_to_matrix(msg.pose.pose)
+    else:
+        for tf in msg.transforms:
+            if str(tf.child_frame_id).lstrip('/') == str(child).lstrip('/'):
+                yield stamp_ns(tf.header, t_ns), _transform_to_matrix(tf.transform)
+
+
+class PoseInterpolator:
+    """T_map_body at any stamp from sorted pose samples (linear translation, slerp rotation).
+
+    ``at(stamp_ns)`` returns None outside the sampled span or when the two bracketing samples
+    are more than ``max_gap_s`` apart (an exact sample match is always returned).
+    """
+
+    def __init__(self, stamps_ns: np.ndarray, poses: np.ndarray, max_gap_s: float = 1.0) -> None:
+        st = np.asarray(stamps_ns, dtype=np.int64)
+        ps = np.asarray(poses, dtype=np.float64)
+        if st.ndim != 1 or ps.shape != (st.shape[0], 4, 4):
+            raise InputError(f'PoseInterpolator: stamps {st.shape} and poses {ps.shape} '
+                             'do not match (M,) and (M, 4, 4)')
+        order = np.argsort(st, kind='stable')
+        self.stamps_ns = st[order]
+        self.poses = ps[order]
+        self.max_gap_ns = int(round(max_gap_s * 1e9))
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.shape[0])
+
+    def at(self, stamp_ns: int) -> np.ndarray | None:
+        st = self.stamps_ns
+        if st.size == 0:
+            return None
+        i = int(np.searchsorted(st, stamp_ns, side='left'))
+        if i < st.size and st[i] == stamp_ns:
+            return self.poses[i].copy()
+        if i == 0 or i == st.size:
+            return None
+        t0, t1 = int(st[i - 1]), int(st[i])
+        if t1 - t0 > self.max_gap_ns:
+            return None
+        alpha = (int(stamp_ns) - t0) / (t1 - t0)
+        return interpolate_pose(self.poses[i - 1], self.poses[i], alpha)
