@@ -1,0 +1,242 @@
+"""Localiser pipeline logic with stand-in stages (no trained weights needed).
+
+The stand-ins are deterministic: the 'network' encodes a cloud's first point as its descriptor,
+the 'registration' returns a per-candidate transform and inlier count set by each test.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from hotfloc_core.errors import InputError, RegistrationError
+from hotfloc_core.geometry import axis_angle_to_matrix, make_transform, rotation_z
+from hotfloc_core.localiser import Localiser, covariance_to_map, estimate_pose
+from hotfloc_core.types import Encoding, LevelFeatures, RegistrationResult, Submap
+
+D = 8
+
+
+def levels_for(tag: int, n: int = 5) -> list[LevelFeatures]:
+    """One-level features whose feats carry ``tag`` (the map index) in column 0."""
+    feats = torch.zeros(n, 4)
+    feats[:, 0] = tag
+    return [LevelFeatures(torch.zeros(n, 3), feats, torch.full((n,), -1), torch.zeros(n).long())]
+
+
+class FakeRegistration:
+    def __init__(self):
+        self.table: dict[int, tuple[np.ndarray, int, float]] = {}
+        self.calls: list[int] = []
+
+    def register(self, q_levels, c_levels) -> RegistrationResult:
+        tag = int(c_levels[0].feats[0, 0])
+        self.calls.append(tag)
+        if tag not in self.table:
+            raise RegistrationError('no correspondences')
+        T, inliers, ratio = self.table[tag]
+        cov = np.diag([0.04, 0.01, 0.09, 1e-4, 2e-4, 3e-4])
+        return RegistrationResult(T, inliers, ratio, 100, ratio, cov)
+
+
+class FakeNetwork:
+    def __init__(self):
+        self.registration = FakeRegistration()
+        self.encode_calls = 0
+
+    def encode(self, clouds):
+        self.encode_calls += 1
+        c = clouds[0]
+        desc = torch.zeros(1, D)
+        desc[0, int(c[0, 0]) % D] = 1.0
+        lv = levels_for(-1, len(c))[0]
+        return Encoding([lv], desc)
+
+    def fingerprint(self):
+        return 'fake'
+
+
+class FakeDatabase:
+    """M entries on a line 10 m apart; descriptor = one-hot of index % D."""
+
+    def __init__(self, m: int = 6, yaw: float = 0.0):
+        self.T = [make_transform(rotation_z(yaw), [10.0 * i, 0.0, 0.0]) for i in range(m)]
+        self.desc = np.eye(D, dtype=np.float32)[np.arange(m) % D]
+        self.m = m
+
+    def __len__(self):
+        return self.m
+
+    def search(self, desc, k):
+        s = self.desc @ np.asarray(desc, np.float32)
+        order = np.argsort(-s, kind='stable')[:k]
+        return order.astype(np.int64), s[order]
+
+    def levels(self, i):
+        return levels_for(i)
+
+    def pose(self, i):
+        return self.T[i]
+
+    def stamp(self, i):
+        return 1000 + i
+
+
+class ReverseReranker:
+    """Reverses the retrieval order; scores descending from 1 in the returned order."""
+
+    name = 'rev'
+
+    def rerank(self, q, cands, scores):
+        k = len(cands)
+        order = torch.arange(k - 1, -1, -1)
+        return order, torch.linspace(1.0, 0.5, k, dtype=torch.float64)
+
+
+class IdentityReranker:
+    name = 'none'
+
+    def rerank(self, q, cands, scores):
+        return torch.arange(len(cands)), scores.double()
+
+
+def make(db=None, **kw):
+    net = FakeNetwork()
+    loc = Localiser(net, db or FakeDatabase(), {'none': IdentityReranker(),
+                                               'rev': ReverseReranker()},
+                    preprocessor=lambda p: np.asarray(p, np.float32), default_reranker='none',
+                    top_k=4, min_inliers=10, min_inlier_ratio=0.1, **kw)
+    return loc, net
+
+
+def submap(first_x: float, stamp: int = 7) -> Submap:
+    pts = np.zeros((20, 3), np.float32)
+    pts[0, 0] = first_x
+    return Submap(pts, stamp)
+
+
+def test_accepts_first_candidate_passing_gates_and_composes_pose():
+    loc, net = make()
+    T_cq = make_transform(axis_angle_to_matrix([0, 0, 0.3]), [1.0, 2.0, 0.5])
+    net.registration.table = {2: (np.eye(4), 3, 0.5),         # too few inliers
+                              0: (T_cq, 50, 0.4)}
+    res = loc.localise(submap(2.0))      # descriptor one-hot 2 -> retrieval top-1 = entry 2
+    assert [c.index for c in res.candidates][0] == 2
+    assert net.registration.calls == [2, 0]   # re-ranked order 2, 0, 1, 3 (ties stable)
+    assert res.accepted and res.matched_index == 0
+    np.testing.assert_allclose(res.T_map_query, loc.database.pose(0) @ T_cq)
+    assert res.stamp_ns == 7 and res.reason == ''
+    for stage in ('preprocess', 'encode', 'retrieve', 'rerank', 'register', 'total'):
+        assert res.timings_ms[stage] >= 0.0
+    parts = sum(res.timings_ms[s] for s in ('preprocess', 'encode', 'retrieve', 'rerank',
+                                           'register'))
+    assert res.timings_ms['total'] >= parts - 1e-6
+
+
+def test_rejection_keeps_first_attempt_and_reasons():
+    loc, net = make(max_registrations=2)
+    net.registration.table = {2: (np.eye(4), 3, 0.5), 0: (np.eye(4), 40, 0.01),
+                              1: (np.eye(4), 99, 0.9)}
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0]   # the third candidate is never tried
+    assert not res.accepted and res.T_map_query is None and res.covariance is None
+    assert res.matched_index == 2 and res.registration.inlier_count == 3
+    assert 'inliers 3 < 10' in res.reason and 'inlier ratio 0.010' in res.reason
+    np.testing.assert_allclose(estimate_pose(res, loc.database), loc.database.pose(2))
+
+
+def test_registration_errors_are_reasons_not_crashes():
+    loc, net = make()
+    res = loc.localise(submap(3.0))           # empty table: every register() raises
+    assert not res.accepted and res.registration is None and res.matched_index is None
+    assert res.reason.count('no correspondences') == 3
+    assert estimate_pose(res, loc.database) is None
+
+
+def test_reranker_order_and_scores_follow_candidates():
+    loc, net = make()
+    net.registration.table = {i: (np.eye(4), 50, 0.5) for i in range(6)}
+    res = loc.localise(submap(2.0), reranker='rev')
+    retrieval = loc.localise(submap(2.0), reranker='none').candidates
+    assert [c.index for c in res.candidates] == [c.index for c in retrieval][::-1]
+    assert [c.rerank_score for c in res.candidates] == pytest.approx([1.0, 5 / 6, 2 / 3, 0.5])
+    assert res.matched_index == res.candidates[0].index
+    assert all(c.rerank_score is None for c in retrieval)
+    with pytest.raises(InputError):
+        loc.localise(submap(2.0), reranker='msgv')
+
+
+def test_min_rerank_score_gate():
+    loc, net = make(min_rerank_score=0.9, max_registrations=2)
+    net.registration.table = {i: (np.eye(4), 50, 0.5) for i in range(6)}
+    res = loc.localise(submap(2.0), reranker='rev')
+    assert res.accepted and res.matched_index == res.candidates[0].index
+    loc.min_rerank_score = 1.5
+    res = loc.localise(submap(2.0), reranker='rev')
+    assert not res.accepted and 'rerank score' in res.reason
+
+
+def test_shared_encoding_across_rerankers():
+    loc, net = make()
+    net.registration.table = {i: (np.eye(4), 50, 0.5) for i in range(6)}
+    q = loc.encode(submap(1.0), keep_points=True)
+    a = loc.localise_encoded(q, 'none')
+    b = loc.localise_encoded(q, 'rev')
+    assert net.encode_calls == 1 and q.points.shape == (20, 3)
+    assert a.timings_ms['encode'] == b.timings_ms['encode'] == q.timings_ms['encode']
+
+
+def test_covariance_rotated_into_map_frame():
+    cov = np.diag([4.0, 1.0, 0.25, 0.1, 0.2, 0.3])
+    T = make_transform(rotation_z(np.pi / 2), [5.0, 0, 0])
+    out = covariance_to_map(cov, T)
+    np.testing.assert_allclose(np.diag(out), [1.0, 4.0, 0.25, 0.2, 0.1, 0.3], atol=1e-12)
+    np.testing.assert_allclose(out, out.T)
+    loc, net = make(db=FakeDatabase(yaw=np.pi / 2))
+    net.registration.table = {2: (np.eye(4), 50, 0.5)}
+    res = loc.localise(submap(2.0))
+    np.testing.assert_allclose(np.diag(res.covariance)[:2], [0.01, 0.04], atol=1e-12)
+
+
+def test_swap_database_is_atomic_under_concurrent_localise():
+    loc, net = make()
+    net.registration.table = {i: (np.eye(4), 50, 0.5) for i in range(8)}
+    other = FakeDatabase(m=8)
+    for i in range(8):
+        other.T[i] = make_transform(np.eye(3), [0.0, 100.0 + i, 0.0])
+    errors, ys = [], []
+
+    def worker():
+        try:
+            for _ in range(30):
+                r = loc.localise(submap(2.0))
+                ys.append(r.T_map_query[1, 3])
+        except Exception as exc:  # noqa: BLE001 - the test reports anything
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker) for _ in range(2)]
+    for t in threads:
+        t.start()
+    old = loc.swap_database(other)
+    for t in threads:
+        t.join()
+    assert not errors
+    assert len(old) == 6 and loc.database is other
+    # every pose came wholly from one map: y is 0 (old) or 100 + index (new)
+    assert all(y == 0.0 or y >= 100.0 for y in ys)
+    assert loc.localise(submap(2.0)).T_map_query[1, 3] >= 100.0
+
+
+def test_bad_input_raises_input_error():
+    def strict(points):
+        if len(points) < 50:
+            raise InputError('too few points')
+        return points
+
+    loc, _ = make()
+    loc.preprocessor = strict
+    with pytest.raises(InputError):
+        loc.localise(submap(1.0))
