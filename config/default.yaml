@@ -33,6 +33,9 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     max_points_per_level: 1024  # points, range [16, 100000]
     soft_matching: true
     temperature: 0.1  # range [0.0001, 10.0]
+    use_spectral_score: true
+    output_mlp_ratio: 0.5  # range [0.05, 4.0]
+    candidate_chunk: 4  # candidates, range [1, 1000]
   registration:  # Coarse-to-fine registration head (GeoTransformer + patches + Sinkhorn + LGR).
     hidden_dim: 64  # range [8, 1024]
     num_heads: 4  # range [1, 32]

@@ -74,6 +74,14 @@ class MSGVConfig:
     max_points_per_level: int = spec(1024, lo=16, hi=100_000, unit='points')
     soft_matching: bool = spec(True)
     temperature: float = spec(0.1, lo=1e-4, hi=10.0)
+    use_spectral_score: bool = spec(True)
+    output_mlp_ratio: float = spec(0.5, lo=0.05, hi=4.0)
+    candidate_chunk: int = spec(4, lo=1, hi=1000, unit='candidates')
+
+    def validate(self, path: str) -> None:
+        if len(self.sigma_d_m) != len(self.num_correspondences):
+            raise ConfigError(f'{path}.sigma_d_m: needs one entry per num_correspondences entry '
+                              f'({len(self.num_correspondences)}), got {len(self.sigma_d_m)}')
 
 
 @dataclass

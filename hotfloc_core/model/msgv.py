@@ -1,0 +1,200 @@
+"""Learnable Multi-Scale Geometric Verification (MSGV) re-ranking head.
+
+For every pyramid level s (fine -> coarse) the query and each of the k candidates are matched by
+cosine similarity of MLP-projected local features; the lambda_s query points with the best
+matches form correspondences whose pairwise length consistency (sigma_d) gives a matrix M_s. Its
+leading eigenvector (power iteration), sorted and min-max normalised, plus the spectral score
+v^T M v / n of every level feed an MLP that outputs the fitness beta in [0, 1].
+
+Beyond the reference (where only the output MLP learns), ``soft_matching`` makes the matching
+differentiable: the candidate side of each correspondence is the softmax(similarity / T)-weighted
+mean of the candidate centroids, and each correspondence carries a feature-similarity confidence
+c_i in [0, 1] that scales M (m_ij * c_i * c_j). BCE on beta then trains the feature MLPs (and the
+backbone) too. With ``soft_matching=False`` matching is argmax / top-k as in the reference.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hotfloc_core.config import MSGVConfig
+from hotfloc_core.errors import ModelError
+from hotfloc_core.rerank.spectral import (
+    PAD_SIMILARITY,
+    consistency_matrix,
+    coordinate_subset,
+    leading_eigenvector,
+    pad_stack,
+    sorted_minmax,
+    spectral_score,
+)
+from hotfloc_core.types import LevelFeatures
+
+log = logging.getLogger(__name__)
+
+
+def _feature_mlp(in_dim: int, out_dim: int) -> nn.Module:
+    return nn.Sequential(nn.Linear(in_dim, 2 * in_dim), nn.GELU(), nn.Linear(2 * in_dim, out_dim))
+
+
+class FitnessMLP(nn.Module):
+    """Learned head: (k, in_dim) concatenated eigenvectors (+ scores) -> logits (k,)."""
+
+    def __init__(self, in_dim: int, hidden: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x)[:, 0]
+
+
+class MeanSpectralScoreHead(nn.Module):
+    """Fixed, monotone head: logit of the mean per-level spectral score (no parameters)."""
+
+    def __init__(self, num_levels: int):
+        super().__init__()
+        self.num_levels = num_levels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (k, sum(lambda_s) + S) with the S spectral scores last -> logits (k,)."""
+        score = x[:, -self.num_levels:].mean(1)
+        return torch.logit(score.clamp(1e-6, 1.0 - 1e-6))
+
+
+class MSGV(nn.Module):
+    """Multi-scale geometric verification: fitness (k,) of k candidates against one query."""
+
+    def __init__(self, level_dims: list[int], num_correspondences: list[int],
+                 sigma_d_m: list[float], feat_dim: int = 64, power_iterations: int = 5,
+                 max_points_per_level: int = 1024, soft_matching: bool = True,
+                 temperature: float = 0.1, use_spectral_score: bool = True,
+                 output_mlp_ratio: float = 0.5, candidate_chunk: int = 4):
+        super().__init__()
+        if len(sigma_d_m) != len(num_correspondences):
+            raise ModelError(f'MSGV: {len(sigma_d_m)} sigma_d_m for '
+                             f'{len(num_correspondences)} levels')
+        if len(level_dims) < len(num_correspondences):
+            raise ModelError(f'MSGV: {len(num_correspondences)} levels configured but the '
+                             f'backbone gives only {len(level_dims)}')
+        self.num_levels = len(num_correspondences)
+        self.num_correspondences = [int(n) for n in num_correspondences]
+        self.sigma_d_m = [float(s) for s in sigma_d_m]
+        self.power_iterations = int(power_iterations)
+        self.max_points_per_level = int(max_points_per_level)
+        self.soft_matching = bool(soft_matching)
+        self.temperature = float(temperature)
+        self.use_spectral_score = bool(use_spectral_score)
+        self.candidate_chunk = max(1, int(candidate_chunk))
+        self.feature_mlps = nn.ModuleList(
+            _feature_mlp(level_dims[s], feat_dim) for s in range(self.num_levels))
+        in_dim = sum(self.num_correspondences) + (self.num_levels if use_spectral_score else 0)
+        hidden = max(1, int(round(in_dim * output_mlp_ratio)))
+        self.head: nn.Module = FitnessMLP(in_dim, hidden)
+
+    @classmethod
+    def from_config(cls, cfg: MSGVConfig, level_dims: list[int]) -> MSGV:
+        return cls(level_dims, cfg.num_correspondences, cfg.sigma_d_m, cfg.feat_dim,
+                   cfg.power_iterations, cfg.max_points_per_level, cfg.soft_matching,
+                   cfg.temperature, cfg.use_spectral_score, cfg.output_mlp_ratio,
+                   cfg.candidate_chunk)
+
+    @classmethod
+    def fixed_identity(cls, num_correspondences: list[int], sigma_d_m: list[float],
+                       power_iterations: int = 5, max_points_per_level: int = 1024,
+                       soft_matching: bool = False, temperature: float = 0.1) -> MSGV:
+        """MSGV with identity feature projections and the monotone mean-spectral-score head.
+
+        No learned parameters: beta = mean over levels of v^T M v / n (multi-scale SGV). Any
+        feature dimension is accepted.
+        """
+        levels = len(num_correspondences)
+        msgv = cls([1] * levels, num_correspondences, sigma_d_m, 1, power_iterations,
+                   max_points_per_level, soft_matching, temperature, True, 0.5)
+        msgv.feature_mlps = nn.ModuleList(nn.Identity() for _ in range(levels))
+        msgv.head = MeanSpectralScoreHead(levels)
+        return msgv
+
+    def forward(self, query: list[LevelFeatures],
+                candidates: list[list[LevelFeatures]]) -> torch.Tensor:
+        """Fitness (k,) float32 in [0, 1] of each candidate (higher = more consistent).
+
+        query: S' >= S LevelFeatures of one cloud, fine -> coarse (the finest S are used).
+        candidates: k lists shaped like ``query``. Differentiable (train with BCE on it).
+        """
+        return torch.sigmoid(self.logits(query, candidates))
+
+    def logits(self, query: list[LevelFeatures],
+               candidates: list[list[LevelFeatures]]) -> torch.Tensor:
+        """Pre-sigmoid fitness (k,); use with BCEWithLogits for numerically stable training."""
+        if not candidates:
+            return torch.zeros(0, device=query[0].xyz.device)
+        if len(query) < self.num_levels or any(len(c) < self.num_levels for c in candidates):
+            raise ModelError(f'MSGV needs {self.num_levels} levels per cloud')
+        # Chunks of candidates keep the (chunk, N, N) intermediates cache-sized: on CPU that is
+        # several times faster than one (k, N, N) pass and gives identical results.
+        chunk = self.candidate_chunk
+        return torch.cat([self._chunk_logits(query, candidates[i:i + chunk])
+                          for i in range(0, len(candidates), chunk)])
+
+    def _chunk_logits(self, query: list[LevelFeatures],
+                      candidates: list[list[LevelFeatures]]) -> torch.Tensor:
+        eigvecs, scores = [], []
+        for s in range(self.num_levels):
+            v_hat, sc = self.level_consistency(s, query[s], [c[s] for c in candidates])
+            eigvecs.append(v_hat)
+            scores.append(sc)
+        parts = eigvecs + ([torch.stack(scores, 1)] if self.use_spectral_score else [])
+        return self.head(torch.cat(parts, 1))
+
+    def _capped(self, lv: LevelFeatures) -> tuple[torch.Tensor, torch.Tensor]:
+        keep = coordinate_subset(lv.xyz, self.max_points_per_level)
+        return lv.xyz[keep].float(), lv.feats[keep].float()
+
+    def level_consistency(self, s: int, query: LevelFeatures, cands: list[LevelFeatures]
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sorted normalised eigenvector (k, lambda_s) and spectral score (k,) of level s."""
+        lam = self.num_correspondences[s]
+        mlp = self.feature_mlps[s]
+        q_xyz, q_feat = self._capped(query)                                  # (Nq, 3), (Nq, C)
+        capped = [self._capped(c) for c in cands]
+        p_xyz, p_mask = pad_stack([c[0] for c in capped])                    # (k, Np, 3)
+        p_feat, _ = pad_stack([c[1] for c in capped])                        # (k, Np, C)
+        k = p_xyz.shape[0]
+        n_q = q_xyz.shape[0]
+        if n_q == 0:
+            zeros = q_xyz.new_zeros((k, lam))
+            return zeros, q_xyz.new_zeros(k)
+        fq = F.normalize(mlp(q_feat), dim=-1)                                # (Nq, D)
+        fp = F.normalize(mlp(p_feat), dim=-1)                                # (k, Np, D)
+        sim = torch.matmul(fq, fp.transpose(1, 2))                           # (k, Nq, Np)
+        if not bool(p_mask.all()):
+            sim = sim.masked_fill(~p_mask[:, None, :], PAD_SIMILARITY)
+        best_sim, best_j = sim.max(dim=2)                                    # (k, Nq)
+        n_corr = min(lam, n_q)
+        sel = best_sim.topk(n_corr, dim=1).indices                           # (k, n)
+        corr_q = q_xyz[sel]                                                  # (k, n, 3)
+        if self.soft_matching:
+            sim_sel = torch.gather(sim, 1, sel[:, :, None].expand(-1, -1, sim.shape[2]))
+            w = torch.softmax(sim_sel / self.temperature, dim=2)             # (k, n, Np)
+            corr_p = torch.bmm(w, p_xyz)                                     # (k, n, 3)
+            conf = 0.5 * ((w * sim_sel.clamp(min=-1.0)).sum(2) + 1.0)        # (k, n) in [0,1]
+        else:
+            j = torch.gather(best_j, 1, sel)
+            corr_p = torch.gather(p_xyz, 1, j[:, :, None].expand(-1, -1, 3))
+            conf = None
+        valid = p_mask.any(1, keepdim=True).expand(-1, n_corr)               # (k, n)
+        if n_corr < lam:  # pad to the fixed head width with invalid correspondences
+            pad = lam - n_corr
+            corr_q = F.pad(corr_q, (0, 0, 0, pad))
+            corr_p = F.pad(corr_p, (0, 0, 0, pad))
+            conf = F.pad(conf, (0, pad)) if conf is not None else None
+            valid = F.pad(valid, (0, pad), value=False)
+        m = consistency_matrix(corr_q, corr_p, self.sigma_d_m[s], valid)    # (k, lam, lam)
+        if conf is not None:
+            m = m * conf[:, :, None] * conf[:, None, :]
+        v = leading_eigenvector(m, valid, self.power_iterations)
+        return sorted_minmax(v, valid), spectral_score(m, v, valid)

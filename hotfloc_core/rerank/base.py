@@ -1,0 +1,106 @@
+"""The re-ranker interface and its factory (`make_reranker`), plus `none` and `msgv` re-rankers.
+
+A re-ranker takes the query's levels, the k retrieved candidates' levels and their retrieval
+scores, and returns ``(order, scores)``: ``order`` (k,) int64 indices into the candidate list,
+best first; ``scores`` (k,) float64 where ``scores[i]`` belongs to candidate ``i`` (input order),
+so ``scores[order]`` is non-increasing. Ties keep the higher retrieval score first, then the
+input order.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from hotfloc_core.config import HotflocConfig
+from hotfloc_core.errors import ConfigError, ModelError
+from hotfloc_core.types import LevelFeatures
+
+log = logging.getLogger(__name__)
+
+RERANKER_NAMES = ('msgv', 'sgv', 'none')
+
+
+class Reranker(Protocol):
+    """Re-orders retrieval candidates by a verification score."""
+
+    name: str
+
+    def rerank(self, query_levels: list[LevelFeatures],
+               candidate_levels_list: list[list[LevelFeatures]],
+               retrieval_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """-> (order (k,) int64 best first, scores (k,) float64 in candidate input order)."""
+        ...
+
+
+def order_by_score(scores: np.ndarray, retrieval_scores: np.ndarray) -> np.ndarray:
+    """Indices (k,) int64 sorting scores descending; ties by retrieval score, then index."""
+    scores = np.asarray(scores, dtype=np.float64)
+    retrieval = np.asarray(retrieval_scores, dtype=np.float64)
+    return np.lexsort((np.arange(len(scores)), -retrieval, -scores)).astype(np.int64)
+
+
+def _check_lengths(candidate_levels_list: list, retrieval_scores: np.ndarray) -> np.ndarray:
+    retrieval = np.asarray(retrieval_scores, dtype=np.float64).reshape(-1)
+    if len(retrieval) != len(candidate_levels_list):
+        raise ValueError(f'{len(candidate_levels_list)} candidates but '
+                         f'{len(retrieval)} retrieval scores')
+    return retrieval
+
+
+class NoReranker:
+    """Keeps the retrieval order; scores are the retrieval scores."""
+
+    name = 'none'
+
+    def rerank(self, query_levels: list[LevelFeatures],
+               candidate_levels_list: list[list[LevelFeatures]],
+               retrieval_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
+        return np.arange(len(retrieval), dtype=np.int64), retrieval.copy()
+
+
+class MSGVReranker:
+    """Re-ranks by the MSGV fitness beta in [0, 1] (no gradients, on the module's device)."""
+
+    name = 'msgv'
+
+    def __init__(self, msgv: torch.nn.Module):
+        self.msgv = msgv
+
+    def rerank(self, query_levels: list[LevelFeatures],
+               candidate_levels_list: list[list[LevelFeatures]],
+               retrieval_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
+        if len(retrieval) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
+        device = _module_device(self.msgv, query_levels)
+        query = [lv.to(device) for lv in query_levels]
+        cands = [[lv.to(device) for lv in c] for c in candidate_levels_list]
+        with torch.no_grad():
+            scores = self.msgv(query, cands).double().cpu().numpy()
+        return order_by_score(scores, retrieval), scores
+
+
+def _module_device(module: torch.nn.Module, levels: list[LevelFeatures]) -> torch.device:
+    param = next(module.parameters(), None)
+    return param.device if param is not None else levels[0].xyz.device
+
+
+def make_reranker(name: str, network: Any, cfg: HotflocConfig) -> Reranker:
+    """Build the re-ranker ``name`` ('msgv' | 'sgv' | 'none'); network needs ``.msgv`` for msgv."""
+    from hotfloc_core.rerank.sgv import SGVReranker
+
+    if name == 'none':
+        return NoReranker()
+    if name == 'sgv':
+        return SGVReranker.from_config(cfg.sgv, device=cfg.runtime.device)
+    if name == 'msgv':
+        msgv = getattr(network, 'msgv', None)
+        if msgv is None:
+            raise ModelError("reranker 'msgv' needs a network with an MSGV head (.msgv)")
+        return MSGVReranker(msgv)
+    raise ConfigError(f"reranker: '{name}' is not one of {list(RERANKER_NAMES)}")

@@ -1,0 +1,100 @@
+"""Spectral geometric-consistency ops shared by SGV and MSGV (pure torch, batched over candidates).
+
+Shapes: B candidates, n correspondences, N points. Coordinates are metres in each cloud's body
+frame; all tensors float32 unless stated otherwise.
+"""
+
+from __future__ import annotations
+
+import torch
+
+# Padded similarity value: far below any cosine similarity, finite so softmax never sees NaN.
+PAD_SIMILARITY = -1e4
+
+
+def coordinate_subset(xyz: torch.Tensor, cap: int) -> torch.Tensor:
+    """Indices (min(N, cap),) int64 of a deterministic, order-independent subset of points.
+
+    The subset keeps the ``cap`` points with the smallest hash of their millimetre-quantised
+    coordinates, a spatially uniform pseudo-random choice that does not depend on the order of
+    the points (so permuting a cloud keeps the same subset). xyz: (N, 3) metres.
+    """
+    n = int(xyz.shape[0])
+    if n <= cap:
+        return torch.arange(n, device=xyz.device)
+    q = torch.round(xyz.detach().double() * 1000.0).long()
+    h = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
+    h = h ^ (h >> 17)
+    h = h * 0x5BD1E995
+    h = h ^ (h >> 15)
+    keep = torch.argsort(h, stable=True)[:cap]
+    return torch.sort(keep).values
+
+
+def pad_stack(tensors: list[torch.Tensor], length: int | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack (N_b, C) tensors into (B, N, C) zero-padded plus a (B, N) bool validity mask."""
+    n = max([int(t.shape[0]) for t in tensors] + [length or 0, 1])
+    first = tensors[0]
+    out = first.new_zeros((len(tensors), n, first.shape[1]))
+    mask = torch.zeros((len(tensors), n), dtype=torch.bool, device=first.device)
+    for b, t in enumerate(tensors):
+        out[b, :t.shape[0]] = t
+        mask[b, :t.shape[0]] = True
+    return out, mask
+
+
+def pairwise_distance(x: torch.Tensor) -> torch.Tensor:
+    """Euclidean distances (B, n, n) between the points of x (B, n, 3); finite gradients at 0."""
+    sq = (x * x).sum(-1)
+    d2 = sq[:, :, None] + sq[:, None, :] - 2.0 * torch.bmm(x, x.transpose(1, 2))
+    return torch.sqrt(d2.clamp(min=1e-12))
+
+
+def consistency_matrix(q_xyz: torch.Tensor, p_xyz: torch.Tensor, sigma_d_m: float,
+                       valid: torch.Tensor) -> torch.Tensor:
+    """Pairwise length-consistency M (B, n, n) in [0, 1] of correspondences (q_i, p_i).
+
+    m_ij = max(0, 1 - c_ij^2 / sigma_d^2), c_ij = | |q_i - q_j| - |p_i - p_j| |.
+    q_xyz, p_xyz: (B, n, 3) metres in the query / candidate frame; valid: (B, n) bool. Rows and
+    columns of invalid correspondences are zero (diagonal included).
+    """
+    c = pairwise_distance(q_xyz) - pairwise_distance(p_xyz)
+    m = (1.0 - c * c / (sigma_d_m * sigma_d_m)).clamp(min=0.0)
+    pair_valid = valid[:, :, None] & valid[:, None, :]
+    return m * pair_valid.to(m.dtype)
+
+
+def leading_eigenvector(m: torch.Tensor, valid: torch.Tensor, iterations: int) -> torch.Tensor:
+    """Leading eigenvector (B, n) of non-negative symmetric M (B, n, n) by power iteration.
+
+    Starts from ones on valid entries; a fixed number of steps (no early exit, so results do not
+    depend on the other candidates in the batch). Unit norm, non-negative, zero where invalid.
+    """
+    v = valid.to(m.dtype)
+    for _ in range(iterations):
+        v = torch.bmm(m, v[:, :, None])[:, :, 0]
+        v = v / (v.norm(dim=1, keepdim=True) + 1e-6)
+    return v
+
+
+def spectral_score(m: torch.Tensor, v: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Spatial-consistency score (B,) = v^T M v / n_valid, in [0, 1] for M in [0, 1]."""
+    vmv = (v * torch.bmm(m, v[:, :, None])[:, :, 0]).sum(1)
+    return vmv / valid.sum(1).clamp(min=1).to(m.dtype)
+
+
+def sorted_minmax(v: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """v (B, n) sorted descending over valid entries and min-max normalised to [0, 1].
+
+    Invalid entries are moved to the end and set to 0. Differentiable (sort is a gather).
+    """
+    keyed = torch.where(valid, v, torch.full_like(v, -1.0))
+    v_sorted, order = torch.sort(keyed, dim=1, descending=True)
+    valid_sorted = torch.gather(valid, 1, order)
+    vmax = v_sorted[:, :1]
+    vmin = torch.where(valid_sorted, v_sorted, torch.full_like(v, float('inf'))).amin(
+        1, keepdim=True)
+    vmin = torch.where(torch.isfinite(vmin), vmin, torch.zeros_like(vmin))
+    out = (v_sorted - vmin) / (vmax - vmin + 1e-8)
+    return out * valid_sorted.to(v.dtype)
