@@ -105,7 +105,8 @@ class Localiser:
             torch.set_num_threads(cfg.runtime.num_threads)
         network = load_network(weights, dev)
         network.eval()
-        database = MapDatabase.open(map_path, expected_fingerprint=network.fingerprint())
+        database = MapDatabase.from_config(map_path, cfg.retrieval,
+                                           expected_fingerprint=network.fingerprint())
         names = rerankers or ('none', 'sgv', 'msgv')
         built = {n: make_reranker(n, network, cfg) for n in dict.fromkeys((*names, cfg.reranker))}
         a = cfg.accept
@@ -174,7 +175,7 @@ class Localiser:
             scores = np.asarray(scores, dtype=np.float64).reshape(-1)
             keep = indices >= 0
             indices, scores = indices[keep], scores[keep]
-            cand_levels = [[lv.to(self.device) for lv in db.levels(int(i))] for i in indices]
+            cand_levels = [db.levels(int(i), self.device) for i in indices]
             timings['retrieve'] = _ms(t)
 
             t = time.perf_counter()
@@ -197,21 +198,16 @@ class Localiser:
         return result
 
     def _rerank(self, name: str, q_levels, cand_levels, scores: np.ndarray):
-        """-> (order (k,) int64 positions into the retrieval list, scores aligned with positions
-        or None for 'none')."""
+        """-> (order (k,) int64 positions into the retrieval list, best first; scores (k,)
+        float64 per retrieval position, or None for 'none')."""
         if len(cand_levels) == 0:
             return np.zeros(0, np.int64), None
-        rr = self.rerankers[name]
-        order, rr_scores = rr.rerank(q_levels, cand_levels,
-                                     torch.as_tensor(scores, dtype=torch.float32))
-        order = np.asarray(torch.as_tensor(order).cpu(), dtype=np.int64).reshape(-1)
+        order, rr_scores = self.rerankers[name].rerank(q_levels, cand_levels, scores)
+        order = np.asarray(order, dtype=np.int64).reshape(-1)
         if name == 'none':
             return order, None
-        rr_scores = np.asarray(torch.as_tensor(rr_scores).detach().cpu(), dtype=np.float64)
-        # Scores from the reranker are in its returned (sorted) order; realign to positions.
-        aligned = np.empty(len(order))
-        aligned[order] = rr_scores.reshape(-1)[:len(order)]
-        return order, aligned
+        # Re-ranker contract: scores[i] belongs to candidate i (input order).
+        return order, np.asarray(rr_scores, dtype=np.float64).reshape(-1)
 
     def _gate(self, reg, cand: Candidate) -> str:
         """'' when the registration passes every gate, else the reasons."""

@@ -75,7 +75,7 @@ class FakeDatabase:
         order = np.argsort(-s, kind='stable')[:k]
         return order.astype(np.int64), s[order]
 
-    def levels(self, i):
+    def levels(self, i, device='cpu'):
         return levels_for(i)
 
     def pose(self, i):
@@ -86,21 +86,20 @@ class FakeDatabase:
 
 
 class ReverseReranker:
-    """Reverses the retrieval order; scores descending from 1 in the returned order."""
+    """Reverses the retrieval order; scores (input order) rise from 0.5 to 1."""
 
     name = 'rev'
 
     def rerank(self, q, cands, scores):
         k = len(cands)
-        order = torch.arange(k - 1, -1, -1)
-        return order, torch.linspace(1.0, 0.5, k, dtype=torch.float64)
+        return np.arange(k - 1, -1, -1), np.linspace(0.5, 1.0, k)
 
 
 class IdentityReranker:
     name = 'none'
 
     def rerank(self, q, cands, scores):
-        return torch.arange(len(cands)), scores.double()
+        return np.arange(len(cands)), np.asarray(scores, np.float64)
 
 
 def make(db=None, **kw):

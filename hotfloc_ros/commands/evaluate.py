@@ -66,13 +66,13 @@ def parse_peers(text: str | None) -> list[str]:
     return names
 
 
-def manifest_source(database) -> str | None:
-    """The source path recorded in the map manifest, if any."""
+def manifest_sources(database) -> list[str]:
+    """The source paths recorded in the map manifest (a list; one per build/append)."""
     manifest = getattr(database, 'manifest', None) or {}
     src = manifest.get('source') if isinstance(manifest, dict) else None
-    if isinstance(src, dict):
-        src = src.get('path')
-    return str(src) if src else None
+    if not src:
+        return []
+    return [str(s) for s in (src if isinstance(src, list) else [src])]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,11 +111,15 @@ def run(args: argparse.Namespace) -> int:
                                           rerankers=tuple(rerankers))
         map_clouds = None
         if peers:
-            source = args.map_source or manifest_source(localiser.database)
-            if not source or not Path(source).exists():
+            sources = [args.map_source] if args.map_source else \
+                manifest_sources(localiser.database)
+            if not sources or not all(Path(s).exists() for s in sources):
                 raise InputError(f'--peers needs the map source clouds; pass --map-source '
-                                 f'(manifest source: {source!r})')
-            map_clouds = load_map_clouds(source, localiser.database, localiser.preprocessor)
+                                 f'(manifest sources: {sources})')
+            map_clouds = {}
+            for source in sources:
+                map_clouds.update(load_map_clouds(source, localiser.database,
+                                                  localiser.preprocessor))
         run_data = run_evaluation(localiser, queries, rerankers, peers, map_clouds,
                                   PeerOptions(sc_max_radius_m=cfg.preprocess.crop_radius_m),
                                   limit=args.limit, total=len(queries),
