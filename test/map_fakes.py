@@ -74,3 +74,78 @@ def random_pose(rng: np.random.Generator) -> np.ndarray:
     from hotfloc_core.geometry import make_transform, random_rotation
 
     return make_transform(random_rotation(rng), rng.uniform(-100, 100, 3))
+
+
+def write_bag(path, storage: str, clouds, cloud_stamps_ns, poses, pose_stamps_ns,
+              pose_type: str = 'PoseStamped', pose_topic: str = '/gt_pose',
+              cloud_topic: str = '/submap', extra_topics: bool = True):
+    """Write a tiny rosbag2 (storage 'mcap' or 'sqlite3') with rosbags: PointCloud2 clouds and
+    poses of ``pose_type`` (PoseStamped, PoseWithCovarianceStamped, Odometry or TF with child
+    frame base_link). ``extra_topics`` adds a /odom Odometry and a /status String topic."""
+    from pathlib import Path
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from hotfloc_core.geometry import matrix_to_quat
+    from hotfloc_core.io.pointcloud2 import encode_xyz
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    t = ts.types
+    Time, Header = t['builtin_interfaces/msg/Time'], t['std_msgs/msg/Header']
+
+    def header(ns, frame):
+        return Header(Time(ns // 10**9, ns % 10**9), frame)
+
+    def pose_msg(T):
+        q = matrix_to_quat(T[:3, :3])
+        return t['geometry_msgs/msg/Pose'](t['geometry_msgs/msg/Point'](*T[:3, 3]),
+                                           t['geometry_msgs/msg/Quaternion'](*q))
+
+    def cloud_msg(pts, ns):
+        e = encode_xyz(pts)
+        fields = [t['sensor_msgs/msg/PointField'](n, o, d, c) for n, o, d, c in e['fields']]
+        return t['sensor_msgs/msg/PointCloud2'](header(ns, 'base_link'), 1, e['width'], fields,
+                                                False, 12, e['row_step'], e['data'], True)
+
+    def pose_of(kind, T, ns):
+        cov = np.zeros(36)
+        if kind == 'PoseStamped':
+            return 'geometry_msgs/msg/PoseStamped', t['geometry_msgs/msg/PoseStamped'](
+                header(ns, 'map'), pose_msg(T))
+        pwc = t['geometry_msgs/msg/PoseWithCovariance'](pose_msg(T), cov)
+        if kind == 'PoseWithCovarianceStamped':
+            return 'geometry_msgs/msg/PoseWithCovarianceStamped', t[
+                'geometry_msgs/msg/PoseWithCovarianceStamped'](header(ns, 'map'), pwc)
+        if kind == 'Odometry':
+            twist = t['geometry_msgs/msg/TwistWithCovariance'](t['geometry_msgs/msg/Twist'](
+                t['geometry_msgs/msg/Vector3'](0, 0, 0), t['geometry_msgs/msg/Vector3'](0, 0, 0)),
+                cov)
+            return 'nav_msgs/msg/Odometry', t['nav_msgs/msg/Odometry'](
+                header(ns, 'map'), 'base_link', pwc, twist)
+        q = matrix_to_quat(T[:3, :3])
+        tf = t['geometry_msgs/msg/TransformStamped'](header(ns, 'map'), 'base_link', t[
+            'geometry_msgs/msg/Transform'](t['geometry_msgs/msg/Vector3'](*T[:3, 3]),
+                                           t['geometry_msgs/msg/Quaternion'](*q)))
+        other = t['geometry_msgs/msg/TransformStamped'](header(ns, 'base_link'), 'lidar', t[
+            'geometry_msgs/msg/Transform'](t['geometry_msgs/msg/Vector3'](1, 2, 3),
+                                           t['geometry_msgs/msg/Quaternion'](0, 0, 0, 1)))
+        return 'tf2_msgs/msg/TFMessage', t['tf2_msgs/msg/TFMessage']([other, tf])
+
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    msgs = []
+    for pts, ns in zip(clouds, cloud_stamps_ns):
+        msgs.append((cloud_topic, 'sensor_msgs/msg/PointCloud2', cloud_msg(pts, ns), ns))
+    for T, ns in zip(poses, pose_stamps_ns):
+        msgs.append((pose_topic, *pose_of(pose_type, T, ns), ns))
+        if extra_topics:
+            msgs.append(('/odom', *pose_of('Odometry', np.eye(4), ns), ns))
+    if extra_topics:
+        msgs.append(('/status', 'std_msgs/msg/String', t['std_msgs/msg/String']('hi'), 0))
+    with Writer(Path(path), version=9, storage_plugin=plugin) as w:
+        conns = {}
+        for topic, msgtype, msg, ns in msgs:  # record order = list order (may be unsorted)
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], max(ns, 0), ts.serialize_cdr(msg, msgtype))
+    return Path(path)
