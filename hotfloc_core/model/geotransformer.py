@@ -15,6 +15,7 @@ from torch import nn
 from hotfloc_core.errors import ConfigError
 
 BLOCK_TYPES = ('self', 'cross')
+_EXACT = 'donot_use_mm_for_euclid_dist'  # cdist without the cancellation-prone matmul trick
 
 
 def sinusoidal_embedding(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -36,7 +37,7 @@ class GeometricStructureEmbedding(nn.Module):
 
     def forward(self, xyz: torch.Tensor) -> torch.Tensor:
         xyz = xyz.to(torch.float32)
-        dist = torch.cdist(xyz, xyz)  # (N, N)
+        dist = torch.cdist(xyz, xyz, compute_mode=_EXACT)  # (N, N)
         emb = self.proj_d(sinusoidal_embedding(dist / self.sigma_d, self.dim))
         k = min(self.angle_k, len(xyz) - 1)
         if k > 0:

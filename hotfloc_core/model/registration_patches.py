@@ -52,7 +52,8 @@ def nearest_coarse(fine_xyz: torch.Tensor, coarse_xyz: torch.Tensor,
     """(n, 3), (N, 3) -> (n,) int64 index of the nearest coarse centroid (Euclidean)."""
     out = []
     for start in range(0, len(fine_xyz), chunk):
-        out.append(torch.cdist(fine_xyz[start:start + chunk], coarse_xyz).argmin(1))
+        out.append(torch.cdist(fine_xyz[start:start + chunk], coarse_xyz,
+                               compute_mode='donot_use_mm_for_euclid_dist').argmin(1))
     if not out:
         return torch.zeros(0, dtype=torch.long, device=fine_xyz.device)
     return torch.cat(out)

@@ -1,0 +1,162 @@
+"""Weighted Kabsch, Sinkhorn, LGR and covariance of the registration head (functional pieces)."""
+
+import numpy as np
+import pytest
+import torch
+
+from hotfloc_core.errors import RegistrationError
+from hotfloc_core.geometry import make_transform, random_rotation, rre_deg, rte_m
+from hotfloc_core.model.covariance import registration_covariance
+from hotfloc_core.model.lgr import local_to_global, weighted_kabsch, weighted_kabsch_dense
+from hotfloc_core.model.sinkhorn import log_sinkhorn
+
+
+def _random_T(rng):
+    return make_transform(random_rotation(rng), rng.uniform(-20, 20, 3))
+
+
+def _apply(T, pts):
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+@pytest.mark.parametrize('seed', range(5))
+def test_weighted_kabsch_exact_on_noiseless_points(seed):
+    rng = np.random.default_rng(seed)
+    T = _random_T(rng)
+    src = rng.uniform(-10, 10, (50, 3))
+    w = rng.uniform(0.1, 2.0, 50)
+    est = weighted_kabsch(torch.tensor(src), torch.tensor(_apply(T, src)), torch.tensor(w))
+    assert est.dtype == torch.float64
+    np.testing.assert_allclose(est.numpy(), T, atol=1e-9)
+    assert np.linalg.det(est.numpy()[:3, :3]) == pytest.approx(1.0)
+
+
+def test_weighted_kabsch_ignores_zero_weight_outliers_and_batches():
+    rng = np.random.default_rng(7)
+    Ts = np.stack([_random_T(rng) for _ in range(4)])
+    src = rng.uniform(-5, 5, (4, 30, 3))
+    dst = np.einsum('bij,bnj->bni', Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
+    dst[:, :10] += rng.uniform(-50, 50, (4, 10, 3))  # outliers with weight 0
+    w = np.ones((4, 30))
+    w[:, :10] = 0.0
+    est = weighted_kabsch(torch.tensor(src), torch.tensor(dst), torch.tensor(w))
+    np.testing.assert_allclose(est.numpy(), Ts, atol=1e-9)
+
+
+def test_dense_kabsch_matches_flattened_pairs():
+    rng = np.random.default_rng(3)
+    src = torch.tensor(rng.normal(size=(2, 6, 3)))
+    dst = torch.tensor(rng.normal(size=(2, 5, 3)))
+    w = torch.tensor(rng.uniform(size=(2, 6, 5)))
+    dense = weighted_kabsch_dense(src, dst, w)
+    flat = weighted_kabsch(src[:, :, None].expand(-1, -1, 5, -1).reshape(2, 30, 3),
+                           dst[:, None].expand(-1, 6, -1, -1).reshape(2, 30, 3), w.reshape(2, 30))
+    np.testing.assert_allclose(dense.numpy(), flat.numpy(), atol=1e-10)
+
+
+def test_sinkhorn_marginals_and_masks():
+    torch.manual_seed(0)
+    scores = torch.randn(3, 6, 5) * 3
+    row_mask = torch.ones(3, 6, dtype=torch.bool)
+    col_mask = torch.ones(3, 5, dtype=torch.bool)
+    row_mask[1, 4:] = False
+    col_mask[2, 3:] = False
+    P = log_sinkhorn(scores, torch.tensor(1.0), row_mask, col_mask, iterations=200).exp()
+    # each valid real row and column carries unit mass (including its dustbin entry)
+    np.testing.assert_allclose(P[:, :-1].sum(2)[row_mask].numpy(), 1.0, atol=1e-4)
+    np.testing.assert_allclose(P[:, :, :-1].sum(1)[col_mask].numpy(), 1.0, atol=1e-4)
+    assert float(P[1, 4:6].max()) < 1e-6 and float(P[2, :, 3:5].max()) < 1e-6
+
+
+def test_sinkhorn_prefers_the_identity_assignment_and_is_differentiable():
+    scores = (torch.eye(8) * 10.0)[None].requires_grad_(True)
+    alpha = torch.tensor(1.0, requires_grad=True)
+    log_p = log_sinkhorn(scores, alpha, iterations=50)
+    z = log_p[0, :-1, :-1].exp()
+    assert torch.equal(z.argmax(1), torch.arange(8)) and float(z.diagonal().min().detach()) > 0.9
+    log_p[0, :-1, :-1].diagonal().sum().backward()
+    assert scores.grad is not None and alpha.grad is not None and torch.isfinite(alpha.grad)
+
+
+def _lgr_problem(rng, T, n_patches=20, k=16, wrong_frac=0.45, in_patch_outliers=0.15,
+                 noise=0.02):
+    """Patches of K src points each matched 1:1 (diagonal weights) to dst points. Wrong coarse
+    matches make whole patches rubbish (dst from elsewhere); inside right patches a fraction of
+    matches point at another member of the patch (a local mismatch)."""
+    src = rng.uniform(-20, 20, (n_patches, 1, 3)) + rng.normal(size=(n_patches, k, 3))
+    dst = _apply(T, src) + rng.normal(0, noise, src.shape)
+    outlier = np.zeros((n_patches, k), dtype=bool)
+    wrong = rng.permutation(n_patches)[:int(wrong_frac * n_patches)]
+    outlier[wrong] = True
+    dst[wrong] = rng.uniform(-30, 30, (len(wrong), 1, 3)) + rng.normal(size=(len(wrong), k, 3))
+    for b in set(range(n_patches)) - set(wrong.tolist()):
+        bad = np.nonzero(rng.uniform(size=k) < in_patch_outliers)[0]
+        dst[b, bad] = dst[b, (bad + 1 + rng.integers(0, k - 1, len(bad))) % k]
+        outlier[b, bad] = np.linalg.norm(dst[b, bad] - _apply(T, src[b, bad]), axis=1) > 0.5
+    w = np.zeros((n_patches, k, k))
+    w[:, np.arange(k), np.arange(k)] = rng.uniform(0.2, 1.0, (n_patches, k))
+    return torch.tensor(src), torch.tensor(dst), torch.tensor(w), outlier
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_lgr_recovers_transform_with_half_outliers(seed):
+    rng = np.random.default_rng(seed)
+    T = _random_T(rng)
+    src, dst, w, outlier = _lgr_problem(rng, T)
+    assert outlier.mean() >= 0.5
+    res = local_to_global(src, dst, w, acceptance_radius_m=0.5, refinement_steps=5)
+    est = res.T_dst_src.numpy()
+    assert rte_m(est, T) < 0.05 and rre_deg(est, T) < 0.2
+    # the inliers found are the true inliers (outliers land far away)
+    true_inlier = ~outlier.reshape(-1)
+    assert res.inliers.numpy().sum() == pytest.approx(true_inlier.sum(), abs=2)
+
+
+def test_lgr_without_correspondences_is_identity_and_empty():
+    res = local_to_global(torch.zeros(2, 4, 3), torch.zeros(2, 4, 3), torch.zeros(2, 4, 4), 1.0)
+    assert res.weights.numel() == 0 and torch.equal(res.T_dst_src, torch.eye(4).double())
+
+
+def _cov_for(rng, n, noise, T):
+    src = rng.uniform(-15, 15, (n, 3))
+    dst = _apply(T, src) + rng.normal(0, noise, (n, 3))
+    return registration_covariance(src, dst, T)
+
+
+def test_covariance_symmetric_pd_and_grows_with_fewer_or_noisier_inliers():
+    rng = np.random.default_rng(0)
+    T = _random_T(rng)
+    base = _cov_for(rng, 400, 0.05, T)
+    fewer = _cov_for(rng, 40, 0.05, T)
+    noisier = _cov_for(rng, 400, 0.20, T)
+    for c in (base, fewer, noisier):
+        assert c.shape == (6, 6) and c.dtype == np.float64
+        np.testing.assert_allclose(c, c.T, atol=0)
+        assert np.linalg.eigvalsh(c).min() > 0
+    assert np.trace(fewer) > 3 * np.trace(base)
+    assert np.trace(noisier) > 8 * np.trace(base)
+
+
+def _left_perturbation(T_est, T_true):
+    """(6,) (dt, dtheta) with T_est = Exp(delta) T_true (small-angle)."""
+    dR = T_est[:3, :3] @ T_true[:3, :3].T
+    dtheta = 0.5 * np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+    return np.r_[T_est[:3, 3] - dR @ T_true[:3, 3], dtheta]
+
+
+def test_covariance_matches_monte_carlo_spread_of_kabsch():
+    rng = np.random.default_rng(1)
+    T = _random_T(rng)
+    src = rng.uniform(-15, 15, (200, 3))
+    noise = 0.05
+    dst = _apply(T, src)[None] + rng.normal(0, noise, (300, 200, 3))
+    est = weighted_kabsch(torch.tensor(src).expand(300, -1, -1), torch.tensor(dst)).numpy()
+    deltas = np.stack([_left_perturbation(e, T) for e in est])
+    empirical = np.cov(deltas.T)
+    predicted = registration_covariance(src, dst[0], est[0])
+    np.testing.assert_allclose(np.diag(predicted), np.diag(empirical), rtol=0.35)
+
+
+def test_covariance_needs_three_pairs():
+    with pytest.raises(RegistrationError):
+        registration_covariance(np.zeros((2, 3)), np.zeros((2, 3)), np.eye(4))

@@ -1,0 +1,158 @@
+"""End-to-end registration head: oracle features, patches, failure modes, training losses."""
+
+import numpy as np
+import pytest
+import torch
+
+from hotfloc_core.config import RegistrationConfig
+from hotfloc_core.errors import InputError, RegistrationError
+from hotfloc_core.geometry import rre_deg, rte_m
+from hotfloc_core.model.oracle_levels import oracle_pair, voxel_pyramid
+from hotfloc_core.model.registration import RegistrationHead
+from hotfloc_core.model.registration_losses import node_overlaps, overlap_circle_loss
+from hotfloc_core.model.registration_patches import build_patches, coarse_parent_of_fine
+from hotfloc_core.types import LevelFeatures
+
+
+def _head(**kw):
+    torch.manual_seed(0)
+    return RegistrationHead([32, 32, 32], **kw)
+
+
+@pytest.mark.parametrize('mode', ['parent', 'nearest'])
+@pytest.mark.parametrize('seed', [0, 1])
+def test_ideal_features_recover_pose(mode, seed):
+    q, c, T = oracle_pair(seed, noise_m=0.02, crop=0.3)
+    res = _head(patch_mode=mode).register(q, c, ideal=True)
+    assert rte_m(res.T_cand_query, T) < 0.1 and rre_deg(res.T_cand_query, T) < 0.5
+    assert res.T_cand_query.dtype == np.float64 and res.T_cand_query.shape == (4, 4)
+    assert res.inlier_count >= 100 and 0.3 < res.inlier_ratio <= 1.0
+    assert res.correspondences >= res.inlier_count
+    assert 0.3 < res.fitness <= 1.0
+    cov = res.covariance
+    np.testing.assert_allclose(cov, cov.T, atol=0)
+    assert np.linalg.eigvalsh(cov).min() > 0
+
+
+def test_head_covariance_grows_with_noise():
+    head = _head()
+    traces = []
+    for noise in (0.01, 0.08):
+        q, c, _ = oracle_pair(3, noise_m=noise)
+        traces.append(np.trace(head.register(q, c, ideal=True).covariance[:3, :3]))
+    assert traces[1] > 4 * traces[0]
+
+
+def test_unrelated_clouds_score_lower_than_the_true_pair():
+    head = _head()
+    q, c, _ = oracle_pair(4)
+    _, other, _ = oracle_pair(5)
+    true_pair = head.register(q, c, ideal=True)
+    wrong_pair = head.register(q, other, ideal=True)
+    assert wrong_pair.inlier_count < 0.5 * true_pair.inlier_count
+    assert wrong_pair.inlier_ratio < true_pair.inlier_ratio
+
+
+def test_learned_path_runs_on_random_weights():
+    q, c, _ = oracle_pair(0)
+    head = _head()
+    head.train()
+    res = head.register(q, c)
+    assert head.training  # register restores the mode
+    assert res.T_cand_query.shape == (4, 4) and np.isfinite(res.T_cand_query).all()
+    assert np.linalg.eigvalsh(res.covariance).min() > 0
+    assert res.correspondences >= res.inlier_count >= 0
+
+
+def test_from_config_maps_fields():
+    cfg = RegistrationConfig(patch_mode='nearest', patch_size=32, num_correspondences=16)
+    head = RegistrationHead.from_config(cfg, [16, 24, 40])
+    assert head.patch_mode == 'nearest' and head.patch_size == 32
+    assert head.num_correspondences == 16
+    assert head.coarse_decoder[0].in_features == 40 and head.fine_decoder[0].in_features == 16
+
+
+def test_degenerate_and_batched_inputs_raise():
+    head = _head()
+    q, c, _ = oracle_pair(0)
+    tiny = voxel_pyramid(np.random.default_rng(0).normal(size=(2, 3)), [3.0, 9.0],
+                         np.ones((2, 32)), fine_is_points=True)
+    with pytest.raises(RegistrationError):
+        head.register(tiny, c, ideal=True)
+    batched = [LevelFeatures(lv.xyz, lv.feats, lv.parent, torch.ones_like(lv.batch)) for lv in q]
+    with pytest.raises(InputError):
+        head.register(batched, c, ideal=True)
+    with pytest.raises(InputError):
+        head.register(q[:2], c, ideal=True)
+
+
+def test_parent_patches_follow_octree_and_nearest_patches_take_nearest_centroid():
+    q, _, _ = oracle_pair(0)
+    coarse_of = coarse_parent_of_fine(q, 0)
+    parent = build_patches(q, 0, 64, 'parent')
+    for node in range(len(q[-1])):
+        members = parent.index[node][parent.mask[node]]
+        assert bool((coarse_of[members] == node).all())
+        assert int(parent.mask[node].sum()) == min(64, int((coarse_of == node).sum()))
+    nearest = build_patches(q, 0, 8, 'nearest')
+    d = torch.cdist(q[0].xyz, q[-1].xyz)
+    for node in range(len(q[-1])):
+        members = nearest.index[node][nearest.mask[node]]
+        assert bool((d[members].argmin(1) == node).all()) and len(members) <= 8
+    assert bool((nearest.index[~nearest.mask] == len(q[0])).all())  # padding index
+
+
+def test_node_overlap_is_one_on_identical_clouds():
+    q, _, _ = oracle_pair(0)
+    p = build_patches(q, 0, 64)
+    ov = node_overlaps(q[0].xyz, p, q[-1].xyz, q[0].xyz, p, q[-1].xyz, radius_m=0.01)
+    valid = p.valid
+    assert torch.allclose(ov.diagonal()[valid], torch.ones(int(valid.sum())))
+    assert float(ov.max()) <= 1.0
+
+
+def test_circle_loss_is_lower_for_matching_features():
+    torch.manual_seed(0)
+    overlap = torch.eye(20) * 0.8
+    f = torch.nn.functional.normalize(torch.randn(20, 16), dim=1)
+    good = overlap_circle_loss(f, f, overlap)
+    bad = overlap_circle_loss(f, f[torch.randperm(20)], overlap)
+    assert float(good) < float(bad)
+
+
+def test_training_losses_are_differentiable_and_decrease_when_overfitting():
+    q, c, T = oracle_pair(0, noise_m=0.02)
+    feats = [lv.feats.clone().requires_grad_(True) for lv in q]
+    q = [LevelFeatures(lv.xyz, f, lv.parent, lv.batch) for lv, f in zip(q, feats)]
+    head = _head(sinkhorn_iterations=10, num_gt_patches=16)
+    head.train()
+    losses = head.training_losses(q, c, torch.tensor(T))
+    assert set(losses) == {'coarse', 'fine'}
+    assert all(bool(torch.isfinite(v)) and float(v.detach()) > 0 for v in losses.values())
+    (losses['coarse'] + losses['fine']).backward()
+    assert feats[0].grad is not None and float(feats[0].grad.abs().sum()) > 0
+    assert feats[-1].grad is not None and float(feats[-1].grad.abs().sum()) > 0
+    assert head.optimal_transport.alpha.grad is not None
+    assert all(p.grad is not None for p in head.transformer.out_proj.parameters())
+
+    q = [LevelFeatures(lv.xyz, lv.feats.detach(), lv.parent, lv.batch) for lv in q]
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    history = []
+    for _ in range(8):
+        opt.zero_grad()
+        torch.manual_seed(1)  # same GT patch sample each step
+        out = head.training_losses(q, c, torch.tensor(T))
+        (out['coarse'] + out['fine']).backward()
+        opt.step()
+        history.append((float(out['coarse']), float(out['fine'])))
+    assert history[-1][0] < history[0][0] and history[-1][1] < history[0][1]
+
+
+def test_training_losses_without_overlap_are_zero_but_backpropagate():
+    q, c, T = oracle_pair(0)
+    far = np.array(T)
+    far[:3, 3] += 1000.0
+    head = _head()
+    out = head.training_losses(q, c, torch.tensor(far))
+    assert float(out['fine']) == 0.0
+    (out['coarse'] + out['fine']).backward()
