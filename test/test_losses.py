@@ -121,3 +121,10 @@ def test_rerank_bce_values():
     assert math.isclose(float(unsure), math.log(2), rel_tol=1e-5)
     wrong = losses.rerank_bce(torch.tensor([0.1]), torch.tensor([0.9]))
     assert float(wrong) > float(unsure)
+
+
+def test_rerank_bce_logits_matches_probability_form():
+    lp, ln = torch.tensor([2.0, -0.5]), torch.tensor([-1.0, 0.3])
+    a = losses.rerank_bce_logits(lp, ln)
+    b = losses.rerank_bce(torch.sigmoid(lp), torch.sigmoid(ln))
+    assert math.isclose(float(a), float(b), rel_tol=1e-5)

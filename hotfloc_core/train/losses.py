@@ -113,3 +113,10 @@ def rerank_bce(fitness_pos: torch.Tensor, fitness_neg: torch.Tensor) -> torch.Te
     fit = torch.cat([fitness_pos, fitness_neg]).clamp(1e-6, 1.0 - 1e-6)
     target = torch.cat([torch.ones_like(fitness_pos), torch.zeros_like(fitness_neg)])
     return F.binary_cross_entropy(fit, target)
+
+
+def rerank_bce_logits(logit_pos: torch.Tensor, logit_neg: torch.Tensor) -> torch.Tensor:
+    """Same as ``rerank_bce`` on pre-sigmoid MSGV logits (T,) (numerically stable)."""
+    logits = torch.cat([logit_pos, logit_neg])
+    target = torch.cat([torch.ones_like(logit_pos), torch.zeros_like(logit_neg)])
+    return F.binary_cross_entropy_with_logits(logits, target)

@@ -145,15 +145,6 @@ class Trainer:
                  self.progress.step, self.progress.global_step)
 
     # ----------------------------------------------------------------- one step
-    def _augmented_batch(self, indices: np.ndarray) -> tuple[list[torch.Tensor], list]:
-        clouds, T_aug = [], []
-        for i in indices:
-            pts, T = self.augment(self.train_data.points[i], self.rng)
-            clouds.append(torch.from_numpy(cap_points(pts, self.tc.max_points, self.rng))
-                          .to(self.device))
-            T_aug.append(T)
-        return clouds, T_aug
-
     def train_step(self) -> dict[str, float]:
         """Sample, augment, encode, compute the stage's losses, one Adam step. Returns the row."""
         p = self.progress
@@ -165,53 +156,69 @@ class Trainer:
         t0 = time.perf_counter()
         self.net.train()
         batch = self.sampler.sample(self.rng)
-        clouds, T_aug = self._augmented_batch(batch.indices)
-        pos = torch.from_numpy(batch.pos_mask).to(self.device)
-        neg = torch.from_numpy(batch.neg_mask).to(self.device)
-        enc = self.net.encode(clouds)
-        desc = enc.global_desc
-        row: dict[str, float] = {}
-        if p.stage == 1:
-            loss = losses.truncated_smooth_ap(desc, pos, neg, self.tc.tsap_tau,
-                                              self.tc.positives_per_query)
-            row['loss_pr'] = float(loss)
-        else:
-            loss_pr, trip = losses.batch_hard_triplet(desc, pos, neg, self.tc.triplet_margin)
-            row['loss_pr'] = float(loss_pr)
-            row['triplets'] = len(trip.anchor)
-            loss = loss_pr
-            levels = [enc.cloud(b) for b in range(enc.batch_size)]
-            if self.tc.lambda_rr > 0 and self.tc.rerank_triplets > 0 and len(trip.anchor):
-                loss_rr, acc = self._rerank_loss(levels, trip)
-                row['loss_rr'], row['rr_acc'] = float(loss_rr), acc
-                loss = loss + self.tc.lambda_rr * loss_rr
-            if (self.tc.lambda_cm > 0 or self.tc.lambda_fm > 0) and batch.registration:
-                reg, ov = self._registration_loss(levels, batch, clouds, T_aug)
-                if reg is not None:
-                    row['loss_cm'], row['loss_fm'] = float(reg['coarse']), float(reg['fine'])
-                    row['overlap'] = ov
-                    loss = loss + self.tc.lambda_cm * reg['coarse'] \
-                        + self.tc.lambda_fm * reg['fine']
+        clouds, T_aug = self.augmented_clouds(batch.indices)
+        loss, row = self.compute_loss(batch, clouds, T_aug)
         self.optimizer.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()
             self.optimizer.step()
-        row.update(loss=float(loss), lr=lr, step_s=time.perf_counter() - t0,
+        row.update(loss=float(loss.detach()), lr=lr, step_s=time.perf_counter() - t0,
                    points=float(np.mean([len(c) for c in clouds])))
         p.step += 1
         p.global_step += 1
         return row
 
+    def augmented_clouds(self, indices: np.ndarray) -> tuple[list[torch.Tensor], list]:
+        """Augmented, capped clouds ((N_i, 3) float32 tensors) and their T_aug_body (4x4)."""
+        clouds, T_aug = [], []
+        for i in indices:
+            pts, T = self.augment(self.train_data.points[i], self.rng)
+            clouds.append(torch.from_numpy(cap_points(pts, self.tc.max_points, self.rng))
+                          .to(self.device))
+            T_aug.append(T)
+        return clouds, T_aug
+
+    def compute_loss(self, batch, clouds: list[torch.Tensor],
+                     T_aug: list[np.ndarray]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Total loss of the current stage on one augmented batch, and its logged parts."""
+        pos = torch.from_numpy(batch.pos_mask).to(self.device)
+        neg = torch.from_numpy(batch.neg_mask).to(self.device)
+        enc = self.net(clouds)                  # forward with autograd (encode() is inference)
+        desc = enc.global_desc
+        row: dict[str, float] = {}
+        if self.progress.stage == 1:
+            loss = losses.truncated_smooth_ap(desc, pos, neg, self.tc.tsap_tau,
+                                              self.tc.positives_per_query)
+            row['loss_pr'] = float(loss.detach())
+            return loss, row
+        loss_pr, trip = losses.batch_hard_triplet(desc, pos, neg, self.tc.triplet_margin)
+        row['loss_pr'] = float(loss_pr.detach())
+        row['triplets'] = len(trip.anchor)
+        loss = loss_pr
+        levels = [enc.cloud(b) for b in range(enc.batch_size)]
+        if self.tc.lambda_rr > 0 and self.tc.rerank_triplets > 0 and len(trip.anchor):
+            loss_rr, acc = self._rerank_loss(levels, trip)
+            row['loss_rr'], row['rr_acc'] = float(loss_rr.detach()), acc
+            loss = loss + self.tc.lambda_rr * loss_rr
+        if (self.tc.lambda_cm > 0 or self.tc.lambda_fm > 0) and batch.registration:
+            reg, ov = self._registration_loss(levels, batch, clouds, T_aug)
+            row['overlap'] = ov
+            if reg is not None:
+                row['loss_cm'] = float(reg['coarse'].detach())
+                row['loss_fm'] = float(reg['fine'].detach())
+                loss = loss + self.tc.lambda_cm * reg['coarse'] + self.tc.lambda_fm * reg['fine']
+        return loss, row
+
     def _rerank_loss(self, levels, trip) -> tuple[torch.Tensor, float]:
         sel = losses.select_rerank_triplets(trip, self.tc.rerank_triplets)
-        fit_pos, fit_neg = [], []
+        logit_pos, logit_neg = [], []
         for a, po, ne in zip(sel.anchor.tolist(), sel.positive.tolist(), sel.negative.tolist()):
-            fit = self.net.msgv(levels[a], [levels[po], levels[ne]])
-            fit_pos.append(fit[0])
-            fit_neg.append(fit[1])
-        fp, fn = torch.stack(fit_pos), torch.stack(fit_neg)
-        acc = float((fp > fn).float().mean())
-        return losses.rerank_bce(fp, fn), acc
+            logit = self.net.msgv.logits(levels[a], [levels[po], levels[ne]])    # (2,)
+            logit_pos.append(logit[0])
+            logit_neg.append(logit[1])
+        lp, ln = torch.stack(logit_pos), torch.stack(logit_neg)
+        acc = float((lp > ln).float().mean())
+        return losses.rerank_bce_logits(lp, ln), acc
 
     def _registration_loss(self, levels, batch, clouds, T_aug):
         coarse, fine, overlaps = [], [], []
@@ -225,7 +232,8 @@ class Trainer:
             if ov < 0.1:
                 continue
             try:
-                out = self.net.registration.training_losses(levels[qb], levels[cb], T_gt)
+                T = torch.as_tensor(T_gt, dtype=torch.float32, device=self.device)
+                out = self.net.registration.training_losses(levels[qb], levels[cb], T)
             except HotflocError as exc:
                 log.debug('registration loss skipped: %s', exc)
                 continue

@@ -1,0 +1,102 @@
+"""Trainer: an optimisation step lowers the loss, resume gives the identical next step, and a
+tiny two-stage run writes logs, curves, checkpoints and loadable weights."""
+
+import numpy as np
+import pytest
+import torch
+from train_helpers import make_run
+
+from hotfloc_core.config import HotflocConfig, load_config
+from hotfloc_core.model.network import load_network
+from hotfloc_core.train.curves import read_csv
+from hotfloc_core.train.trainer import Trainer, stage_lr
+
+
+def tiny_config(runs, cache, stage1_steps=2, stage2_steps=2) -> HotflocConfig:
+    return load_config(None, {
+        'preprocess': {'voxel_size_m': 0.4, 'crop_radius_m': 15.0, 'max_points': 1200},
+        'model': {'backbone': {'drop_path': 0.0}},
+        'train': {
+            'data': [str(r) for r in runs], 'val_data': [str(runs[0])], 'cache_dir': str(cache),
+            'max_points': 600, 'num_threads': 1, 'positive_radius_m': 5.0,
+            'negative_radius_m': 10.0, 'registration_radius_m': 3.0, 'val_queries': 4,
+            'val_registrations': 2, 'val_top_k': 3, 'rerank_triplets': 2,
+            'registration_pairs': 1,
+            'stage1': {'epochs': 1, 'steps_per_epoch': stage1_steps, 'batch_pairs': 3,
+                       'warmup_steps': 1},
+            'stage2': {'epochs': 1, 'steps_per_epoch': stage2_steps, 'batch_pairs': 3,
+                       'warmup_steps': 1},
+        }})
+
+
+@pytest.fixture(scope='module')
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp('train_worlds')
+    return [make_run(root / f'run{s}', seed=10 + s) for s in range(2)]
+
+
+def test_stage_lr_warmup_and_steps():
+    lrs = [stage_lr(1.0, s, 100, 10, [0.5, 0.8], 0.1) for s in range(100)]
+    assert lrs[0] == pytest.approx(0.1) and lrs[9] == pytest.approx(1.0)
+    assert lrs[49] == pytest.approx(1.0) and lrs[50] == pytest.approx(0.1)
+    assert lrs[80] == pytest.approx(0.01)
+
+
+def test_optimisation_steps_reduce_loss_on_a_fixed_batch(runs, tmp_path):
+    cfg = tiny_config(runs, tmp_path / 'cache')
+    tr = Trainer(cfg, tmp_path / 'run')
+    for stage in (1, 2):
+        tr.progress.stage = stage
+        tr.sampler = tr._make_sampler()
+        tr.optimizer = tr._make_optimizer()
+        batch = tr.sampler.sample(np.random.default_rng(stage))
+        clouds, T_aug = tr.augmented_clouds(batch.indices)
+        first, row0 = tr.compute_loss(batch, clouds, T_aug)
+        assert first.requires_grad and np.isfinite(float(first))
+        if stage == 2:
+            assert 'loss_rr' in row0
+        for g in tr.optimizer.param_groups:
+            g['lr'] = 1e-3
+        loss = first
+        for _ in range(3):
+            tr.optimizer.zero_grad()
+            loss.backward()
+            tr.optimizer.step()
+            loss, _ = tr.compute_loss(batch, clouds, T_aug)
+        assert float(loss) < float(first), f'stage {stage}: {float(first)} -> {float(loss)}'
+
+
+def test_resume_gives_identical_next_step(runs, tmp_path):
+    cfg = tiny_config(runs, tmp_path / 'cache', stage1_steps=5)
+    a = Trainer(cfg, tmp_path / 'run')
+    a.train_step()
+    a.train_step()
+    a.save()
+    row_a = a.train_step()
+    params_a = [p.detach().clone() for p in a.net.parameters()]
+
+    b = Trainer(cfg, tmp_path / 'run')
+    b.resume()
+    assert b.progress.step == 2 and b.progress.global_step == 2
+    row_b = b.train_step()
+    assert row_a['loss'] == row_b['loss']
+    for pa, pb in zip(params_a, b.net.parameters()):
+        assert torch.equal(pa, pb)
+
+
+def test_tiny_two_stage_run_writes_everything(runs, tmp_path):
+    cfg = tiny_config(runs, tmp_path / 'cache')
+    tr = Trainer(cfg, tmp_path / 'run')
+    prog = tr.fit()
+    assert prog.stage == 3 and prog.global_step == 4
+    out = tmp_path / 'run'
+    for name in ('checkpoint.safetensors', 'stage1_final.safetensors', 'curves.png',
+                 'best_stage1.safetensors', 'best_stage2.safetensors', 'config.json'):
+        assert (out / name).is_file(), name
+    train_rows, val_rows = read_csv(out / 'train_log.csv'), read_csv(out / 'val_log.csv')
+    assert [int(r['global_step']) for r in train_rows] == [1, 2, 3, 4]
+    assert [r['stage'] for r in val_rows] == ['1', '2']
+    assert 0.0 <= float(val_rows[-1]['recall_at_1']) <= 1.0
+    net = load_network(tr.best_export())          # checks the stored fingerprint
+    desc = net.encode([torch.from_numpy(tr.train_data.points[0])]).global_desc
+    assert torch.allclose(desc.norm(dim=1), torch.ones(1), atol=1e-4)
