@@ -1,0 +1,265 @@
+"""Procedural tree, shrub, log and rock models emitted as primitives (map frame, metres).
+
+Trees: a bent, leaning, tapered trunk; species-specific branches; foliage as clumps of small
+cards (porous crowns that LiDAR partly penetrates). Species: ``eucalypt`` (tall, clumpy sparse
+crown on a few big limbs), ``pine`` (plantation radiata: whorls, conical crown, dead stubs
+below), ``conifer`` (dense cone to near the ground), ``broadleaf`` (forked trunk, ellipsoid
+crown), ``snag`` (dead, broken top), ``mtree`` (decimated modular-tree branching, see
+``mtree_library``). Every tree draws its geometry from its own seed, so an unchanged tree is
+identical in every session.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hotfloc_core.sim.meshes import Primitives
+
+
+@dataclass
+class TreeSpec:
+    x: float
+    y: float
+    z: float                      # ground height at the trunk base
+    species: str
+    height: float
+    trunk_r: float
+    lean_az: float                # radians
+    lean: float                   # radians from vertical
+    seed: int
+    crown_scale: float = 1.0
+    foliage_keep: float = 1.0
+    state: str = 'standing'       # standing | fallen | cut
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
+
+
+def _direction(az: np.ndarray, elev: np.ndarray) -> np.ndarray:
+    """Unit vectors (M, 3) from azimuth and elevation above horizontal (radians)."""
+    ce = np.cos(elev)
+    return np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(elev)], -1)
+
+
+def _trunk(t: TreeSpec, rng: np.random.Generator, height: float, segments: int = 5
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Trunk polyline (segments+1, 3) and radii; base sunk 0.3 m into the ground."""
+    axis = np.array([np.sin(t.lean) * np.cos(t.lean_az), np.sin(t.lean) * np.sin(t.lean_az),
+                     np.cos(t.lean)])
+    pts = [np.array([t.x, t.y, t.z - 0.3])]
+    step = (height + 0.3) / segments
+    d = axis.copy()
+    for _ in range(segments):
+        d = _unit(d + rng.normal(0.0, 0.06, size=3) * np.array([1, 1, 0.2]))
+        pts.append(pts[-1] + step * d)
+    pts = np.array(pts)
+    f = np.linspace(0.0, 1.0, segments + 1)
+    radii = t.trunk_r * (1.0 - 0.85 * f ** 0.9)
+    radii[0] *= 1.25  # root flare
+    return pts, radii
+
+
+def _along(pts: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Points (M, 3) at fractions f (M,) of a polyline (K, 3) by arclength."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = f * s[-1]
+    return np.stack([np.interp(q, s, pts[:, i]) for i in range(3)], -1)
+
+
+def _ellipsoid(rng: np.random.Generator, n: int, centre: np.ndarray, radii: np.ndarray,
+               shell: float = 0.5) -> np.ndarray:
+    """n points in an ellipsoid, biased to the outside (``shell`` -> 0 = surface only)."""
+    d = _unit(rng.normal(size=(n, 3)))
+    r = rng.uniform(0, 1, size=(n, 1)) ** shell
+    return centre + d * r * radii
+
+
+def _cards(p: Primitives, rng: np.random.Generator, centres: np.ndarray, size: float,
+           keep: float) -> None:
+    if keep < 1.0:
+        centres = centres[rng.uniform(size=len(centres)) < keep]
+    if len(centres):
+        p.add_cards(centres, size * rng.uniform(0.7, 1.3, size=len(centres)), rng)
+
+
+def add_tree(p: Primitives, t: TreeSpec, density: float = 1.0) -> None:
+    """Append tree ``t`` to ``p`` (``density`` scales the foliage card count)."""
+    rng = np.random.default_rng(t.seed)
+    if t.state == 'cut':
+        stump_h = rng.uniform(0.2, 0.6)
+        p.add_segments([t.x, t.y, t.z - 0.2], [t.x, t.y, t.z + stump_h], t.trunk_r * 1.1,
+                       t.trunk_r)
+        return
+    if t.state == 'fallen':
+        _fallen(p, t, rng)
+        return
+    build = {'eucalypt': _eucalypt, 'pine': _pine, 'conifer': _conifer,
+             'broadleaf': _broadleaf, 'snag': _snag, 'mtree': _broadleaf}[t.species]
+    build(p, t, rng, density * t.foliage_keep)
+
+
+def _eucalypt(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
+    pts, radii = _trunk(t, rng, t.height)
+    p.add_segments(pts[:-1], pts[1:], radii[:-1], radii[1:])
+    n = int(rng.integers(4, 9))
+    f = np.sort(rng.uniform(0.45, 0.9, size=n))
+    base = _along(pts, f)
+    az = rng.uniform(0, 2 * np.pi, size=n)
+    elev = np.radians(rng.uniform(25, 65, size=n))
+    length = t.height * rng.uniform(0.18, 0.35, size=n) * t.crown_scale
+    tip = base + _direction(az, elev) * length[:, None]
+    r_b = t.trunk_r * rng.uniform(0.25, 0.45, size=n)
+    p.add_segments(base, tip, r_b, r_b * 0.4)
+    # Each limb forks into 2-3 twigs ending in a foliage clump.
+    for i in range(n):
+        k = int(rng.integers(2, 4))
+        taz = az[i] + rng.normal(0, 0.7, size=k)
+        tel = np.clip(elev[i] + rng.normal(0, 0.35, size=k), 0.1, 1.4)
+        tl = length[i] * rng.uniform(0.35, 0.6, size=k)
+        ends = tip[i] + _direction(taz, tel) * tl[:, None]
+        p.add_segments(np.repeat(tip[i:i + 1], k, 0), ends, r_b[i] * 0.4, 0.02)
+        for e in ends:
+            rad = t.crown_scale * rng.uniform(1.0, 2.4) * np.array([1.0, 1.0, 0.55])
+            m = int(rng.integers(10, 26) * min(max(t.height / 25, 0.6), 1.5))
+            _cards(p, rng, _ellipsoid(rng, m, e, rad, 0.6), 0.4, keep)
+    # A few epicormic shoots on the trunk.
+    m = int(rng.integers(0, 6))
+    if m:
+        c = _along(pts, rng.uniform(0.15, 0.6, size=m)) + rng.normal(0, 0.3, size=(m, 3))
+        _cards(p, rng, c, 0.3, keep)
+
+
+def _pine(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
+    pts, radii = _trunk(t, rng, t.height, segments=4)
+    p.add_segments(pts[:-1], pts[1:], radii[:-1], radii[1:])
+    crown_base = rng.uniform(0.45, 0.65)
+    spacing = rng.uniform(0.55, 0.85) / t.height
+    whorls = np.arange(0.12, 0.98, spacing)
+    l_max = t.height * rng.uniform(0.13, 0.18) * t.crown_scale
+    seg_p0, seg_p1, needle = [], [], []
+    for f in whorls:
+        c = _along(pts, np.array([f]))[0]
+        k = int(rng.integers(3, 6))
+        az = rng.uniform(0, 2 * np.pi) + np.arange(k) * 2 * np.pi / k + rng.normal(0, 0.3, k)
+        if f < crown_base:  # dead stubs below the live crown
+            if rng.uniform() < 0.5:
+                continue
+            ln = rng.uniform(0.2, 0.7, size=k)
+            elev = np.radians(rng.uniform(-15, 10, size=k))
+            seg_p0.append(np.repeat(c[None], k, 0))
+            seg_p1.append(c + _direction(az, elev) * ln[:, None])
+            continue
+        rel = (f - crown_base) / (1.0 - crown_base)
+        ln = l_max * (1.0 - rel) ** 0.8 * rng.uniform(0.7, 1.1, size=k) + 0.3
+        elev = np.radians(rng.uniform(-10, 25, size=k))
+        ends = c + _direction(az, elev) * ln[:, None]
+        seg_p0.append(np.repeat(c[None], k, 0))
+        seg_p1.append(ends)
+        for j in range(k):
+            q = rng.uniform(0.3, 1.0, size=max(2, int(ln[j] / 0.5)))
+            needle.append(c + (ends[j] - c) * q[:, None] + rng.normal(0, 0.15, (len(q), 3)))
+    if seg_p0:
+        p.add_segments(np.concatenate(seg_p0), np.concatenate(seg_p1), 0.03, 0.01)
+    if needle:
+        _cards(p, rng, np.concatenate(needle), 0.35, keep)
+
+
+def _conifer(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
+    pts, radii = _trunk(t, rng, t.height, segments=4)
+    p.add_segments(pts[:-1], pts[1:], radii[:-1], radii[1:])
+    base_f = rng.uniform(0.03, 0.2)
+    r_max = t.height * rng.uniform(0.16, 0.24) * t.crown_scale
+    n = int(250 * min(t.height / 15, 2.0))
+    f = rng.uniform(base_f, 1.0, size=n) ** 0.8
+    c = _along(pts, f)
+    rad = r_max * (1.0 - (f - base_f) / (1.0 - base_f)) * rng.uniform(0.3, 1.0, size=n) ** 0.5
+    az = rng.uniform(0, 2 * np.pi, size=n)
+    c = c + np.stack([rad * np.cos(az), rad * np.sin(az), -0.3 * rad], -1)
+    _cards(p, rng, c, 0.35, keep)
+    k = max(4, n // 12)
+    sel = rng.choice(n, size=k, replace=False)
+    p.add_segments(_along(pts, f[sel]), c[sel], 0.03, 0.01)
+
+
+def _broadleaf(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
+    fork = rng.uniform(0.3, 0.55)
+    pts, radii = _trunk(t, rng, t.height * fork, segments=3)
+    p.add_segments(pts[:-1], pts[1:], radii[:-1], radii[1:])
+    top = pts[-1]
+    crown_h = t.height * (1 - fork)
+    k = int(rng.integers(2, 5))
+    az = rng.uniform(0, 2 * np.pi) + np.arange(k) * 2 * np.pi / k
+    elev = np.radians(rng.uniform(45, 75, size=k))
+    ends = top + _direction(az, elev) * (crown_h * rng.uniform(0.5, 0.8, size=k))[:, None]
+    p.add_segments(np.repeat(top[None], k, 0), ends, radii[-1] * 0.7, radii[-1] * 0.25)
+    shape = rng.choice(['ellipsoid', 'sphere', 'flat'])
+    hr = crown_h * {'ellipsoid': 0.45, 'sphere': 0.55, 'flat': 0.7}[shape] * t.crown_scale
+    vr = crown_h * {'ellipsoid': 0.45, 'sphere': 0.5, 'flat': 0.3}[shape] * t.crown_scale
+    centre = top + np.array([0, 0, crown_h * 0.55])
+    n = int(rng.integers(180, 320) * min(max(t.height / 14, 0.5), 1.6))
+    _cards(p, rng, _ellipsoid(rng, n, centre, np.array([hr, hr, vr]), 0.35), 0.4, keep)
+    # Secondary branches from the leaders into the crown.
+    m = 3 * k
+    b0 = np.repeat(top[None], m, 0) + (np.repeat(ends - top, 3, 0) * rng.uniform(
+        0.3, 0.9, size=(m, 1)))
+    b1 = b0 + _direction(rng.uniform(0, 2 * np.pi, m), np.radians(rng.uniform(0, 50, m))) * \
+        (hr * rng.uniform(0.4, 0.8, size=(m, 1)))
+    p.add_segments(b0, b1, 0.05, 0.015)
+
+
+def _snag(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
+    h = t.height * rng.uniform(0.35, 0.9)
+    pts, radii = _trunk(t, rng, h, segments=4)
+    radii = np.maximum(radii, t.trunk_r * 0.3)
+    p.add_segments(pts[:-1], pts[1:], radii[:-1], radii[1:])
+    n = int(rng.integers(1, 6))
+    base = _along(pts, rng.uniform(0.4, 0.95, size=n))
+    d = _direction(rng.uniform(0, 2 * np.pi, n), np.radians(rng.uniform(-20, 50, n)))
+    p.add_segments(base, base + d * rng.uniform(0.5, 3.0, size=(n, 1)), t.trunk_r * 0.25, 0.03)
+
+
+def _fallen(p: Primitives, t: TreeSpec, rng: np.random.Generator) -> None:
+    """A fallen tree: the trunk lying on the ground towards its lean, plus a stump."""
+    length = t.height * rng.uniform(0.5, 0.9)
+    az = t.lean_az
+    base = np.array([t.x, t.y, t.z + t.trunk_r * 0.6])
+    tip = base + length * np.array([np.cos(az), np.sin(az), 0.0])
+    p.add_segments(base, tip, t.trunk_r, t.trunk_r * 0.3)
+    p.add_segments([t.x, t.y, t.z - 0.2], [t.x, t.y, t.z + 0.4], t.trunk_r * 1.1, t.trunk_r)
+    n = int(rng.integers(2, 8))
+    b = base + (tip - base) * rng.uniform(0.4, 1.0, size=(n, 1))
+    d = _direction(rng.uniform(0, 2 * np.pi, n), np.radians(rng.uniform(10, 70, n)))
+    p.add_segments(b, b + d * rng.uniform(0.5, 2.5, size=(n, 1)), 0.05, 0.015)
+
+
+def add_shrub(p: Primitives, rng: np.random.Generator, x: float, y: float, z: float,
+              height: float) -> None:
+    n = int(np.clip(height * 25, 6, 60))
+    rad = np.array([height * rng.uniform(0.4, 0.9)] * 2 + [height / 2])
+    _cards(p, rng, _ellipsoid(rng, n, np.array([x, y, z + height / 2]), rad, 0.7),
+           0.22 + 0.05 * height, 1.0)
+    if height > 1.0:
+        m = int(rng.integers(2, 5))
+        top = np.array([x, y, z]) + np.column_stack([rng.normal(0, rad[0] / 2, (m, 2)),
+                                                     np.full(m, height * 0.9)])
+        p.add_segments(np.repeat([[x, y, z]], m, 0), top, 0.02, 0.01)
+
+
+def add_log(p: Primitives, rng: np.random.Generator, x: float, y: float, z0: float,
+            z1_fn) -> None:
+    """A dead log lying on the ground (z1_fn(xy) gives the ground at the far end)."""
+    length = rng.uniform(1.5, 8.0)
+    r = rng.uniform(0.08, 0.35)
+    az = rng.uniform(0, 2 * np.pi)
+    x1, y1 = x + length * np.cos(az), y + length * np.sin(az)
+    z1 = float(z1_fn(np.array([[x1, y1]]))[0])
+    p.add_segments([x, y, z0 + r * 0.7], [x1, y1, z1 + r * 0.7], r, r * 0.8, )
+
+
+def add_rock(p: Primitives, rng: np.random.Generator, x: float, y: float, z: float) -> None:
+    r = rng.uniform(0.2, 1.2) * np.array([1.0, rng.uniform(0.6, 1.0), rng.uniform(0.4, 0.8)])
+    p.add_blobs([x, y, z + r[2] * 0.3], r, rng)

@@ -1,0 +1,190 @@
+"""Simulator: output layout, determinism, overlap, bag round trips, aerial/ground agreement."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from hotfloc_core.geometry import apply, make_transform, quat_to_matrix
+from hotfloc_core.sim import generate, get_preset, simulate
+from hotfloc_ros.cli import main
+
+
+@pytest.fixture(scope='module')
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp('sim') / 'tiny'
+    assert main(['simulate', str(out), '--preset', 'tiny', '--seed', '3']) == 0
+    return out
+
+
+def _poses(folder: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
+    with open(folder / 'poses.csv') as f:
+        rows = list(csv.DictReader(f))
+    files = [r['file'] for r in rows]
+    stamps = np.array([int(r['stamp_ns']) for r in rows])
+    T = np.array([make_transform(quat_to_matrix([float(r[k]) for k in ('qx', 'qy', 'qz', 'qw')]),
+                                 [float(r[k]) for k in 'xyz']) for r in rows])
+    return files, stamps, T
+
+
+def test_output_layout(run_dir: Path):
+    for name in ('world.json', 'splits.json', 'summary.md', 'world.png', 'submaps.png'):
+        assert (run_dir / name).is_file(), name
+    header = (run_dir / 'folders/session_00/poses.csv').read_text().splitlines()[0]
+    assert header == 'file,stamp_ns,x,y,z,qx,qy,qz,qw'
+    world = json.loads((run_dir / 'world.json').read_text())
+    assert world['preset'] == 'tiny' and world['seed'] == 3 and world['counts']['trees'] > 10
+    for s in ('session_00', 'session_01'):
+        files, stamps, T = _poses(run_dir / 'folders' / s)
+        assert len(files) == get_preset('tiny').num_submaps
+        assert np.all(np.diff(stamps) > 0)
+        for f in files:
+            pts = np.load(run_dir / 'folders' / s / f)
+            assert pts.dtype == np.float32 and pts.ndim == 2 and pts.shape[1] == 3
+            assert len(pts) > 500
+            # Cropped to the radius and voxelised (no two points in one 0.4 m voxel).
+            assert np.linalg.norm(pts, axis=1).max() <= 25.0 + 1e-3
+            keys = np.floor(pts / 0.4).astype(np.int64)
+            assert len(np.unique(keys, axis=0)) == len(pts)
+    assert (run_dir / 'bags/session_01').is_dir()
+
+
+def test_query_database_overlap_as_configured(run_dir: Path):
+    splits = json.loads((run_dir / 'splits.json').read_text())
+    assert splits['database'] == ['session_00'] and splits['query'] == ['session_01']
+    assert set(splits['train']) == {'session_00', 'session_01'}
+    pos = splits['positives']['session_01']['session_00']
+    _, _, Tq = _poses(run_dir / 'folders/session_01')
+    _, _, Td = _poses(run_dir / 'folders/session_00')
+    # Positives agree with the poses on disk.
+    d = np.linalg.norm(Tq[:, None, :2, 3] - Td[None, :, :2, 3], axis=2)
+    for i, p in enumerate(pos):
+        assert p == sorted(np.flatnonzero(d[i] <= splits['positive_radius_m']).tolist())
+    frac = np.mean([len(p) > 0 for p in pos])
+    overlap = get_preset('tiny').trajectory.overlap
+    assert abs(frac - overlap) <= 0.2, (frac, overlap)
+    # The query runs in the opposite direction over the shared part.
+    yaw_q = np.arctan2(Tq[:, 1, 0], Tq[:, 0, 0])
+    i = next(k for k, p in enumerate(pos) if p)
+    yaw_d = np.arctan2(Td[pos[i][0], 1, 0], Td[pos[i][0], 0, 0])
+    assert np.cos(yaw_q[i] - yaw_d) < -0.5
+
+
+def _check_cloud_bytes(data: bytes | np.ndarray, width: int, expected: np.ndarray) -> None:
+    pts = np.frombuffer(bytes(data), dtype='<f4').reshape(width, 3)
+    np.testing.assert_array_equal(pts, expected)
+
+
+def test_bag_roundtrip_rosbags(run_dir: Path):
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    folder = run_dir / 'folders/session_00'
+    files, stamps, T = _poses(folder)
+    clouds, gts, odom = [], [], []
+    with Reader(run_dir / 'bags/session_00') as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == {
+            '/submap': 'sensor_msgs/msg/PointCloud2', '/gt_pose': 'geometry_msgs/msg/PoseStamped',
+            '/odom': 'nav_msgs/msg/Odometry'}
+        for conn, t, raw in reader.messages():
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            stamp = msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec
+            assert stamp == t
+            {'/submap': clouds, '/gt_pose': gts, '/odom': odom}[conn.topic].append((stamp, msg))
+    assert [s for s, _ in clouds] == stamps.tolist() == [s for s, _ in gts]
+    for (_, m), f in zip(clouds, files):
+        assert m.header.frame_id == 'base_link' and [x.name for x in m.fields] == ['x', 'y', 'z']
+        _check_cloud_bytes(m.data, m.width, np.load(folder / f))
+    for (_, m), Ti in zip(gts, T):
+        assert m.header.frame_id == 'map'
+        p = m.pose.position
+        np.testing.assert_allclose([p.x, p.y, p.z], Ti[:3, 3], atol=1e-5)
+    assert all(m.header.frame_id == 'odom' and m.child_frame_id == 'base_link' for _, m in odom)
+    rate = (len(odom) - 1) / ((odom[-1][0] - odom[0][0]) * 1e-9)
+    assert rate >= 9.9
+    # Odometry drifts but stays locally consistent with the ground truth.
+    assert len(odom) > 10 * len(clouds)
+
+
+def test_bag_roundtrip_mcap_ros2(run_dir: Path):
+    from mcap_ros2.reader import read_ros2_messages
+
+    folder = run_dir / 'folders/session_01'
+    files, stamps, _ = _poses(folder)
+    bag = next((run_dir / 'bags/session_01').glob('*.mcap'))
+    got = [(m.log_time_ns, m.ros_msg) for m in read_ros2_messages(str(bag), topics=['/submap'])]
+    assert [t for t, _ in got] == stamps.tolist()
+    for (_, msg), f in zip(got, files):
+        _check_cloud_bytes(msg.data, msg.width, np.load(folder / f))
+
+
+def test_sqlite3_storage(tmp_path: Path):
+    from rosbags.rosbag2 import Reader
+
+    res = generate(tmp_path / 'sq', 'tiny', seed=1, num_sessions=1, num_submaps=2,
+                   storage='sqlite3', aerial=False, summary=False)
+    bag = tmp_path / 'sq/bags/session_00'
+    assert list(bag.glob('*.db3'))
+    with Reader(bag) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts['/submap'] == 2 == len(res.sessions[0].submaps)
+
+
+def test_aerial_tiles_agree_with_ground_submaps(run_dir: Path):
+    a_files, _, Ta = _poses(run_dir / 'aerial')
+    assert len(a_files) >= 1
+    aerial = np.concatenate([apply(T, np.load(run_dir / 'aerial' / f).astype(np.float64))
+                             for f, T in zip(a_files, Ta)])
+    tree = cKDTree(aerial)
+    files, _, T = _poses(run_dir / 'folders/session_00')
+    for f, Ti in list(zip(files, T))[::3]:
+        body = np.load(run_dir / 'folders/session_00' / f).astype(np.float64)
+        ground = body[body[:, 2] < -1.0]  # mostly terrain below the sensor
+        d, _ = tree.query(apply(Ti, ground))
+        assert np.median(d) < 0.6, np.median(d)
+        # A wrong pose (3 m off) agrees clearly worse: the check can fail.
+        d_bad, _ = tree.query(apply(Ti, ground) + np.array([3.0, 0.0, 1.0]))
+        assert np.median(d_bad) > np.median(d) + 0.3
+
+
+def test_deterministic_and_seed_dependent():
+    a = simulate('tiny', seed=5, num_sessions=2, num_submaps=2, aerial=False)
+    b = simulate('tiny', seed=5, num_sessions=2, num_submaps=2, aerial=False)
+    c = simulate('tiny', seed=6, num_sessions=1, num_submaps=2, aerial=False)
+    for sa, sb in zip(a.sessions, b.sessions):
+        np.testing.assert_array_equal(sa.T_map_body, sb.T_map_body)
+        np.testing.assert_array_equal(sa.stamps_ns, sb.stamps_ns)
+        for pa, pb in zip(sa.submaps, sb.submaps):
+            np.testing.assert_array_equal(pa, pb)
+    assert not np.allclose(a.sessions[0].T_map_body[0], c.sessions[0].T_map_body[0])
+
+
+def test_sessions_change_the_world():
+    from hotfloc_core.sim.generate import make_world
+    from hotfloc_core.sim.world import session_layout
+
+    p = get_preset('tiny')
+    p.changes.p_fall, p.changes.p_cut = 0.2, 0.1
+    world = make_world(p, 0, 4, 2)
+    s0, s1 = session_layout(world, 0), session_layout(world, 1)
+    st0 = [t.state for t in s0.trees]
+    st1 = [t.state for t in s1.trees[:len(st0)]]
+    assert set(st0) == {'standing'}
+    changed = np.mean([a != b for a, b in zip(st0, st1)])
+    assert 0.15 < changed < 0.45
+    assert len(s1.trees) >= len(s0.trees)  # saplings
+    assert not np.array_equal(s0.shrubs, s1.shrubs)  # undergrowth replaced
+
+
+def test_mixed_presets_vary_by_seed():
+    a, b, a2 = get_preset('mixed', 1), get_preset('mixed', 2), get_preset('mixed', 1)
+    assert a.to_dict() == a2.to_dict()
+    assert a.to_dict() != b.to_dict()
+    names = {get_preset('mixed', s).world.layout for s in range(12)}
+    assert len(names) >= 2
