@@ -240,21 +240,23 @@ class LocaliserNode(Node):
         with self._lock:
             cfg = self.cfg
             loc = self._localiser
-            pending, self._pending = self._pending, set()
         if self._rate_limited(stamp_ns, cfg.node.publish_rate_limit):
             with self._lock:
                 self.counters.dropped_rate_limit += 1
             return
         self._last_stamp_ns = stamp_ns
-        if loc is None:
-            self._report_error(f'no map loaded ({self._map_error})', stamp_ns)
-            return
-        if pending:
-            apply_live_config(loc, cfg, pending)
         t0 = time.perf_counter()
         try:
             submap = item if isinstance(item, Submap) else pointcloud2_to_submap(item)
             decode_ms = (time.perf_counter() - t0) * 1e3
+            if loc is None:
+                self._report_error(f'no map loaded ({self._map_error})', stamp_ns)
+                return
+            with self._lock:
+                pending, self._pending = self._pending, set()
+                cfg = self.cfg
+            if pending:
+                apply_live_config(loc, cfg, pending)
             result = loc.localise(submap)
         except HotflocError as exc:
             self._report_error(f'{type(exc).__name__}: {exc}', stamp_ns)
