@@ -63,10 +63,11 @@ sgv:  # SpectralGV handcrafted re-ranker.
   d_thresh_m: 1.6  # m, range [0.01, 100.0]
   max_points: 1024  # points, range [16, 100000]
   power_iterations: 5  # range [1, 100]
-retrieval:  # RetrievalConfig(top_k: 'int' = 20, index: 'str' = 'flat', ivf_threshold: 'int' = 100000)
+retrieval:  # Global-descriptor search over the map database (faiss inner product).
   top_k: 20  # candidates, range [1, 1000]
   index: flat  # one of flat|ivf
   ivf_threshold: 100000  # entries, range [1000, ]
+  ivf_nprobe: 16  # lists, range [1, 4096]
 accept:  # Gates a registration must pass for the pose to be published.
   max_registrations: 3  # candidates, range [1, 100]
   min_inliers: 12  # correspondences, range [3, 100000]

@@ -134,9 +134,12 @@ class ModelConfig:
 
 @dataclass
 class RetrievalConfig:
+    """Global-descriptor search over the map database (faiss inner product)."""
+
     top_k: int = spec(20, lo=1, hi=1000, unit='candidates')
     index: str = spec('flat', choices=('flat', 'ivf'))
     ivf_threshold: int = spec(100_000, lo=1000, unit='entries')
+    ivf_nprobe: int = spec(16, lo=1, hi=4096, unit='lists')
 
 
 @dataclass

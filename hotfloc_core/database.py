@@ -70,7 +70,8 @@ class MapDatabase:
                     verify: bool = False) -> MapDatabase:
         """Open with the index options of a ``RetrievalConfig`` section."""
         return cls.open(path, expected_fingerprint, verify, index=retrieval_cfg.index,
-                        ivf_threshold=retrieval_cfg.ivf_threshold)
+                        ivf_threshold=retrieval_cfg.ivf_threshold,
+                        nprobe=retrieval_cfg.ivf_nprobe)
 
     def verify(self) -> None:
         """Check the sha256 of every array (reads every byte); MapDatabaseError on mismatch."""
