@@ -24,11 +24,9 @@ from torch import nn
 from hotfloc_core.config import MSGVConfig
 from hotfloc_core.errors import ModelError
 from hotfloc_core.rerank.spectral import (
-    PAD_SIMILARITY,
     consistency_matrix,
     coordinate_subset,
     leading_eigenvector,
-    pad_stack,
     sorted_minmax,
     spectral_score,
 )
@@ -131,7 +129,7 @@ class MSGV(nn.Module):
                candidates: list[list[LevelFeatures]]) -> torch.Tensor:
         """Pre-sigmoid fitness (k,); use with BCEWithLogits for numerically stable training."""
         if not candidates:
-            return torch.zeros(0, device=query[0].xyz.device)
+            return torch.zeros(0, device=query[0].xyz.device if query else 'cpu')
         if len(query) < self.num_levels or any(len(c) < self.num_levels for c in candidates):
             raise ModelError(f'MSGV needs {self.num_levels} levels per cloud')
         # Chunks of candidates keep the (chunk, N, N) intermediates cache-sized: on CPU that is
@@ -160,41 +158,46 @@ class MSGV(nn.Module):
         lam = self.num_correspondences[s]
         mlp = self.feature_mlps[s]
         q_xyz, q_feat = self._capped(query)                                  # (Nq, 3), (Nq, C)
-        capped = [self._capped(c) for c in cands]
-        p_xyz, p_mask = pad_stack([c[0] for c in capped])                    # (k, Np, 3)
-        p_feat, _ = pad_stack([c[1] for c in capped])                        # (k, Np, C)
-        k = p_xyz.shape[0]
-        n_q = q_xyz.shape[0]
-        if n_q == 0:
-            zeros = q_xyz.new_zeros((k, lam))
-            return zeros, q_xyz.new_zeros(k)
-        fq = F.normalize(mlp(q_feat), dim=-1)                                # (Nq, D)
-        fp = F.normalize(mlp(p_feat), dim=-1)                                # (k, Np, D)
-        sim = torch.matmul(fq, fp.transpose(1, 2))                           # (k, Nq, Np)
-        if not bool(p_mask.all()):
-            sim = sim.masked_fill(~p_mask[:, None, :], PAD_SIMILARITY)
-        best_sim, best_j = sim.max(dim=2)                                    # (k, Nq)
-        n_corr = min(lam, n_q)
-        sel = best_sim.topk(n_corr, dim=1).indices                           # (k, n)
-        corr_q = q_xyz[sel]                                                  # (k, n, 3)
-        if self.soft_matching:
-            sim_sel = torch.gather(sim, 1, sel[:, :, None].expand(-1, -1, sim.shape[2]))
-            w = torch.softmax(sim_sel / self.temperature, dim=2)             # (k, n, Np)
-            corr_p = torch.bmm(w, p_xyz)                                     # (k, n, 3)
-            conf = 0.5 * ((w * sim_sel.clamp(min=-1.0)).sum(2) + 1.0)        # (k, n) in [0,1]
-        else:
-            j = torch.gather(best_j, 1, sel)
-            corr_p = torch.gather(p_xyz, 1, j[:, :, None].expand(-1, -1, 3))
-            conf = None
-        valid = p_mask.any(1, keepdim=True).expand(-1, n_corr)               # (k, n)
-        if n_corr < lam:  # pad to the fixed head width with invalid correspondences
-            pad = lam - n_corr
-            corr_q = F.pad(corr_q, (0, 0, 0, pad))
-            corr_p = F.pad(corr_p, (0, 0, 0, pad))
-            conf = F.pad(conf, (0, pad)) if conf is not None else None
-            valid = F.pad(valid, (0, pad), value=False)
+        fq = F.normalize(mlp(q_feat), dim=-1) if len(q_xyz) else None        # (Nq, D)
+        # Matching runs per candidate (no padding, results independent of the batch).
+        matches = [self._match(q_xyz, fq, *self._capped(c), mlp, lam) for c in cands]
+        corr_q = torch.stack([m[0] for m in matches])                       # (k, lam, 3)
+        corr_p = torch.stack([m[1] for m in matches])                       # (k, lam, 3)
+        conf = torch.stack([m[2] for m in matches])                         # (k, lam)
+        valid = torch.stack([m[3] for m in matches])                        # (k, lam) bool
         m = consistency_matrix(corr_q, corr_p, self.sigma_d_m[s], valid)    # (k, lam, lam)
-        if conf is not None:
+        if self.soft_matching:
             m = m * conf[:, :, None] * conf[:, None, :]
         v = leading_eigenvector(m, valid, self.power_iterations)
         return sorted_minmax(v, valid), spectral_score(m, v, valid)
+
+    def _match(self, q_xyz: torch.Tensor, fq: torch.Tensor | None, p_xyz: torch.Tensor,
+               p_feat: torch.Tensor, mlp: nn.Module, lam: int
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Top-lam correspondences of one candidate, padded to lam.
+
+        Returns corr_q (lam, 3) query-frame metres, corr_p (lam, 3) candidate-frame metres
+        (soft: similarity-weighted mean of candidate centroids), conf (lam,) feature confidence
+        in [0, 1] (ones when hard) and valid (lam,) bool.
+        """
+        n_corr = min(lam, len(q_xyz)) if len(p_xyz) else 0
+        valid = torch.arange(lam, device=q_xyz.device) < n_corr
+        if n_corr == 0:
+            zeros = q_xyz.new_zeros((lam, 3))
+            return zeros, zeros, q_xyz.new_zeros(lam), valid
+        fp = F.normalize(mlp(p_feat), dim=-1)                                # (Np, D)
+        sim = fq @ fp.t()                                                    # (Nq, Np)
+        best_sim, best_j = sim.max(dim=1)                                    # (Nq,)
+        sel = best_sim.topk(n_corr).indices                                  # (n,)
+        corr_q = q_xyz[sel]
+        if self.soft_matching:
+            sim_sel = sim[sel]                                               # (n, Np)
+            w = torch.softmax(sim_sel / self.temperature, dim=1)
+            corr_p = w @ p_xyz                                               # (n, 3)
+            conf = 0.5 * ((w * sim_sel).sum(1) + 1.0)                        # (n,) in [0, 1]
+        else:
+            corr_p = p_xyz[best_j[sel]]
+            conf = q_xyz.new_ones(n_corr)
+        pad = lam - n_corr
+        return (F.pad(corr_q, (0, 0, 0, pad)), F.pad(corr_p, (0, 0, 0, pad)),
+                F.pad(conf, (0, pad)), valid)

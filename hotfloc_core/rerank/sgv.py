@@ -20,11 +20,9 @@ from hotfloc_core.config import SGVConfig
 from hotfloc_core.errors import ConfigError
 from hotfloc_core.rerank.base import _check_lengths, order_by_score
 from hotfloc_core.rerank.spectral import (
-    PAD_SIMILARITY,
     consistency_matrix,
     coordinate_subset,
     leading_eigenvector,
-    pad_stack,
     spectral_score,
 )
 from hotfloc_core.types import LevelFeatures
@@ -32,27 +30,34 @@ from hotfloc_core.types import LevelFeatures
 log = logging.getLogger(__name__)
 
 
-def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor, p_xyz: torch.Tensor,
-                p_feat: torch.Tensor, p_mask: torch.Tensor, d_thresh_m: float,
-                power_iterations: int) -> torch.Tensor:
-    """Spectral fitness (B,) of B candidates against one query.
+def nearest_feature_matches(q_feat: torch.Tensor, p_feat: torch.Tensor) -> torch.Tensor:
+    """Index (n,) int64 of each query octant's nearest candidate octant by cosine similarity.
 
-    q_xyz (n, 3) metres query frame, q_feat (n, C); p_xyz (B, N, 3) metres candidate frame,
-    p_feat (B, N, C), p_mask (B, N) bool (False = padding).
+    q_feat (n, C), p_feat (N, C) with N >= 1; features are L2-normalised per point.
     """
-    b = p_xyz.shape[0]
-    if q_xyz.shape[0] == 0:
-        return q_xyz.new_zeros(b)
-    fq = F.normalize(q_feat, dim=-1)
-    fp = F.normalize(p_feat, dim=-1)
-    sim = torch.matmul(fq, fp.transpose(1, 2))                                # (B, n, N)
-    if not bool(p_mask.all()):
-        sim = sim.masked_fill(~p_mask[:, None, :], PAD_SIMILARITY)
-    j = sim.argmax(dim=2)                                                     # (B, n)
-    corr_p = torch.gather(p_xyz, 1, j[:, :, None].expand(-1, -1, 3))         # (B, n, 3)
-    corr_q = q_xyz[None].expand(b, -1, -1)
-    valid = p_mask.any(1, keepdim=True).expand(-1, q_xyz.shape[0])
-    m = consistency_matrix(corr_q, corr_p, d_thresh_m, valid)
+    sim = F.normalize(q_feat, dim=-1) @ F.normalize(p_feat, dim=-1).t()      # (n, N)
+    return sim.argmax(dim=1)
+
+
+def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
+                candidates: list[tuple[torch.Tensor, torch.Tensor]], d_thresh_m: float,
+                power_iterations: int) -> torch.Tensor:
+    """Spectral fitness (B,) in [0, 1] of B candidates against one query.
+
+    q_xyz (n, 3) metres query frame, q_feat (n, C); candidates: B pairs (xyz (N_b, 3) metres
+    candidate frame, feats (N_b, C)). An empty query or candidate scores 0.
+    """
+    n = int(q_xyz.shape[0])
+    if n == 0 or not candidates:
+        return q_xyz.new_zeros(len(candidates))
+    corr_p = q_xyz.new_zeros((len(candidates), n, 3))                         # (B, n, 3)
+    valid = torch.zeros((len(candidates), n), dtype=torch.bool, device=q_xyz.device)
+    for b, (p_xyz, p_feat) in enumerate(candidates):
+        if len(p_xyz):
+            corr_p[b] = p_xyz[nearest_feature_matches(q_feat, p_feat)]
+            valid[b] = True
+    corr_q = q_xyz[None].expand(len(candidates), -1, -1)
+    m = consistency_matrix(corr_q, corr_p, d_thresh_m, valid)                # (B, n, n)
     v = leading_eigenvector(m, valid, power_iterations)
     return spectral_score(m, v, valid)
 
@@ -92,11 +97,8 @@ class SGVReranker:
         out = []
         with torch.no_grad():
             for i in range(0, len(capped), self.candidate_chunk):
-                part = capped[i:i + self.candidate_chunk]
-                p_xyz, p_mask = pad_stack([c[0] for c in part])
-                p_feat, _ = pad_stack([c[1] for c in part])
-                out.append(sgv_fitness(q_xyz, q_feat, p_xyz, p_feat, p_mask, self.d_thresh_m,
-                                       self.power_iterations))
+                out.append(sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
+                                       self.d_thresh_m, self.power_iterations))
         return torch.cat(out) if out else torch.zeros(0)
 
     def rerank(self, query_levels: list[LevelFeatures],

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import torch
 
-# Padded similarity value: far below any cosine similarity, finite so softmax never sees NaN.
-PAD_SIMILARITY = -1e4
-
 
 def coordinate_subset(xyz: torch.Tensor, cap: int) -> torch.Tensor:
     """Indices (min(N, cap),) int64 of a deterministic, order-independent subset of points.
@@ -29,19 +26,6 @@ def coordinate_subset(xyz: torch.Tensor, cap: int) -> torch.Tensor:
     h = h ^ (h >> 15)
     keep = torch.argsort(h, stable=True)[:cap]
     return torch.sort(keep).values
-
-
-def pad_stack(tensors: list[torch.Tensor], length: int | None = None
-              ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stack (N_b, C) tensors into (B, N, C) zero-padded plus a (B, N) bool validity mask."""
-    n = max([int(t.shape[0]) for t in tensors] + [length or 0, 1])
-    first = tensors[0]
-    out = first.new_zeros((len(tensors), n, first.shape[1]))
-    mask = torch.zeros((len(tensors), n), dtype=torch.bool, device=first.device)
-    for b, t in enumerate(tensors):
-        out[b, :t.shape[0]] = t
-        mask[b, :t.shape[0]] = True
-    return out, mask
 
 
 def pairwise_distance(x: torch.Tensor) -> torch.Tensor:
@@ -84,17 +68,19 @@ def spectral_score(m: torch.Tensor, v: torch.Tensor, valid: torch.Tensor) -> tor
     return vmv / valid.sum(1).clamp(min=1).to(m.dtype)
 
 
-def sorted_minmax(v: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def sorted_minmax(v: torch.Tensor, valid: torch.Tensor, min_spread: float = 0.05) -> torch.Tensor:
     """v (B, n) sorted descending over valid entries and min-max normalised to [0, 1].
 
+    v_hat = 1 - (v_max - v) / max(v_max - v_min, min_spread * v_max): exactly min-max when the
+    entries spread by more than ``min_spread`` of the maximum; a (nearly) flat eigenvector, i.e.
+    every correspondence in the main cluster, maps to ~1 instead of amplified rounding noise.
     Invalid entries are moved to the end and set to 0. Differentiable (sort is a gather).
     """
     keyed = torch.where(valid, v, torch.full_like(v, -1.0))
     v_sorted, order = torch.sort(keyed, dim=1, descending=True)
     valid_sorted = torch.gather(valid, 1, order)
     vmax = v_sorted[:, :1]
-    vmin = torch.where(valid_sorted, v_sorted, torch.full_like(v, float('inf'))).amin(
-        1, keepdim=True)
-    vmin = torch.where(torch.isfinite(vmin), vmin, torch.zeros_like(vmin))
-    out = (v_sorted - vmin) / (vmax - vmin + 1e-8)
+    vmin = torch.where(valid_sorted, v_sorted, vmax).amin(1, keepdim=True)
+    spread = torch.maximum(vmax - vmin, min_spread * vmax).clamp(min=1e-12)
+    out = 1.0 - (vmax - v_sorted) / spread
     return out * valid_sorted.to(v.dtype)

@@ -1,0 +1,155 @@
+"""MSGV: ranking with fixed identity weights, invariances, batching, gradients, config factory."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from rerank_fakes import (
+    FEAT_DIMS,
+    make_level,
+    negative_of,
+    permuted,
+    positive_of,
+    random_levels,
+    rigid,
+)
+
+from hotfloc_core.config import HotflocConfig, MSGVConfig
+from hotfloc_core.errors import ConfigError, ModelError
+from hotfloc_core.model.msgv import MSGV
+
+LAMBDAS = [64, 32, 16]
+SIGMAS = [2.0, 2.0, 2.0]
+
+
+def small_msgv(soft: bool, seed: int = 0, cap: int = 1024, chunk: int = 4) -> MSGV:
+    torch.manual_seed(seed)
+    return MSGV(list(FEAT_DIMS), LAMBDAS, SIGMAS, feat_dim=16, max_points_per_level=cap,
+                soft_matching=soft, temperature=0.1, candidate_chunk=chunk)
+
+
+def scene(seed: int, n_neg: int = 3):
+    gen = torch.Generator().manual_seed(seed)
+    query = random_levels(gen)
+    pos = positive_of(query, gen, rigid(0.7, (4.0, -3.0, 0.5)))
+    negs = [negative_of(query, gen) for _ in range(n_neg)]
+    return gen, query, pos, negs
+
+
+@pytest.mark.parametrize('soft', [False, True])
+def test_fixed_identity_ranks_consistent_candidate_first(soft):
+    msgv = MSGV.fixed_identity(LAMBDAS, SIGMAS, soft_matching=soft, temperature=0.05)
+    for seed in range(3):
+        _, query, pos, negs = scene(seed)
+        beta = msgv(query, negs[:1] + [pos] + negs[1:])
+        assert beta.shape == (4,)
+        assert int(beta.argmax()) == 1, beta
+        assert float(beta[1]) > 0.8 and float(beta[[0, 2, 3]].max()) < 0.6, beta
+
+
+def test_fixed_identity_score_falls_with_clutter():
+    msgv = MSGV.fixed_identity(LAMBDAS, SIGMAS)
+    gen = torch.Generator().manual_seed(5)
+    query = random_levels(gen)
+    T = rigid(-1.2, (2.0, 1.0, 0.0))
+    cands = [positive_of(query, gen, T, clutter=c, feat_noise=0.5) for c in (0.1, 0.6, 0.95)]
+    beta = msgv(query, cands)
+    assert beta[0] > beta[1] > beta[2], beta
+
+
+@pytest.mark.parametrize('soft', [False, True])
+def test_output_is_fitness_in_unit_interval(soft):
+    _, query, pos, negs = scene(1)
+    beta = small_msgv(soft)(query, [pos] + negs)
+    assert beta.shape == (4,) and beta.dtype == torch.float32
+    assert bool(((beta > 0) & (beta < 1)).all())
+
+
+@pytest.mark.parametrize('soft', [False, True])
+def test_permuting_points_leaves_scores_unchanged(soft):
+    # cap below the level sizes, so the capped subset must not depend on the point order
+    msgv = small_msgv(soft, cap=100)
+    gen, query, pos, negs = scene(2)
+    cands = [pos] + negs
+    ref = msgv(query, cands)
+    shuffled = msgv(permuted(query, gen), [permuted(c, gen) for c in cands])
+    assert torch.allclose(ref, shuffled, atol=1e-5)
+    fixed = MSGV.fixed_identity(LAMBDAS, SIGMAS, max_points_per_level=100, soft_matching=soft)
+    assert torch.allclose(fixed(query, cands),
+                          fixed(permuted(query, gen), [permuted(c, gen) for c in cands]),
+                          atol=1e-5)
+
+
+@pytest.mark.parametrize('soft', [False, True])
+def test_batched_equals_one_by_one_with_ragged_candidates(soft):
+    gen, query, pos, negs = scene(3, n_neg=4)
+    # ragged sizes: drop a different number of octants per candidate (padding in the batch)
+    cands = []
+    for i, c in enumerate([pos] + negs):
+        cands.append([make_level(lv.xyz[: len(lv) - 7 * i], lv.feats[: len(lv) - 7 * i])
+                      for lv in c])
+    msgv = small_msgv(soft, chunk=3)
+    batched = msgv(query, cands)
+    single = torch.cat([msgv(query, [c]) for c in cands])
+    assert torch.allclose(batched, single, atol=1e-5)
+    msgv.candidate_chunk = 100
+    assert torch.allclose(msgv(query, cands), batched, atol=1e-5)
+
+
+def _bce_grads(msgv: MSGV) -> tuple[list, list]:
+    _, query, pos, negs = scene(4, n_neg=1)
+    logits = msgv.logits(query, [pos, negs[0]])
+    F.binary_cross_entropy_with_logits(logits, torch.tensor([1.0, 0.0])).backward()
+    feat = [p.grad for p in msgv.feature_mlps.parameters()]
+    head = [p.grad for p in msgv.head.parameters()]
+    return feat, head
+
+
+def test_soft_matching_trains_feature_mlps():
+    feat, head = _bce_grads(small_msgv(True))
+    assert all(g is not None and bool(torch.isfinite(g).all()) for g in feat + head)
+    assert sum(float(g.abs().sum()) for g in feat) > 0
+    assert sum(float(g.abs().sum()) for g in head) > 0
+
+
+def test_hard_matching_trains_only_the_head():
+    feat, head = _bce_grads(small_msgv(False))
+    assert all(g is None or float(g.abs().sum()) == 0 for g in feat)
+    assert sum(float(g.abs().sum()) for g in head) > 0
+
+
+def test_sigmoid_of_logits_is_forward():
+    _, query, pos, negs = scene(6)
+    msgv = small_msgv(True)
+    assert torch.allclose(torch.sigmoid(msgv.logits(query, [pos] + negs)),
+                          msgv(query, [pos] + negs))
+
+
+def test_fewer_points_than_correspondences_and_empty_candidate():
+    gen = torch.Generator().manual_seed(7)
+    query = random_levels(gen, sizes=(40, 20, 5))
+    pos = positive_of(query, gen, rigid(0.3, (1.0, 0.0, 0.0)), clutter=0.0)
+    empty = [make_level(torch.zeros(0, 3), torch.zeros(0, d)) for d in FEAT_DIMS]
+    beta = small_msgv(True)(query, [pos, empty])
+    assert bool(torch.isfinite(beta).all()) and beta.shape == (2,)
+    fixed = MSGV.fixed_identity(LAMBDAS, SIGMAS)(query, [pos, empty])
+    assert float(fixed[0]) > 0.8 and float(fixed[1]) < 1e-3
+
+
+def test_from_config_defaults_and_errors():
+    cfg = HotflocConfig().model.msgv
+    msgv = MSGV.from_config(cfg, [64, 128, 64])
+    assert msgv.num_correspondences == cfg.num_correspondences
+    assert msgv.soft_matching == cfg.soft_matching
+    head_in = msgv.head.mlp[0].in_features
+    assert head_in == sum(cfg.num_correspondences) + len(cfg.num_correspondences)
+    with pytest.raises(ModelError):
+        MSGV.from_config(cfg, [64, 128])
+    with pytest.raises(ConfigError, match='sigma_d_m'):
+        from hotfloc_core.config_base import from_dict
+        from_dict(MSGVConfig, {'sigma_d_m': [5.0]}, 'model.msgv')
+    gen = torch.Generator().manual_seed(0)
+    with pytest.raises(ModelError, match='levels'):
+        msgv(random_levels(gen)[:2], [random_levels(gen)])
+    assert msgv(random_levels(gen), []).shape == (0,)

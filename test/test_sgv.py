@@ -1,0 +1,69 @@
+"""SpectralGV: a rigidly consistent candidate wins, invariances, batching, config errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from rerank_fakes import make_level, negative_of, permuted, positive_of, random_levels, rigid
+
+from hotfloc_core.config import SGVConfig
+from hotfloc_core.errors import ConfigError
+from hotfloc_core.rerank import SGVReranker
+
+
+def scene(seed: int, n_neg: int = 4):
+    gen = torch.Generator().manual_seed(seed)
+    query = random_levels(gen)
+    pos = positive_of(query, gen, rigid(2.5, (-6.0, 3.0, 1.0)))
+    return gen, query, pos, [negative_of(query, gen) for _ in range(n_neg)]
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_consistent_candidate_ranked_first(seed):
+    _, query, pos, negs = scene(seed)
+    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024)
+    cands = negs[:2] + [pos] + negs[2:]
+    retrieval = np.linspace(0.9, 0.5, len(cands))     # retrieval prefers the negatives
+    order, scores = sgv.rerank(query, cands, retrieval)
+    assert order.dtype == np.int64 and scores.dtype == np.float64
+    assert order[0] == 2
+    assert np.all((scores >= 0) & (scores <= 1))
+    # 30 % clutter: about 70 % of the correspondences are inliers
+    assert scores[2] > 0.4 and np.delete(scores, 2).max() < 0.2, scores
+    assert np.all(np.diff(scores[order]) <= 0)
+
+
+def test_coarser_level_also_separates():
+    _, query, pos, negs = scene(3)
+    scores = SGVReranker(level=2, d_thresh_m=1.0).scores(query, [pos] + negs)
+    assert int(scores.argmax()) == 0
+
+
+def test_permutation_and_cap_invariance():
+    gen, query, pos, negs = scene(4)
+    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=150)   # below the 300 octants
+    cands = [pos] + negs
+    ref = sgv.scores(query, cands)
+    shuffled = sgv.scores(permuted(query, gen), [permuted(c, gen) for c in cands])
+    assert torch.allclose(ref, shuffled, atol=1e-6)
+
+
+def test_batched_equals_one_by_one_and_empty_candidate():
+    _, query, pos, negs = scene(5)
+    empty = [make_level(torch.zeros(0, 3), torch.zeros(0, lv.feats.shape[1])) for lv in pos]
+    cands = [pos, empty] + negs
+    sgv = SGVReranker(d_thresh_m=1.0)
+    sgv.candidate_chunk = 3
+    batched = sgv.scores(query, cands)
+    single = torch.cat([sgv.scores(query, [c]) for c in cands])
+    assert torch.allclose(batched, single, atol=1e-6)
+    assert float(batched[1]) == 0.0
+
+
+def test_from_config_and_bad_level():
+    sgv = SGVReranker.from_config(SGVConfig(level=1, d_thresh_m=2.0, max_points=64))
+    assert (sgv.level, sgv.d_thresh_m, sgv.max_points) == (1, 2.0, 64)
+    _, query, pos, _ = scene(6, n_neg=0)
+    with pytest.raises(ConfigError, match='sgv.level'):
+        SGVReranker(level=5).rerank(query, [pos], np.ones(1))
