@@ -23,6 +23,7 @@ from torch import Tensor
 from hotfloc_core.errors import InputError
 
 CUBE_MARGIN = 0.999  # normalised points lie in [-0.999, 0.999]
+DENSE_LOOKUP_MAX_CELLS = 1 << 22  # neighbour search uses a dense key table up to this size
 
 # Neighbour offsets of the 3x3x3 stencil, slot = 9 (dx + 1) + 3 (dy + 1) + (dz + 1).
 OFFSETS_27 = torch.tensor([[dx, dy, dz] for dx in (-1, 0, 1) for dy in (-1, 0, 1)
@@ -222,31 +223,71 @@ def build_octree(clouds: list[Tensor], max_depth: int, min_depth: int = 1,
     return Octree(levels, points_norm, point_batch, shift, scale, len(clouds), coordinates)
 
 
+def _axis_mask(axis: int, depth: int) -> int:
+    """Bits of one axis (0 = x, 1 = y, 2 = z) in a depth-``depth`` Morton key."""
+    return sum(1 << (3 * b + 2 - axis) for b in range(depth))
+
+
 def neighbour_table(level: OctreeLevel, taps: int = 27) -> Tensor:
-    """(K, taps) int64 index of each stencil neighbour (OFFSETS_27 / _7 order); K if empty."""
-    offsets = {27: OFFSETS_27, 7: OFFSETS_7}[taps].to(level.keys.device)
-    res = 2 ** level.depth
-    cells = level.cells
-    nb = cells[:, None, :] + offsets[None]  # (K, taps, 3)
-    inside = ((nb >= 0) & (nb < res)).all(-1)
-    nb_keys = level.batch[:, None] * (8 ** level.depth) + morton_encode(
-        nb.clamp(0, res - 1).reshape(-1, 3)).view(nb.shape[:2])
-    pos = torch.searchsorted(level.keys, nb_keys).clamp_(max=len(level) - 1)
-    found = inside & (level.keys[pos] == nb_keys)
-    return torch.where(found, pos, torch.full_like(pos, len(level)))
+    """(K, taps) int64 index of each stencil neighbour (OFFSETS_27 / _7 order); K if empty.
+
+    Neighbour keys come from dilated-integer arithmetic on the Morton bits (+-1 per axis),
+    then a binary search in the sorted keys of the level.
+    """
+    offsets = {27: OFFSETS_27, 7: OFFSETS_7}[taps].tolist()
+    d = level.depth
+    K = len(level)
+    cube = 8 ** d
+    morton = level.keys % cube
+    base = level.keys - morton  # batch * 8**d
+    cells = morton_decode(morton)
+    res = 2 ** d
+    variants, inside = [], []  # per axis: bits for offset -1, 0, +1 and their validity
+    for axis in range(3):
+        mask = _axis_mask(axis, d)
+        unit = 1 << (2 - axis)
+        bits = morton & mask
+        minus = (bits - unit) & mask
+        plus = ((bits | ~mask) + unit) & mask
+        variants.append((minus, bits, plus))
+        c = cells[:, axis]
+        inside.append((c > 0, None, c < res - 1))
+    nb_keys, nb_inside = [], []
+    for dx, dy, dz in offsets:
+        key = variants[0][dx + 1] | variants[1][dy + 1] | variants[2][dz + 1]
+        ok = None
+        for axis, o in enumerate((dx, dy, dz)):
+            if o:
+                flag = inside[axis][o + 1]
+                ok = flag if ok is None else ok & flag
+        nb_keys.append(base + key)
+        nb_inside.append(ok if ok is not None else torch.ones_like(morton, dtype=torch.bool))
+    nb_keys = torch.stack(nb_keys, 1)  # (K, taps)
+    nb_inside = torch.stack(nb_inside, 1)
+    num_cells = (int(level.batch[-1]) + 1) * cube if K else 0
+    if num_cells <= DENSE_LOOKUP_MAX_CELLS:
+        # Dense key -> index table: one direct lookup per neighbour.
+        table = torch.full((num_cells + 1,), K, dtype=torch.long, device=level.keys.device)
+        table[level.keys] = torch.arange(K, device=level.keys.device)
+        idx = table[torch.where(nb_inside, nb_keys, torch.full_like(nb_keys, num_cells))]
+        return idx
+    pos = torch.searchsorted(level.keys, nb_keys).clamp_(max=K - 1)
+    found = nb_inside & (level.keys[pos] == nb_keys)
+    return torch.where(found, pos, torch.full_like(pos, K))
 
 
 @dataclass
-class WindowPartition:
-    """Fixed-size attention windows over one octree level; each window holds one cloud only.
+class LevelLayout:
+    """Padded window layout of one octree level; each window holds tokens of one cloud only.
 
-    Every cloud's token list (Morton order) is padded at its tail to a multiple of
-    ``size * dilation``; a dilated window takes every ``dilation``-th token of a block of
-    ``size * dilation`` consecutive tokens.
+    The backbone keeps a level's features as (P, C) rows, P = num_windows * size: every cloud's
+    tokens (Morton order) followed by padding up to a multiple of ``size * dilation`` (the
+    dilation block). Window w = rows [w * size, (w + 1) * size), so undilated windows are a free
+    ``view``; a dilated window takes every ``dilation``-th row of a block. The last row is
+    always padding (a "sink" row that stands for empty neighbours).
 
-    slot: (K,) int64 flat position ``window * size + j`` of each token.
-    valid: (W, size) bool, True where a slot holds a real token.
-    window_batch: (W,) int64 cloud of each window.
+    slot: (K,) int64 padded row of each real token (level order).
+    valid: (P,) bool, True on real-token rows. window_batch: (W,) int64 cloud of each window.
     """
 
     slot: Tensor
@@ -256,47 +297,85 @@ class WindowPartition:
     dilation: int
 
     @property
-    def num_windows(self) -> int:
+    def num_rows(self) -> int:
         return int(self.valid.shape[0])
 
-    def to_windows(self, x: Tensor) -> Tensor:
-        """(K, C) tokens -> (W, size, C) with zeros in padded slots."""
-        out = x.new_zeros(self.num_windows * self.size, x.shape[1])
-        return out.index_copy(0, self.slot, x).view(self.num_windows, self.size, x.shape[1])
+    @property
+    def num_windows(self) -> int:
+        return self.num_rows // self.size
 
-    def from_windows(self, xw: Tensor) -> Tensor:
-        """(W, size, C) -> (K, C) real tokens in level order."""
-        return xw.reshape(-1, xw.shape[-1]).index_select(0, self.slot)
+    @property
+    def sink(self) -> int:
+        return self.num_rows - 1
 
-    def attention_mask(self, extra_tokens: int = 0) -> Tensor:
-        """(W, 1, 1, extra + size) bool key mask for SDPA; never all-False in a window.
+    def scatter(self, x: Tensor) -> Tensor:
+        """(K, C) level-order rows -> (P, C) padded rows (zeros in padding)."""
+        return x.new_zeros(self.num_rows, x.shape[1]).index_copy(0, self.slot, x)
+
+    def gather(self, x: Tensor) -> Tensor:
+        """(P, C) padded rows -> (K, C) real rows in level order."""
+        return x.index_select(0, self.slot)
+
+    def windows(self, x: Tensor, dilated: bool = False) -> Tensor:
+        """(P, C) -> (W, size, C); ``dilated`` uses the dilated partition (a copy)."""
+        C = x.shape[-1]
+        if not dilated or self.dilation == 1:
+            return x.view(self.num_windows, self.size, C)
+        d = self.dilation
+        return x.view(-1, self.size, d, C).transpose(1, 2).reshape(-1, self.size, C)
+
+    def unwindows(self, xw: Tensor, dilated: bool = False) -> Tensor:
+        """Inverse of ``windows``: (W, size, C) -> (P, C)."""
+        C = xw.shape[-1]
+        if not dilated or self.dilation == 1:
+            return xw.reshape(self.num_rows, C)
+        d = self.dilation
+        return xw.view(-1, d, self.size, C).transpose(1, 2).reshape(self.num_rows, C)
+
+    def window_valid(self, dilated: bool = False) -> Tensor:
+        """(W, size) bool validity of each window slot."""
+        return self.windows(self.valid[:, None], dilated)[..., 0]
+
+    def attention_mask(self, dilated: bool = False, extra_tokens: int = 0) -> Tensor:
+        """(W, 1, 1, extra + size) bool SDPA key mask; no window is fully masked.
 
         ``extra_tokens`` always-valid tokens (relay tokens) are assumed prepended.
         """
-        valid = self.valid.clone()
+        valid = self.window_valid(dilated).clone()
         if extra_tokens == 0:
-            valid[:, 0] |= ~valid.any(1)  # empty windows attend to one zero padding token
+            valid[:, 0] |= ~valid.any(1)  # empty windows attend to one padding token
         else:
             valid = torch.cat([valid.new_ones(valid.shape[0], extra_tokens), valid], 1)
         return valid[:, None, None, :]
 
+    def padded_neighbours(self, neighbours: Tensor) -> Tensor:
+        """(taps, P) int64 padded-row neighbour table from a (K, taps) token table (K = empty).
 
-def window_partition(batch: Tensor, batch_size: int, size: int, dilation: int = 1
-                     ) -> WindowPartition:
-    """Window partition of tokens sorted batch-major (``batch`` (K,) int64, non-decreasing)."""
+        Empty neighbours and padding rows point at the sink row.
+        """
+        K, taps = neighbours.shape
+        slot_ext = torch.cat([self.slot, self.slot.new_full((1,), self.sink)])
+        table = self.slot.new_full((self.num_rows, taps), self.sink)
+        table[self.slot] = slot_ext[neighbours]
+        return table.t().contiguous()
+
+
+def level_layout(batch: Tensor, batch_size: int, size: int, dilation: int = 1) -> LevelLayout:
+    """Layout of tokens sorted batch-major (``batch`` (K,) int64 non-decreasing), see LevelLayout.
+
+    Every cloud is padded to a multiple of ``size * dilation``; if that leaves no padding at
+    all, one extra all-padding block is appended for the sink row.
+    """
     block = size * dilation
     counts = torch.bincount(batch, minlength=batch_size)
     padded = (counts + block - 1) // block * block
+    if int(padded.sum()) == batch.shape[0]:
+        padded[-1] += block
     start = torch.cumsum(counts, 0) - counts
     pstart = torch.cumsum(padded, 0) - padded
-    rank = torch.arange(batch.shape[0], device=batch.device) - start[batch]
-    pos = pstart[batch] + rank  # position in the padded sequence
-    blk, within = pos // block, pos % block
-    window = blk * dilation + within % dilation
-    slot = window * size + within // dilation
-    total_windows = int(padded.sum()) // size
-    valid = torch.zeros(total_windows * size, dtype=torch.bool, device=batch.device)
+    slot = pstart[batch] + torch.arange(batch.shape[0], device=batch.device) - start[batch]
+    valid = torch.zeros(int(padded.sum()), dtype=torch.bool, device=batch.device)
     valid[slot] = True
     window_batch = torch.repeat_interleave(
         torch.arange(batch_size, device=batch.device), padded // size)
-    return WindowPartition(slot, valid.view(total_windows, size), window_batch, size, dilation)
+    return LevelLayout(slot, valid, window_batch, size, dilation)

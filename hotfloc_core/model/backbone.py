@@ -28,13 +28,7 @@ from hotfloc_core.model.layers import (
     TransformerBlock,
     init_linear,
 )
-from hotfloc_core.octree import (
-    Octree,
-    OctreeLevel,
-    WindowPartition,
-    build_octree,
-    window_partition,
-)
+from hotfloc_core.octree import LevelLayout, Octree, OctreeLevel, build_octree, level_layout
 
 
 @dataclass
@@ -59,7 +53,10 @@ class PointStem(nn.Module):
         self.downs = nn.ModuleList(OctreeDownsample(widths[i], widths[i + 1], bias=False, act=True)
                                    for i in range(stem_down))
 
-    def forward(self, octree: Octree) -> Tensor:
+    def forward(self, octree: Octree, depth_out: int, target: Tensor, num_out: int) -> Tensor:
+        """Features of the depth ``depth_out`` octants, written to rows ``target // 8`` of a
+        (num_out, C) output (``target`` = output row * 8 + child slot of each octant at
+        depth_out + 1, see OctreeDownsample)."""
         finest = octree.levels[octree.max_depth]
         cell_units = 2 ** (finest.depth - 1)
         local = (octree.points_norm - finest.centroid_norm[finest.point_index]) * cell_units
@@ -69,18 +66,22 @@ class PointStem(nn.Module):
                                                                 include_self=False)
         x = self.pool_norm(x)
         depth = finest.depth
-        for down in self.downs:
+        for i, down in enumerate(self.downs):
             lv = octree.levels[depth]
-            x = down(x, lv.parent, lv.child_slot, len(octree.levels[depth - 1]))
+            last = i == len(self.downs) - 1
+            tgt = target if last else lv.parent * 8 + lv.child_slot
+            x = down(x, tgt, num_out if last else len(octree.levels[depth - 1]))
             depth -= 1
+        if not self.downs:  # stem_down = 0: the finest octants are the output octants
+            x = x.new_zeros(num_out, x.shape[1]).index_copy(0, target // 8, x)
         return x
 
 
-def window_stats(part: WindowPartition, pos: Tensor) -> Tensor:
-    """(W, 9) ADaPE input: mean (3) and unbiased covariance upper triangle (6) of ``pos`` (K, 3)
-    per window (zeros where a window has fewer than 2 tokens)."""
-    pw = part.to_windows(pos)  # (W, T, 3), zeros in padding
-    valid = part.valid.unsqueeze(-1).to(pos.dtype)
+def window_stats(layout: LevelLayout, pos: Tensor) -> Tensor:
+    """(W, 9) ADaPE input: mean (3) and unbiased covariance upper triangle (6) of the token
+    positions ``pos`` (K, 3) per window (zeros where a window has fewer than 2 tokens)."""
+    pw = layout.windows(layout.scatter(pos))  # (W, T, 3), zeros in padding
+    valid = layout.window_valid().unsqueeze(-1).to(pos.dtype)
     n = valid.sum(1).clamp(min=1)  # (W, 1)
     mean = pw.sum(1) / n
     d = (pw - mean[:, None]) * valid
@@ -90,8 +91,12 @@ def window_stats(part: WindowPartition, pos: Tensor) -> Tensor:
     return torch.cat([mean, cov], 1)
 
 
-def dense_layout(batch: Tensor, batch_size: int) -> WindowPartition:
-    """One 'window' per cloud holding all rows of that cloud (rows need not be sorted)."""
+def dense_layout(batch: Tensor, batch_size: int) -> tuple[Tensor, Tensor, int]:
+    """Rows of any order -> one padded row block per cloud.
+
+    Returns slot (R,) int64 row in a (batch_size * size) layout, valid (batch_size, size) bool,
+    and size (the largest count).
+    """
     order = torch.argsort(batch, stable=True)
     counts = torch.bincount(batch, minlength=batch_size)
     size = int(counts.max())
@@ -102,8 +107,7 @@ def dense_layout(batch: Tensor, batch_size: int) -> WindowPartition:
     slot[order] = sorted_batch * size + rank
     valid = torch.zeros(batch_size * size, dtype=torch.bool, device=batch.device)
     valid[slot] = True
-    return WindowPartition(slot, valid.view(batch_size, size),
-                           torch.arange(batch_size, device=batch.device), size, 1)
+    return slot, valid.view(batch_size, size), size
 
 
 class HOTFormerBackbone(nn.Module):
@@ -115,7 +119,7 @@ class HOTFormerBackbone(nn.Module):
     def __init__(self, channels: list[int], num_heads: list[int], num_blocks: list[int],
                  octree_depth: int = 6, stem_down: int = 1, patch_size: int = 32,
                  dilation: int = 4, mlp_ratio: float = 2.0, drop_path: float = 0.1,
-                 coordinates: str = 'cartesian', cpe_taps: int = 27) -> None:
+                 coordinates: str = 'cartesian', cpe_taps: int = 7) -> None:
         super().__init__()
         if len(channels) < 2 or len(num_heads) != len(channels) or len(num_blocks) != 2:
             raise ConfigError('backbone: need >= 2 channels entries, one head count per entry '
@@ -171,7 +175,7 @@ class HOTFormerBackbone(nn.Module):
         """From a ``BackboneConfig``."""
         return cls(list(cfg.channels), list(cfg.num_heads), list(cfg.num_blocks),
                    cfg.octree_depth, cfg.stem_down, cfg.patch_size, cfg.dilation, cfg.mlp_ratio,
-                   cfg.drop_path, cfg.coordinates, getattr(cfg, 'cpe_taps', 27))
+                   cfg.drop_path, cfg.coordinates, cfg.cpe_taps)
 
     @property
     def level_depths(self) -> list[int]:
@@ -184,63 +188,76 @@ class HOTFormerBackbone(nn.Module):
         octree = self.build_octree(clouds)
         B = octree.batch_size
         levels = [octree.levels[d] for d in self.level_depths]
-        x = self.stem(octree)
-        x = self._level0(x, octree, levels[0], B)
-        feats = [x]
+        layouts = [level_layout(levels[0].batch, B, self.patch_size, self.dilation)]
+        layouts += [level_layout(lv.batch, B, self.patch_size, 1) for lv in levels[1:]]
+        # Stem straight into the padded level-0 rows.
+        finer = octree.levels.get(levels[0].depth + 1)
+        if finer is not None:
+            target = layouts[0].slot[finer.parent] * 8 + finer.child_slot
+        else:
+            target = layouts[0].slot * 8
+        x = self.stem(octree, levels[0].depth, target, layouts[0].num_rows)
+        x = self._level0(x, octree, levels[0], layouts[0])
+        xs = [x]
         # Pyramid levels from the initial features of the next finer level.
-        pyramid = []
         cur = x
         for j, down in enumerate(self.downs):
-            fine = levels[j]
-            cur = down(cur, fine.parent, fine.child_slot, len(levels[j + 1]))
-            pyramid.append(cur)
-        pyramid = self._hotformer(pyramid, octree, levels[1:], B)
-        feats.extend(pyramid)
-        feats = [norm(f) for norm, f in zip(self.out_norms, feats)]
+            fine, lay_f, lay_c = levels[j], layouts[j], layouts[j + 1]
+            target = lay_c.slot[fine.parent] * 8 + fine.child_slot
+            cur = down(lay_f.gather(cur), target, lay_c.num_rows)
+            xs.append(cur)
+        xs[1:] = self._hotformer(xs[1:], octree, levels[1:], layouts[1:], B)
+        feats = [norm(lay.gather(f)) for norm, lay, f in zip(self.out_norms, layouts, xs)]
         return BackboneOutput(feats, levels, octree)
 
-    def _level0(self, x: Tensor, octree: Octree, level: OctreeLevel, B: int) -> Tensor:
+    def _neighbours(self, octree: Octree, level: OctreeLevel, layout: LevelLayout) -> Tensor:
+        return layout.padded_neighbours(octree.neighbours(level.depth, self.cpe_taps))
+
+    def _level0(self, x: Tensor, octree: Octree, level: OctreeLevel, layout: LevelLayout
+                ) -> Tensor:
         if not self.level0_blocks:
             return x
-        nbr = octree.neighbours(level.depth, self.cpe_taps)
-        parts = {d: window_partition(level.batch, B, self.patch_size, d)
-                 for d in {1, self.dilation}}
-        masks = {d: p.attention_mask() for d, p in parts.items()}
+        B = octree.batch_size
+        nbr = self._neighbours(octree, level, layout)
+        valid = layout.valid[:, None].to(x.dtype)
+        masks = [layout.attention_mask(dilated=False), layout.attention_mask(dilated=True)]
         for i, (cpe, block) in enumerate(zip(self.level0_cpe, self.level0_blocks)):
-            dil = 1 if i % 2 == 0 else self.dilation
-            part = parts[dil]
-            x = cpe(x, nbr)
-            xw = block(part.to_windows(x), masks[dil], part.window_batch, B)
-            x = part.from_windows(xw)
+            dilated = i % 2 == 1
+            x = cpe(x, nbr, valid)
+            xw = block(layout.windows(x, dilated), masks[dilated], layout.window_batch, B)
+            x = layout.unwindows(xw, dilated)
         return x
 
     def _hotformer(self, xs: list[Tensor], octree: Octree, levels: list[OctreeLevel],
-                   B: int) -> list[Tensor]:
-        parts = [window_partition(lv.batch, B, self.patch_size, 1) for lv in levels]
-        masks = [p.attention_mask(extra_tokens=1) for p in parts]
-        nbrs = [octree.neighbours(lv.depth, self.cpe_taps) for lv in levels]
+                   layouts: list[LevelLayout], B: int) -> list[Tensor]:
+        masks = [lay.attention_mask(extra_tokens=1) for lay in layouts]
+        nbrs = [self._neighbours(octree, lv, lay) for lv, lay in zip(levels, layouts)]
+        valids = [lay.valid[:, None].to(x.dtype) for lay, x in zip(layouts, xs)]
         # Relay-token initialisation: masked max-pool per window + ADaPE.
         rts = []
-        for j, (x, part, lv) in enumerate(zip(xs, parts, levels)):
-            xw = part.to_windows(x).masked_fill(~part.valid[..., None], float('-inf'))
+        for j, (x, lay, lv) in enumerate(zip(xs, layouts, levels)):
+            xw = lay.windows(x).masked_fill(~lay.window_valid()[..., None], float('-inf'))
             pooled = xw.amax(1)
             pooled = torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
-            ada = self.adape_proj[j](self.adape(window_stats(part, lv.centroid_norm)))
+            ada = self.adape_proj[j](self.adape(window_stats(lay, lv.centroid_norm)))
             rts.append(self.rt_up_init[j](pooled + ada))
         sizes = [r.shape[0] for r in rts]
-        rt_layout = dense_layout(torch.cat([p.window_batch for p in parts]), B)
-        rt_mask = rt_layout.attention_mask()
+        rt_batch = torch.cat([lay.window_batch for lay in layouts])
+        rt_slot, rt_valid, rt_size = dense_layout(rt_batch, B)
+        rt_mask = rt_valid[:, None, None, :]
+        rt_ids = torch.arange(B, device=rt_batch.device)
         rt = torch.cat(rts, 0)
         for i, rtsa in enumerate(self.rtsa):
-            rt = rt_layout.from_windows(
-                rtsa(rt_layout.to_windows(rt), rt_mask, rt_layout.window_batch, B))
+            dense = rt.new_zeros(B * rt_size, rt.shape[1]).index_copy(0, rt_slot, rt)
+            dense = rtsa(dense.view(B, rt_size, -1), rt_mask, rt_ids, B)
+            rt = dense.view(B * rt_size, -1).index_select(0, rt_slot)
             new_rts, new_xs = [], []
             for j, rt_j in enumerate(torch.split(rt, sizes)):
-                part = parts[j]
-                x = self.hosa_cpe[i][j](xs[j], nbrs[j])
-                tokens = torch.cat([self.rt_down[i][j](rt_j)[:, None], part.to_windows(x)], 1)
-                tokens = self.hosa[i][j](tokens, masks[j], part.window_batch, B)
-                new_xs.append(part.from_windows(tokens[:, 1:]))
+                lay = layouts[j]
+                x = self.hosa_cpe[i][j](xs[j], nbrs[j], valids[j])
+                tokens = torch.cat([self.rt_down[i][j](rt_j)[:, None], lay.windows(x)], 1)
+                tokens = self.hosa[i][j](tokens, masks[j], lay.window_batch, B)
+                new_xs.append(lay.unwindows(tokens[:, 1:]))
                 new_rts.append(self.rt_up[i][j](tokens[:, 0]))
             xs = new_xs
             rt = torch.cat(new_rts, 0)

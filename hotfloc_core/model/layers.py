@@ -59,7 +59,8 @@ class Mlp(nn.Module):
 class OctreeDWConv(nn.Module):
     """Depth-wise octree conv over a neighbour table (gather-accumulate, no bias).
 
-    weight: (taps, C). ``forward(x (K, C), neighbours (K, taps) int64 with K = empty)``.
+    weight: (taps, C). ``forward(x (P, C), neighbours (taps, P) int64)``; neighbour rows must be
+    zero where a neighbour is empty (the caller zeroes the sink row).
     """
 
     def __init__(self, channels: int, taps: int) -> None:
@@ -67,30 +68,30 @@ class OctreeDWConv(nn.Module):
         self.weight = nn.Parameter(torch.randn(taps, channels) * (1.0 / taps))
 
     def forward(self, x: Tensor, neighbours: Tensor) -> Tensor:
-        padded = torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
-        out = padded.index_select(0, neighbours[:, 0]) * self.weight[0]
-        for k in range(1, neighbours.shape[1]):
-            out = out + padded.index_select(0, neighbours[:, k]) * self.weight[k]
+        out = x.index_select(0, neighbours[0]) * self.weight[0]
+        for k in range(1, neighbours.shape[0]):
+            out = torch.addcmul(out, x.index_select(0, neighbours[k]), self.weight[k])
         return out
 
 
 class ConditionalPosEnc(nn.Module):
-    """CPE: x + LN(DWConv(x)) over the octree neighbourhood."""
+    """CPE: x + LN(DWConv(x * valid)) over the octree neighbourhood, on padded rows (P, C)."""
 
     def __init__(self, channels: int, taps: int) -> None:
         super().__init__()
         self.conv = OctreeDWConv(channels, taps)
         self.norm = nn.LayerNorm(channels)
 
-    def forward(self, x: Tensor, neighbours: Tensor) -> Tensor:
-        return x + self.norm(self.conv(x, neighbours))
+    def forward(self, x: Tensor, neighbours: Tensor, valid: Tensor) -> Tensor:
+        """x (P, C); neighbours (taps, P); valid (P, 1) float 1 on real rows, 0 on padding."""
+        return x + self.norm(self.conv(x * valid, neighbours))
 
 
 class OctreeDownsample(nn.Module):
-    """Stride-2 2x2x2 octree conv: children at depth d+1 -> parents at depth d, then LayerNorm.
+    """Stride-2 2x2x2 octree conv: children -> parents, then LayerNorm (and GELU if ``act``).
 
-    ``forward(x (K_fine, Cin), parent (K_fine,) int64, child_slot (K_fine,) int64 in 0..7,
-    num_parents)`` -> (K_coarse, Cout). Empty children contribute zero.
+    ``forward(x (K_fine, Cin), target (K_fine,) int64 = parent_row * 8 + child_slot, num_out)``
+    -> (num_out, Cout). Empty children contribute zero.
     """
 
     def __init__(self, in_dim: int, out_dim: int, bias: bool = True, act: bool = False) -> None:
@@ -99,9 +100,9 @@ class OctreeDownsample(nn.Module):
         self.norm = nn.LayerNorm(out_dim)
         self.act = act
 
-    def forward(self, x: Tensor, parent: Tensor, child_slot: Tensor, num_parents: int) -> Tensor:
-        buf = x.new_zeros(num_parents * 8, x.shape[1]).index_copy(0, parent * 8 + child_slot, x)
-        out = self.norm(self.linear(buf.view(num_parents, 8 * x.shape[1])))
+    def forward(self, x: Tensor, target: Tensor, num_out: int) -> Tensor:
+        buf = x.new_zeros(num_out * 8, x.shape[1]).index_copy(0, target, x)
+        out = self.norm(self.linear(buf.view(num_out, 8 * x.shape[1])))
         return F.gelu(out) if self.act else out
 
 
