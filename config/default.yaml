@@ -21,6 +21,7 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     dilation: 4  # range [1, 16]
     mlp_ratio: 2.0  # range [0.5, 8.0]
     drop_path: 0.1  # range [0.0, 0.9]
+    cpe_taps: 7  # octree neighbours, one of 7|27
   pooling:  # Pyramid attention pooling to the global descriptor.
     pooled_tokens: [48, 16]  # tokens, range [1, 1024]
     global_dim: 256  # range [16, 4096]

@@ -44,6 +44,7 @@ class BackboneConfig:
     dilation: int = spec(4, lo=1, hi=16)
     mlp_ratio: float = spec(2.0, lo=0.5, hi=8.0)
     drop_path: float = spec(0.1, lo=0.0, hi=0.9)
+    cpe_taps: int = spec(7, choices=(7, 27), unit='octree neighbours')
 
     def validate(self, path: str) -> None:
         if len(self.channels) != len(self.num_heads):

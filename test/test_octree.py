@@ -1,4 +1,4 @@
-"""Octree construction, Morton keys, parents, neighbours and window layouts (hotfloc_core.octree)."""
+"""Octree build, Morton keys, parents, neighbours and window layouts (hotfloc_core.octree)."""
 
 from __future__ import annotations
 
