@@ -160,3 +160,60 @@ def test_covariance_matches_monte_carlo_spread_of_kabsch():
 def test_covariance_needs_three_pairs():
     with pytest.raises(RegistrationError):
         registration_covariance(np.zeros((2, 3)), np.zeros((2, 3)), np.eye(4))
+
+
+def test_sinkhorn_scaling_path_matches_log_domain_values_and_gradients():
+    torch.manual_seed(1)
+    scores = (torch.randn(4, 7, 9) * 4).requires_grad_(True)
+    alpha = torch.tensor(0.5, requires_grad=True)
+    row_mask = torch.rand(4, 7) > 0.2
+    col_mask = torch.rand(4, 9) > 0.2
+    fast = log_sinkhorn(scores, alpha, row_mask, col_mask, iterations=30)
+    slow = log_sinkhorn(scores, alpha, row_mask, col_mask, iterations=30, log_domain=True)
+    valid = torch.cat([row_mask, torch.ones(4, 1, dtype=torch.bool)], 1)[:, :, None] & \
+        torch.cat([col_mask, torch.ones(4, 1, dtype=torch.bool)], 1)[:, None, :]
+    np.testing.assert_allclose(fast[valid].detach().numpy(), slow[valid].detach().numpy(),
+                               atol=1e-4)
+    g_fast = torch.autograd.grad(fast[valid].sum(), (scores, alpha))
+    g_slow = torch.autograd.grad(slow[valid].sum(), (scores, alpha))
+    for a, b in zip(g_fast, g_slow):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-3)
+
+
+def test_geometric_transformer_is_invariant_to_rigid_motion_of_each_cloud():
+    from hotfloc_core.model.geotransformer import GeometricTransformer
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    gt = GeometricTransformer(16, 32, 24, 4, ['self', 'cross', 'self'], 4.8, 15.0, 3).eval()
+    xyz_q = torch.tensor(rng.uniform(-20, 20, (30, 3)), dtype=torch.float32)
+    xyz_p = torch.tensor(rng.uniform(-20, 20, (25, 3)), dtype=torch.float32)
+    f_q, f_p = torch.randn(30, 16), torch.randn(25, 16)
+    T = torch.tensor(_random_T(rng), dtype=torch.float32)
+    moved = xyz_q @ T[:3, :3].T + T[:3, 3]
+    with torch.no_grad():
+        a_q, a_p = gt(xyz_q, f_q, xyz_p, f_p)
+        b_q, b_p = gt(moved, f_q, xyz_p, f_p)
+        c_q, _ = gt(xyz_q, f_q, xyz_p, 5 * torch.randn(25, 16))
+    np.testing.assert_allclose(a_q.norm(dim=1).numpy(), 1.0, atol=1e-5)
+    np.testing.assert_allclose(a_q.numpy(), b_q.numpy(), atol=2e-3)
+    np.testing.assert_allclose(a_p.numpy(), b_p.numpy(), atol=2e-3)
+    assert float((a_q - c_q).abs().max()) > 1e-3  # the cross blocks do see the other cloud
+
+
+def test_self_attention_shortcut_equals_projecting_every_embedding():
+    from hotfloc_core.model.geotransformer import GeometricSelfAttention
+
+    torch.manual_seed(0)
+    layer = GeometricSelfAttention(16, 4).eval()
+    x, geo = torch.randn(9, 16), torch.randn(9, 9, 16)
+    with torch.no_grad():
+        out = layer(x, geo)
+        q = layer.q(x).view(9, 4, 4)
+        k = layer.k(x).view(9, 4, 4)
+        v = layer.v(x).view(9, 4, 4)
+        p = (layer.p(geo) + torch.randn(16)).view(9, 9, 4, 4)  # any bias cancels
+        logits = torch.einsum('ihd,jhd->hij', q, k) + torch.einsum('ihd,ijhd->hij', q, p)
+        o = torch.einsum('hij,jhd->ihd', torch.softmax(logits / 2.0, -1), v).reshape(9, 16)
+        ref = layer.ffn(layer.norm(x + layer.out(o)))
+    np.testing.assert_allclose(out.numpy(), ref.numpy(), atol=1e-5)

@@ -15,6 +15,7 @@ from torch import nn
 from hotfloc_core.errors import ConfigError
 
 BLOCK_TYPES = ('self', 'cross')
+BINS_PER_UNIT = 100  # embedding table resolution (per unit of d / sigma_d, angle / sigma_a)
 _EXACT = 'donot_use_mm_for_euclid_dist'  # cdist without the cancellation-prone matmul trick
 
 
@@ -35,10 +36,18 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(dim, dim)
         self.proj_a = nn.Linear(dim, dim)
 
+    def _lookup(self, index: torch.Tensor, proj: nn.Linear) -> torch.Tensor:
+        """proj(sinusoid(index)) for (...) float indices via a table of 1/BINS_PER_UNIT steps
+        (error < 1e-2 rad of phase; the table keeps the projection differentiable)."""
+        top = float(index.detach().max()) if index.numel() else 0.0
+        grid = torch.arange(int(math.ceil(top * BINS_PER_UNIT)) + 2, device=index.device)
+        table = proj(sinusoidal_embedding(grid.float() / BINS_PER_UNIT, self.dim))
+        return nn.functional.embedding((index * BINS_PER_UNIT).round().long(), table)
+
     def forward(self, xyz: torch.Tensor) -> torch.Tensor:
         xyz = xyz.to(torch.float32)
         dist = torch.cdist(xyz, xyz, compute_mode=_EXACT)  # (N, N)
-        emb = self.proj_d(sinusoidal_embedding(dist / self.sigma_d, self.dim))
+        emb = self._lookup(dist / self.sigma_d, self.proj_d)
         k = min(self.angle_k, len(xyz) - 1)
         if k > 0:
             knn = dist.topk(k + 1, dim=1, largest=False).indices[:, 1:]  # (N, k)
@@ -49,8 +58,7 @@ class GeometricStructureEmbedding(nn.Module):
                                      anc_b.expand(-1, -1, k, -1)).norm(dim=-1)
             cos = (ref_b * anc_b).sum(-1)
             angle_deg = torch.rad2deg(torch.atan2(sin, cos))  # (N, N, k)
-            a_emb = self.proj_a(sinusoidal_embedding(angle_deg / self.sigma_a, self.dim))
-            emb = emb + a_emb.amax(dim=2)
+            emb = emb + self._lookup(angle_deg / self.sigma_a, self.proj_a).amax(dim=2)
         return emb
 
 
@@ -70,7 +78,8 @@ class GeometricSelfAttention(nn.Module):
     def __init__(self, dim: int, num_heads: int) -> None:
         super().__init__()
         self.h, self.dh = num_heads, dim // num_heads
-        self.q, self.k, self.v, self.p = (nn.Linear(dim, dim) for _ in range(4))
+        self.q, self.k, self.v = (nn.Linear(dim, dim) for _ in range(3))
+        self.p = nn.Linear(dim, dim, bias=False)  # its bias would cancel in the softmax
         self.out = nn.Linear(dim, dim)
         self.norm = nn.LayerNorm(dim)
         self.ffn = _FeedForward(dim)
@@ -81,8 +90,10 @@ class GeometricSelfAttention(nn.Module):
         q = self.q(x).view(N, self.h, self.dh)
         k = self.k(x).view(N, self.h, self.dh)
         v = self.v(x).view(N, self.h, self.dh)
-        p = self.p(geo).view(N, N, self.h, self.dh)
-        logits = torch.einsum('ihd,jhd->hij', q, k) + torch.einsum('ihd,ijhd->hij', q, p)
+        # q_i . (W_p r_ij + b_p) = (W_p^T q_i) . r_ij + const_i; the constant cancels in the
+        # softmax, so project q into the embedding space instead of projecting N^2 embeddings.
+        q_geo = torch.einsum('ihd,hdc->ihc', q, self.p.weight.view(self.h, self.dh, -1))
+        logits = torch.einsum('ihd,jhd->hij', q, k) + torch.einsum('ihc,ijc->hij', q_geo, geo)
         attn = torch.softmax(logits / math.sqrt(self.dh), dim=-1)
         o = torch.einsum('hij,jhd->ihd', attn, v).reshape(N, -1)
         return self.ffn(self.norm(x + self.out(o)))

@@ -13,7 +13,8 @@ _NEG = -1e12  # log-weight of masked entries (finite so that logsumexp never see
 
 
 def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tensor | None = None,
-                 col_mask: torch.Tensor | None = None, iterations: int = 50) -> torch.Tensor:
+                 col_mask: torch.Tensor | None = None, iterations: int = 50,
+                 log_domain: bool = False) -> torch.Tensor:
     """Log-domain Sinkhorn on a batch of score matrices augmented with a dustbin row and column.
 
     scores: (B, M, N) float similarity (higher = more likely match).
@@ -21,6 +22,8 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
     row_mask: (B, M) bool, True for real rows (default all True); col_mask: (B, N) likewise.
     Returns (B, M + 1, N + 1) log assignment, shifted so that each valid real row (and column) of
     ``exp(result)`` sums to ~1 including its dustbin entry; masked rows/columns hold ~-1e12.
+    The iterations run as float64 matrix scaling unless ``log_domain`` (or scores so spread that
+    the scaling would underflow), which runs them as log-sum-exp (slower, same fixed point).
     """
     B, M, N = scores.shape
     dev, dt = scores.device, scores.dtype
@@ -45,12 +48,43 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
     log_mu = log_mu.masked_fill(~rows, _NEG)
     log_nu = log_nu.masked_fill(~cols, _NEG)
 
+    fast = None if log_domain else _scaling_sinkhorn(padded, log_mu, log_nu, rows, cols,
+                                                      iterations)
+    if fast is not None:
+        return fast - norm[:, None, None]
     u = torch.zeros_like(log_mu)
     v = torch.zeros_like(log_nu)
     for _ in range(iterations):
         u = log_mu - torch.logsumexp(padded + v[:, None, :], dim=2)
         v = log_nu - torch.logsumexp(padded + u[:, :, None], dim=1)
     return padded + u[:, :, None] + v[:, None, :] - norm[:, None, None]
+
+
+def _scaling_sinkhorn(padded: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+                      rows: torch.Tensor, cols: torch.Tensor,
+                      iterations: int) -> torch.Tensor | None:
+    """Same iterations as the log domain, as float64 matrix scaling (u = mu / K v, v = nu / K^T u)
+    with K = exp(scores - max) per batch: ~10x faster on CPU. Returns None (caller falls back to
+    the log domain) when a valid row or column of K underflows (scores spread > ~700)."""
+    valid = rows[:, :, None] & cols[:, None, :]
+    z = padded.to(torch.float64)
+    shift = z.masked_fill(~valid, float('-inf')).amax((1, 2), keepdim=True)
+    K = torch.exp(z - shift).masked_fill(~valid, 0.0)
+    tiny = torch.finfo(torch.float64).tiny
+    row_ok = (K.amax(2) > tiny) | ~rows
+    col_ok = (K.amax(1) > tiny) | ~cols
+    if not bool(row_ok.all() and col_ok.all()):
+        return None
+    mu = torch.exp(log_mu.to(torch.float64)) * rows
+    nu = torch.exp(log_nu.to(torch.float64)) * cols
+    v = cols.to(torch.float64)
+    u = rows.to(torch.float64)
+    for _ in range(iterations):
+        u = mu / (K @ v[:, :, None])[..., 0].clamp(min=tiny)
+        v = nu / (K.transpose(1, 2) @ u[:, :, None])[..., 0].clamp(min=tiny)
+    log_u = torch.log(u.clamp(min=tiny))
+    log_v = torch.log(v.clamp(min=tiny))
+    return (z - shift + log_u[:, :, None] + log_v[:, None, :]).to(padded.dtype)
 
 
 class LearnableSinkhorn(nn.Module):
