@@ -7,6 +7,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from hotfloc_core.eval.metrics import compute_metrics, radius_key
 from hotfloc_core.eval.peers import PEER_NAMES
 from hotfloc_core.eval.runner import EvalRun
@@ -42,10 +44,32 @@ def build_payload(run: EvalRun, *, radii_m: list[float], map_path: str, queries:
                      'peers_register_ranking_of': run.pair_method},
         'num_inputs': run.num_inputs, 'input_errors': run.input_errors,
         'results': results,
+        'per_query': per_query_rows(run, success_rte_m, success_rre_deg),
     }
     if extra:
         payload.update(extra)
     return payload
+
+
+def per_query_rows(run: EvalRun, success_rte_m: float = 2.0, success_rre_deg: float = 5.0
+                   ) -> dict[str, list[dict]]:
+    """{method: [{stamp_ns, top5 (map indices), T_map_est (16 floats row-major or None),
+    accepted, rte_m, rre_deg, success}]} in query order (for re-scoring and cross-checks)."""
+    from hotfloc_core.eval.metrics import pose_errors
+
+    out = {}
+    for method, records in run.records.items():
+        rows = []
+        for r in records:
+            rte, rre = pose_errors(r.T_map_est, r.T_map_gt)
+            rows.append({'stamp_ns': int(r.stamp_ns),
+                         'top5': [int(i) for i in r.ranked_indices[:5]],
+                         'T_map_est': None if r.T_map_est is None else
+                         [float(v) for v in np.asarray(r.T_map_est).reshape(-1)],
+                         'accepted': bool(r.accepted), 'rte_m': rte, 'rre_deg': rre,
+                         'success': bool(rte < success_rte_m and rre < success_rre_deg)})
+        out[method] = rows
+    return out
 
 
 def _json_safe(obj):

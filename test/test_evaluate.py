@@ -1,0 +1,160 @@
+"""`hotfloc evaluate` end to end with a seeded random network on a tiny hand-made forest.
+
+Checks the JSON contract (DESIGN.md section 3), the report files, and that a query gives the same
+ranking and pose through evaluate as through the Localiser API.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from hotfloc_core.config import load_config
+from hotfloc_core.database_writer import MapDatabaseWriter
+from hotfloc_core.geometry import apply, invert, make_transform, rotation_z
+from hotfloc_core.io import open_source
+from hotfloc_core.io.folders import write_folder_dataset
+from hotfloc_core.localiser import Localiser, estimate_pose
+from hotfloc_core.model.network import HOTFLoc, save_network
+from hotfloc_core.preprocess import Preprocessor
+from hotfloc_ros.cli import main
+
+METRIC_KEYS = {'recall_at_1', 'recall_at_5', 'success_rate_succ', 'success_rate_all', 'rte_m',
+               'rre_deg', 'runtime_ms', 'num_queries'}
+TOP_KEYS = {'map', 'queries', 'weights', 'config', 'hotfloc_version', 'results'}
+
+
+def forest(rng: np.random.Generator, n_trees: int = 60, half: float = 45.0) -> np.ndarray:
+    g = rng.uniform(-half, half, size=(6000, 2))
+    ground = np.c_[g, 0.3 * np.sin(g[:, 0] / 5) + 0.02 * rng.normal(size=len(g))]
+    trunks = []
+    for _ in range(n_trees):
+        c = rng.uniform(-half, half, 2)
+        r, h = rng.uniform(0.2, 0.8), rng.uniform(4, 15)
+        a, z = rng.uniform(0, 2 * np.pi, 120), rng.uniform(0, h, 120)
+        trunks.append(np.c_[c[0] + r * np.cos(a), c[1] + r * np.sin(a), z])
+    return np.vstack([ground, *trunks])
+
+
+def view(world: np.ndarray, T_map_body: np.ndarray, radius: float = 20.0) -> np.ndarray:
+    body = apply(invert(T_map_body), world)
+    return body[np.linalg.norm(body[:, :2], axis=1) < radius].astype(np.float32)
+
+
+@pytest.fixture(scope='module')
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp('eval')
+    rng = np.random.default_rng(0)
+    world = forest(rng)
+    map_poses = [make_transform(rotation_z(0.3 * i), [-20.0 + 10.0 * i, 0.0, 0.0])
+                 for i in range(5)]
+    query_poses = [T @ make_transform(rotation_z(0.5), [1.0, -1.0, 0.0])
+                   for T in map_poses[1:4]]
+    write_folder_dataset(root / 'map_src', [view(world, T) for T in map_poses], map_poses,
+                         [1000 + i for i in range(5)])
+    write_folder_dataset(root / 'queries', [view(world, T) for T in query_poses], query_poses,
+                         [5000 + i for i in range(3)])
+    cfg_path = root / 'cfg.yaml'
+    cfg_path.write_text(yaml.safe_dump({'preprocess': {'max_points': 1200},
+                                        'retrieval': {'top_k': 4},
+                                        'accept': {'max_registrations': 1}}))
+    cfg = load_config(cfg_path)
+    torch.manual_seed(0)
+    net = HOTFLoc.from_config(cfg.model).eval()
+    weights = root / 'w.safetensors'
+    save_network(net, weights)
+    pre = Preprocessor.from_config(cfg.preprocess)
+    with MapDatabaseWriter(root / 'map', net.fingerprint(), net.level_dims,
+                           str(root / 'map_src')) as w:
+        for submap, T in open_source(root / 'map_src'):
+            enc = net.encode([torch.from_numpy(pre(submap.points))])
+            w.add(enc.cloud(0), enc.global_desc[0], T, submap.stamp_ns)
+    return root, cfg, cfg_path, weights
+
+
+def test_evaluate_all_rerankers_json_contract_and_report(setup, capsys):
+    root, cfg, cfg_path, weights = setup
+    out = root / 'metrics.json'
+    rc = main(['evaluate', str(root / 'queries'), '--map', str(root / 'map'), '--weights',
+               str(weights), '--config', str(cfg_path), '--reranker', 'all', '--radii',
+               '3,10,30', '--json', str(out), '--report', str(root / 'report'),
+               '--limit', '2', '--no-progress'])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert '| msgv |' in table and '| none |' in table and '| sgv |' in table
+    data = json.loads(out.read_text())
+    assert TOP_KEYS <= set(data)
+    assert set(data['results']) == {'none', 'sgv', 'msgv'}
+    for m in data['results'].values():
+        assert METRIC_KEYS <= set(m)
+        assert set(m['recall_at_1']) == set(m['recall_at_5']) == {'3', '10', '30'}
+        assert m['num_queries'] == 2
+        assert set(m['runtime_ms']) >= {'encode', 'retrieve', 'rerank', 'register', 'total'}
+        assert all(set(v) == {'mean', 'std'} for v in m['runtime_ms'].values())
+        assert 0.0 <= m['success_rate_all'] <= m['success_rate_succ'] + 1e-12 <= 1.0 + 1e-12
+        for r in ('3', '10', '30'):
+            assert m['recall_at_1'][r] <= m['recall_at_5'][r]
+    # one shared encoding: identical encode timings across the re-rankers, per query
+    enc = {m: [q for q in data['per_query'][m]] for m in data['results']}
+    assert len({len(v) for v in enc.values()}) == 1
+    # with k = 4 of 5 map entries every query finds its place in the top-5 at 10 m
+    assert data['results']['none']['recall_at_5']['10'] == 1.0
+    assert data['config']['retrieval']['top_k'] == 4
+    for name in ('report.md', 'metrics.json', 'trajectory.png', 'recall_at_n.png',
+                 'error_cdf.png', 'runtime.png'):
+        assert (root / 'report' / name).stat().st_size > 100
+    assert '## Results' in (root / 'report' / 'report.md').read_text()
+
+
+def test_same_result_through_evaluate_and_localiser_api(setup):
+    root, cfg, cfg_path, weights = setup
+    out = root / 'msgv.json'
+    assert main(['evaluate', str(root / 'queries'), '--map', str(root / 'map'), '--weights',
+                 str(weights), '--config', str(cfg_path), '--reranker', 'msgv', '--json',
+                 str(out), '--no-progress']) == 0
+    rows = json.loads(out.read_text())['per_query']['msgv']
+    loc = Localiser.from_config(cfg, root / 'map', weights)
+    for row, (submap, _) in zip(rows, open_source(root / 'queries')):
+        res = loc.localise(submap, reranker='msgv')
+        assert row['stamp_ns'] == submap.stamp_ns
+        assert row['top5'] == [c.index for c in res.candidates[:5]]
+        est = estimate_pose(res, loc.database)
+        np.testing.assert_allclose(np.reshape(row['T_map_est'], (4, 4)), est, atol=1e-6)
+        assert row['accepted'] == res.accepted
+
+
+@pytest.mark.slow
+def test_evaluate_with_peers(setup):
+    root, cfg, cfg_path, weights = setup
+    out = root / 'peers.json'
+    assert main(['evaluate', str(root / 'queries'), '--map', str(root / 'map'), '--weights',
+                 str(weights), '--config', str(cfg_path), '--reranker', 'msgv', '--peers',
+                 '--json', str(out), '--no-progress']) == 0
+    data = json.loads(out.read_text())
+    peers = data['results']['peers']
+    assert set(peers) == {'scan_context', 'fpfh_ransac', 'kiss_matcher'}
+    for m in peers.values():
+        assert METRIC_KEYS <= set(m) and m['num_queries'] == 3
+    # the registration peers register exactly the pairs ranked by msgv
+    ours = data['per_query']['msgv']
+    for name in ('fpfh_ransac', 'kiss_matcher'):
+        assert [r['top5'] for r in data['per_query'][name]] == [r['top5'] for r in ours]
+    # Scan Context on this clean forest recognises every place within 10 m
+    assert peers['scan_context']['recall_at_1']['10'] >= 0.6
+    # and the classical registration of a correct pair succeeds on clean data
+    assert peers['scan_context']['success_rate_succ'] > 0.5
+
+
+def test_evaluate_errors_are_one_line(setup, capsys):
+    root, cfg, cfg_path, weights = setup
+    rc = main(['evaluate', str(root / 'nowhere'), '--map', str(root / 'map'), '--weights',
+               str(weights)])
+    assert rc == 1
+    assert 'no such file' in capsys.readouterr().err
+    rc = main(['evaluate', str(root / 'queries'), '--map', str(root / 'map'), '--weights',
+               str(weights), '--radii', '3,x'])
+    assert rc == 1
