@@ -284,10 +284,12 @@ class LevelLayout:
     tokens (Morton order) followed by padding up to a multiple of ``size * dilation`` (the
     dilation block). Window w = rows [w * size, (w + 1) * size), so undilated windows are a free
     ``view``; a dilated window takes every ``dilation``-th row of a block. The last row is
-    always padding (a "sink" row that stands for empty neighbours).
+    always padding (a "sink" row that stands for empty neighbours); when the last cloud needs
+    no padding, an extra all-padding block with cloud id B is appended for it.
 
     slot: (K,) int64 padded row of each real token (level order).
-    valid: (P,) bool, True on real-token rows. window_batch: (W,) int64 cloud of each window.
+    valid: (P,) bool, True on real-token rows. window_batch: (W,) int64 cloud of each window
+    (B for the windows of an appended sink block).
     """
 
     slot: Tensor
@@ -363,19 +365,19 @@ class LevelLayout:
 def level_layout(batch: Tensor, batch_size: int, size: int, dilation: int = 1) -> LevelLayout:
     """Layout of tokens sorted batch-major (``batch`` (K,) int64 non-decreasing), see LevelLayout.
 
-    Every cloud is padded to a multiple of ``size * dilation``; if that leaves no padding at
-    all, one extra all-padding block is appended for the sink row.
+    Every cloud is padded to a multiple of ``size * dilation``; if that leaves the last row a
+    real token, one extra all-padding block is appended for the sink row.
     """
     block = size * dilation
     counts = torch.bincount(batch, minlength=batch_size)
     padded = (counts + block - 1) // block * block
-    if int(padded.sum()) == batch.shape[0]:
-        padded[-1] += block
+    if int(padded[-1]) == int(counts[-1]):  # last row not padding: add a sink block (id B)
+        padded = torch.cat([padded, padded.new_full((1,), block)])
     start = torch.cumsum(counts, 0) - counts
     pstart = torch.cumsum(padded, 0) - padded
     slot = pstart[batch] + torch.arange(batch.shape[0], device=batch.device) - start[batch]
     valid = torch.zeros(int(padded.sum()), dtype=torch.bool, device=batch.device)
     valid[slot] = True
     window_batch = torch.repeat_interleave(
-        torch.arange(batch_size, device=batch.device), padded // size)
+        torch.arange(len(padded), device=batch.device), padded // size)
     return LevelLayout(slot, valid, window_batch, size, dilation)

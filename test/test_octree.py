@@ -123,10 +123,11 @@ def test_bad_input_raises():
         build_octree([], 5, 3)
 
 
-@pytest.mark.parametrize('dilation', [1, 4])
-def test_level_layout_windows(dilation):
-    batch = torch.tensor([0] * 70 + [1] * 32 + [2] * 5)
-    lay = level_layout(batch, 3, size=8, dilation=dilation)
+@pytest.mark.parametrize('dilation,counts', [(1, (70, 32, 5)), (4, (70, 32, 5)),
+                                             (1, (70, 5, 32)), (4, (3, 64))])
+def test_level_layout_windows(dilation, counts):
+    batch = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts))
+    lay = level_layout(batch, len(counts), size=8, dilation=dilation)
     block = 8 * dilation
     assert lay.num_rows % block == 0
     assert not bool(lay.valid[lay.sink])
@@ -149,7 +150,7 @@ def test_level_layout_windows(dilation):
         mask = lay.attention_mask(dilated)
         assert bool(mask.any(-1).all())
         assert torch.equal(lay.window_valid(dilated), tok >= 0)
-    if dilation == 4:
+    if dilation == 4 and counts[0] == 70:
         # a dilated window holds every 4th token of a block of 32 consecutive rows.
         w = lay.windows(rows, True)[0, :, 0]
         assert w.tolist() == [1 + 4 * j for j in range(8)]

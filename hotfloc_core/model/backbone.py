@@ -157,7 +157,7 @@ class HOTFormerBackbone(nn.Module):
         self.rt_down = nn.ModuleList(
             nn.ModuleList(self._proj(self.rt_dim, c) for c in pyr) for _ in range(n1))
         self.rt_up = nn.ModuleList(
-            nn.ModuleList(self._proj(c, self.rt_dim) for c in pyr) for _ in range(n1))
+            nn.ModuleList(self._proj(c, self.rt_dim) for c in pyr) for _ in range(n1 - 1))
         self.hosa_cpe = nn.ModuleList(
             nn.ModuleList(ConditionalPosEnc(c, cpe_taps) for c in pyr) for _ in range(n1))
         self.hosa = nn.ModuleList(
@@ -224,7 +224,7 @@ class HOTFormerBackbone(nn.Module):
         for i, (cpe, block) in enumerate(zip(self.level0_cpe, self.level0_blocks)):
             dilated = i % 2 == 1
             x = cpe(x, nbr, valid)
-            xw = block(layout.windows(x, dilated), masks[dilated], layout.window_batch, B)
+            xw = block(layout.windows(x, dilated), masks[dilated], layout.window_batch, B + 1)
             x = layout.unwindows(xw, dilated)
         return x
 
@@ -242,23 +242,28 @@ class HOTFormerBackbone(nn.Module):
             ada = self.adape_proj[j](self.adape(window_stats(lay, lv.centroid_norm)))
             rts.append(self.rt_up_init[j](pooled + ada))
         sizes = [r.shape[0] for r in rts]
+        # RTSA sequences: one per cloud, plus one (id B) for the relay tokens of sink blocks.
         rt_batch = torch.cat([lay.window_batch for lay in layouts])
-        rt_slot, rt_valid, rt_size = dense_layout(rt_batch, B)
-        rt_mask = rt_valid[:, None, None, :]
-        rt_ids = torch.arange(B, device=rt_batch.device)
+        rt_slot, rt_valid, rt_size = dense_layout(rt_batch, B + 1)
+        rt_mask = rt_valid.clone()
+        rt_mask[:, 0] |= ~rt_mask.any(1)
+        rt_mask = rt_mask[:, None, None, :]
+        rt_ids = torch.arange(B + 1, device=rt_batch.device)
         rt = torch.cat(rts, 0)
         for i, rtsa in enumerate(self.rtsa):
-            dense = rt.new_zeros(B * rt_size, rt.shape[1]).index_copy(0, rt_slot, rt)
-            dense = rtsa(dense.view(B, rt_size, -1), rt_mask, rt_ids, B)
-            rt = dense.view(B * rt_size, -1).index_select(0, rt_slot)
+            dense = rt.new_zeros((B + 1) * rt_size, rt.shape[1]).index_copy(0, rt_slot, rt)
+            dense = rtsa(dense.view(B + 1, rt_size, -1), rt_mask, rt_ids, B + 1)
+            rt = dense.view((B + 1) * rt_size, -1).index_select(0, rt_slot)
             new_rts, new_xs = [], []
             for j, rt_j in enumerate(torch.split(rt, sizes)):
                 lay = layouts[j]
                 x = self.hosa_cpe[i][j](xs[j], nbrs[j], valids[j])
                 tokens = torch.cat([self.rt_down[i][j](rt_j)[:, None], lay.windows(x)], 1)
-                tokens = self.hosa[i][j](tokens, masks[j], lay.window_batch, B)
+                tokens = self.hosa[i][j](tokens, masks[j], lay.window_batch, B + 1)
                 new_xs.append(lay.unwindows(tokens[:, 1:]))
-                new_rts.append(self.rt_up[i][j](tokens[:, 0]))
+                if i + 1 < len(self.rtsa):  # the last block's relay tokens are not used
+                    new_rts.append(self.rt_up[i][j](tokens[:, 0]))
             xs = new_xs
-            rt = torch.cat(new_rts, 0)
+            if new_rts:
+                rt = torch.cat(new_rts, 0)
         return xs
