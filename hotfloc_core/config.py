@@ -188,15 +188,20 @@ class EvalConfig:
 class NodeConfig:
     """ROS node wiring (only hotfloc_ros reads these)."""
 
-    map_path: str = spec('')
-    weights: str = spec('')
-    cloud_topic: str = spec('cloud')
-    odom_topic: str = spec('odom')
-    map_frame: str = spec('map')
-    reliability: str = spec('best_effort', choices=('best_effort', 'reliable'))
-    publish_rate_limit: float = spec(0.0, lo=0.0, hi=1000.0, unit='Hz')
-    input_mode: str = spec('submap', choices=('submap', 'scans'))
-    accumulate_distance_m: float = spec(20.0, lo=0.1, hi=1000.0, unit='m')
+    map_path: str = spec('', doc='map database directory (hotfloc build-map); reload_map '
+                         're-reads it')
+    weights: str = spec('', doc='network weights (.safetensors); empty = shipped default')
+    cloud_topic: str = spec('cloud', doc='PointCloud2 input (submaps, or raw scans)')
+    odom_topic: str = spec('odom', doc='nav_msgs/Odometry input (scans mode only)')
+    map_frame: str = spec('map', doc='frame_id of the published pose and candidates')
+    reliability: str = spec('best_effort', choices=('best_effort', 'reliable'),
+                            doc='QoS reliability of the cloud subscription')
+    publish_rate_limit: float = spec(0.0, lo=0.0, hi=1000.0, unit='Hz',
+                                     doc='max submaps localised per second (0 = no limit)')
+    input_mode: str = spec('submap', choices=('submap', 'scans'),
+                           doc='submap: cloud is a body-frame submap; scans: accumulate scans')
+    accumulate_distance_m: float = spec(20.0, lo=0.1, hi=1000.0, unit='m',
+                                        doc='scans mode: travel per accumulated submap')
 
 
 @dataclass
