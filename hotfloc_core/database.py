@@ -90,11 +90,13 @@ class MapDatabase:
         desc = np.ascontiguousarray(self._arrays['global_desc'], dtype=np.float32)
         n, d = desc.shape
         if kind == 'ivf' and n >= ivf_threshold:
-            nlist = int(4 * math.sqrt(n))
+            # sqrt(n) lists trained on 40 samples per list keeps the k-means at open ~1 s at
+            # 100k entries; nprobe lists are scanned per query (see docs/database.md).
+            nlist = max(1, int(math.sqrt(n)))
             quantiser = faiss.IndexFlatIP(d)
             index = faiss.IndexIVFFlat(quantiser, d, nlist, faiss.METRIC_INNER_PRODUCT)
             rng = np.random.default_rng(0)
-            sample = desc[rng.choice(n, min(n, 64 * nlist), replace=False)]
+            sample = desc[np.sort(rng.choice(n, min(n, 40 * nlist), replace=False))]
             index.train(sample)
             index.add(desc)
             index.nprobe = nprobe
