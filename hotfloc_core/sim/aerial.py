@@ -39,11 +39,13 @@ def tile_centres(world: World, spacing: float, max_track_distance: float) -> np.
     return c[d <= max_track_distance]
 
 
-def simulate_aerial(world: World, session: int = 0, stamp_ns: int = 0) -> AerialData:
-    """ALS tiles of the world as it is in ``session`` (default: the database session)."""
+def simulate_aerial(world: World, session: int = 0, stamp_ns: int = 0, scene=None
+                    ) -> AerialData:
+    """ALS tiles of the world as it is in ``session`` (default: the database session);
+    ``scene``: that session's prebuilt RaycastingScene to reuse."""
     spec = world.preset.aerial
-    verts, faces = session_mesh(world, session_layout(world, session))
-    scene = make_scene(verts, faces)
+    if scene is None:
+        scene = make_scene(*session_mesh(world, session_layout(world, session)))
     centres = tile_centres(world, spec.tile_spacing_m, spec.tile_spacing_m * 0.75)
     z = world.terrain.height(centres) if len(centres) else np.zeros(0)
     tiles, poses = [], []

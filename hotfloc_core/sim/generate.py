@@ -19,7 +19,7 @@ from hotfloc_core.errors import ConfigError
 from hotfloc_core.sim.aerial import AerialData, simulate_aerial
 from hotfloc_core.sim.paths import forest_track, session_length_m, street_track, track_length_m
 from hotfloc_core.sim.presets import SimPreset, get_preset
-from hotfloc_core.sim.session import EPOCH_NS, SessionData, simulate_session
+from hotfloc_core.sim.session import EPOCH_NS, SessionData, session_scene, simulate_session
 from hotfloc_core.sim.terrain import Terrain
 from hotfloc_core.sim.world import World, build_world
 
@@ -63,14 +63,19 @@ def simulate(preset: str | SimPreset = 'tiny', seed: int = 0, num_sessions: int 
     world = make_world(p, seed, n, num_sessions)
     timings['world'] = time.perf_counter() - t0
     sessions = []
-    for k in range(num_sessions):
-        sessions.append(simulate_session(world, k, n, progress=progress))
-        timings[sessions[-1].name] = sessions[-1].seconds
     air = None
-    if aerial:
+    for k in range(num_sessions):
         t1 = time.perf_counter()
-        air = simulate_aerial(world, 0, EPOCH_NS - 30 * 86_400 * 10 ** 9)
-        timings['aerial'] = time.perf_counter() - t1
+        scene = session_scene(world, k)
+        timings[f'mesh_{k:02d}'] = time.perf_counter() - t1
+        sessions.append(simulate_session(world, k, n, progress=progress, scene=scene))
+        timings[sessions[-1].name] = sessions[-1].seconds
+        if k == 0 and aerial:
+            # ALS of the database-session world (flown a month before it), same scene.
+            t1 = time.perf_counter()
+            air = simulate_aerial(world, 0, EPOCH_NS - 30 * 86_400 * 10 ** 9, scene=scene[0])
+            timings['aerial'] = time.perf_counter() - t1
+        del scene
     timings['total'] = time.perf_counter() - t0
     return SimResult(p, seed, world, sessions, air, timings)
 

@@ -115,6 +115,7 @@ class Primitives:
         self.card: list[np.ndarray] = []     # rows (x y z size nx ny nz phase)
         self.box: list[np.ndarray] = []      # rows (cx cy cz sx sy sz yaw)
         self.blob: list[np.ndarray] = []     # rows (cx cy cz rx ry rz jitter x12)
+        self.inst: list[np.ndarray] = []     # rows (library index, sx sy sz, yaw, x y z)
         self.meshes: list[tuple[np.ndarray, np.ndarray]] = []
 
     def add_segments(self, p0, p1, r0, r1) -> None:
@@ -144,11 +145,35 @@ class Primitives:
         self.blob.append(np.column_stack([centres, np.broadcast_to(radii, (m, 3)),
                                           rng.uniform(-1, 1, size=(m, len(ICO_V)))]))
 
+    def add_instance(self, index: int, scale: np.ndarray, yaw: float, origin: np.ndarray
+                     ) -> None:
+        """An instance of library mesh ``index`` scaled per axis, rotated by yaw, translated."""
+        self.inst.append(np.concatenate([[index], scale, [yaw], origin])[None])
+
     def add_mesh(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         self.meshes.append((np.asarray(vertices, np.float64), np.asarray(faces, np.int64)))
 
-    def to_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+    def rows(self) -> dict[str, np.ndarray]:
+        """This object's primitive rows, concatenated per kind (raw meshes excluded)."""
+        return {k: np.concatenate(getattr(self, k))
+                for k in ('seg', 'card', 'box', 'blob', 'inst') if getattr(self, k)}
+
+    def extend(self, rows: dict[str, np.ndarray]) -> None:
+        """Append rows produced by ``rows()`` of another accumulator."""
+        for k, v in rows.items():
+            getattr(self, k).append(v)
+
+    def to_mesh(self, library: list | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Merge everything; ``library`` holds (vertices, faces, ...) for the instances."""
         parts = list(self.meshes)
+        if self.inst:
+            for row in np.concatenate(self.inst):
+                v, f = library[int(row[0])][:2]
+                c, s = np.cos(row[4]), np.sin(row[4])
+                local = v * row[1:4]
+                xy = np.column_stack([c * local[:, 0] - s * local[:, 1],
+                                      s * local[:, 0] + c * local[:, 1], local[:, 2]])
+                parts.append((xy + row[5:8], f))
         if self.seg:
             s = np.concatenate(self.seg)
             parts.append(cylinders(s[:, 0:3], s[:, 3:6], s[:, 6], s[:, 7]))

@@ -29,6 +29,7 @@ class SensorSpec:
     dropout: float = 0.1
     mount_height_m: float = 1.8
     mount_tilt_deg: float = 0.0
+    mount_spin: bool = False                   # tilted sensor on a motor (Wild-Places style)
 
 
 SENSORS: dict[str, SensorSpec] = {
@@ -163,7 +164,8 @@ def _eucalypt_dense() -> SimPreset:
                         species=SpeciesMix(eucalypt=0.8, snag=0.08, broadleaf=0.12),
                         height_m=(10.0, 34.0), trunk_radius_m=(0.08, 0.5), lean_std_deg=7.0,
                         undergrowth_per_ha=1800.0, logs_per_ha=60.0, rocks_per_ha=15.0),
-        sensor=dataclasses.replace(SENSORS['vlp16'], mount_tilt_deg=0.0))
+        sensor=dataclasses.replace(SENSORS['vlp16'], mount_tilt_deg=45.0, mount_spin=True,
+                                   mount_height_m=1.5))
 
 
 def _pine_plantation() -> SimPreset:
@@ -271,7 +273,8 @@ def mixed_preset(seed: int) -> SimPreset:
     sensor = SENSORS[str(rng.choice(sorted(SENSORS)))]
     p.sensor = dataclasses.replace(
         sensor, mount_height_m=float(rng.uniform(1.2, 2.4)),
-        mount_tilt_deg=float(rng.choice([0.0, 0.0, rng.uniform(-20.0, 20.0)])),
+        mount_tilt_deg=float(rng.choice([0.0, 0.0, rng.uniform(-20.0, 20.0), 45.0])),
+        mount_spin=bool(rng.uniform() < 0.25),
         range_noise_m=float(rng.uniform(0.005, 0.04)), dropout=float(rng.uniform(0.0, 0.3)))
     t = p.trajectory
     t.turn_sigma = float(rng.uniform(0.02, 0.09))

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hotfloc_core.geometry import axis_angle_to_matrix, invert, make_transform
+from hotfloc_core.geometry import axis_angle_to_matrix, invert, make_transform, rotation_z
 from hotfloc_core.sim.lidar import SpinningLidar
 from hotfloc_core.sim.paths import Trajectory, drift_odometry, make_trajectory
 from hotfloc_core.sim.world import World, make_scene, session_layout, session_mesh
@@ -59,20 +59,27 @@ def voxelise(points: np.ndarray, voxel: float) -> np.ndarray:
     return (out / counts[:, None]).astype(np.float32)
 
 
-def sensor_extrinsic(tilt_deg: float) -> np.ndarray:
-    """T_body_sensor: the LiDAR at the body origin, pitched by ``tilt_deg`` (nose down > 0)."""
-    return make_transform(axis_angle_to_matrix([0.0, np.radians(tilt_deg), 0.0]), np.zeros(3))
+def sensor_extrinsic(tilt_deg: float, spin_rad: float = 0.0) -> np.ndarray:
+    """T_body_sensor: the LiDAR at the body origin, pitched by ``tilt_deg`` (nose down > 0),
+    the tilted head turned by ``spin_rad`` about the body z axis (spinning mount)."""
+    R = rotation_z(spin_rad) @ axis_angle_to_matrix([0.0, np.radians(tilt_deg), 0.0])
+    return make_transform(R, np.zeros(3))
 
 
-def simulate_session(world: World, session: int, num_submaps: int, progress: bool = False
-                     ) -> SessionData:
+def session_scene(world: World, session: int) -> tuple[object, int]:
+    """RaycastingScene of the world as it is in ``session`` and its triangle count."""
+    verts, faces = session_mesh(world, session_layout(world, session))
+    return make_scene(verts, faces), int(len(faces))
+
+
+def simulate_session(world: World, session: int, num_submaps: int, progress: bool = False,
+                     scene: tuple[object, int] | None = None) -> SessionData:
+    """Simulate one session (``scene``: a prebuilt ``session_scene`` result to reuse)."""
     t0 = time.perf_counter()
     preset = world.preset
     spec = preset.trajectory
     rng = np.random.default_rng([world.seed, 1000 + session])
-    layout = session_layout(world, session)
-    verts, faces = session_mesh(world, layout)
-    scene = make_scene(verts, faces)
+    scene, num_triangles = scene if scene is not None else session_scene(world, session)
     t_mesh = time.perf_counter() - t0
     start_ns = EPOCH_NS + session * SESSION_GAP_NS + int(rng.integers(0, 8 * 3600)) * 10 ** 9
     traj = make_trajectory(world.tracks[0], world.terrain, spec, preset.sensor.mount_height_m,
@@ -83,7 +90,6 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
     scan_bins = np.floor(traj.travel_m / spec.scan_spacing_m)
     scan_idx = np.flatnonzero(np.diff(np.concatenate([[-1.0], scan_bins])) > 0)
     lidar = SpinningLidar(preset.sensor, world.seed)
-    T_body_sensor = sensor_extrinsic(preset.sensor.mount_tilt_deg)
     scans: dict[int, np.ndarray] = {}
     half = spec.window_m / 2
     submaps = []
@@ -98,6 +104,9 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
         parts = []
         for i in sel:
             if i not in scans:
+                # A spinning mount turns the tilted head by the golden angle between sweeps.
+                spin = (2.399963 * int(i)) % (2 * np.pi) if preset.sensor.mount_spin else 0.0
+                T_body_sensor = sensor_extrinsic(preset.sensor.mount_tilt_deg, spin)
                 T_map_sensor = traj.T_map_body[i] @ T_body_sensor
                 pts = lidar.scan(scene, T_map_sensor, np.random.default_rng(
                     [world.seed, 2000 + session, int(i)]))
@@ -112,6 +121,6 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
         submaps.append(voxelise(pts, spec.voxel_m))
     seconds = time.perf_counter() - t0
     log.info('session %02d: %d submaps, %d triangles, mesh %.1f s, total %.1f s', session,
-             num_submaps, len(faces), t_mesh, seconds)
+             num_submaps, num_triangles, t_mesh, seconds)
     return SessionData(f'session_{session:02d}', session, submaps, traj.T_map_body[centre_idx],
-                       traj.stamps_ns[centre_idx], traj, odom, int(len(faces)), seconds)
+                       traj.stamps_ns[centre_idx], traj, odom, num_triangles, seconds)

@@ -98,7 +98,7 @@ def add_tree(p: Primitives, t: TreeSpec, density: float = 1.0) -> None:
         _fallen(p, t, rng)
         return
     build = {'eucalypt': _eucalypt, 'pine': _pine, 'conifer': _conifer,
-             'broadleaf': _broadleaf, 'snag': _snag, 'mtree': _broadleaf}[t.species]
+             'broadleaf': _broadleaf, 'snag': _snag, 'mtree': _mtree}[t.species]
     build(p, t, rng, density * t.foliage_keep)
 
 
@@ -114,18 +114,21 @@ def _eucalypt(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float)
     tip = base + _direction(az, elev) * length[:, None]
     r_b = t.trunk_r * rng.uniform(0.25, 0.45, size=n)
     p.add_segments(base, tip, r_b, r_b * 0.4)
-    # Each limb forks into 2-3 twigs ending in a foliage clump.
-    for i in range(n):
-        k = int(rng.integers(2, 4))
-        taz = az[i] + rng.normal(0, 0.7, size=k)
-        tel = np.clip(elev[i] + rng.normal(0, 0.35, size=k), 0.1, 1.4)
-        tl = length[i] * rng.uniform(0.35, 0.6, size=k)
-        ends = tip[i] + _direction(taz, tel) * tl[:, None]
-        p.add_segments(np.repeat(tip[i:i + 1], k, 0), ends, r_b[i] * 0.4, 0.02)
-        for e in ends:
-            rad = t.crown_scale * rng.uniform(1.0, 2.4) * np.array([1.0, 1.0, 0.55])
-            m = int(rng.integers(10, 26) * min(max(t.height / 25, 0.6), 1.5))
-            _cards(p, rng, _ellipsoid(rng, m, e, rad, 0.6), 0.4, keep)
+    # Each limb forks into 2-3 twigs ending in a foliage clump (all limbs at once).
+    k = rng.integers(2, 4, size=n)
+    li = np.repeat(np.arange(n), k)
+    m = len(li)
+    taz = az[li] + rng.normal(0, 0.7, size=m)
+    tel = np.clip(elev[li] + rng.normal(0, 0.35, size=m), 0.1, 1.4)
+    ends = tip[li] + _direction(taz, tel) * (length[li] * rng.uniform(0.35, 0.6, size=m))[:, None]
+    p.add_segments(tip[li], ends, r_b[li] * 0.4, 0.02)
+    rad = t.crown_scale * rng.uniform(1.0, 2.4, size=(m, 1)) * np.array([[1.0, 1.0, 0.55]])
+    scale = min(max(t.height / 25, 0.6), 1.5)
+    counts = (rng.integers(10, 26, size=m) * scale).astype(int)
+    c = np.repeat(ends, counts, 0)
+    r = np.repeat(rad, counts, 0)
+    d = _unit(rng.normal(size=(len(c), 3)))
+    _cards(p, rng, c + d * rng.uniform(0, 1, size=(len(c), 1)) ** 0.6 * r, 0.4, keep)
     # A few epicormic shoots on the trunk.
     m = int(rng.integers(0, 6))
     if m:
@@ -236,17 +239,28 @@ def _fallen(p: Primitives, t: TreeSpec, rng: np.random.Generator) -> None:
     p.add_segments(b, b + d * rng.uniform(0.5, 2.5, size=(n, 1)), 0.05, 0.015)
 
 
-def add_shrub(p: Primitives, rng: np.random.Generator, x: float, y: float, z: float,
-              height: float) -> None:
-    n = int(np.clip(height * 25, 6, 60))
-    rad = np.array([height * rng.uniform(0.4, 0.9)] * 2 + [height / 2])
-    _cards(p, rng, _ellipsoid(rng, n, np.array([x, y, z + height / 2]), rad, 0.7),
-           0.22 + 0.05 * height, 1.0)
-    if height > 1.0:
-        m = int(rng.integers(2, 5))
-        top = np.array([x, y, z]) + np.column_stack([rng.normal(0, rad[0] / 2, (m, 2)),
-                                                     np.full(m, height * 0.9)])
-        p.add_segments(np.repeat([[x, y, z]], m, 0), top, 0.02, 0.01)
+def add_shrubs(p: Primitives, rng: np.random.Generator, base: np.ndarray,
+               heights: np.ndarray) -> None:
+    """Undergrowth: ellipsoids of small cards on the ground at base (M, 3), heights (M,)."""
+    if len(base) == 0:
+        return
+    counts = np.clip(heights * 25, 6, 60).astype(int)
+    rad = np.column_stack([heights * rng.uniform(0.4, 0.9, size=len(heights))] * 2
+                          + [heights / 2])
+    centre = base + np.column_stack([np.zeros((len(base), 2)), heights / 2])
+    c = np.repeat(centre, counts, 0)
+    r = np.repeat(rad, counts, 0)
+    d = _unit(rng.normal(size=(len(c), 3)))
+    pts = c + d * rng.uniform(0, 1, size=(len(c), 1)) ** 0.7 * r
+    sizes = np.repeat(0.22 + 0.05 * heights, counts) * rng.uniform(0.7, 1.3, size=len(c))
+    p.add_cards(pts, sizes, rng)
+    tall = heights > 1.0
+    if tall.any():
+        b = np.repeat(base[tall], 3, 0)
+        h = np.repeat(heights[tall], 3)
+        rr = np.repeat(rad[tall, 0], 3)
+        top = b + np.column_stack([rng.normal(0, 1, (len(b), 2)) * rr[:, None] / 2, h * 0.9])
+        p.add_segments(b, top, 0.02, 0.01)
 
 
 def add_log(p: Primitives, rng: np.random.Generator, x: float, y: float, z0: float,
@@ -263,3 +277,71 @@ def add_log(p: Primitives, rng: np.random.Generator, x: float, y: float, z0: flo
 def add_rock(p: Primitives, rng: np.random.Generator, x: float, y: float, z: float) -> None:
     r = rng.uniform(0.2, 1.2) * np.array([1.0, rng.uniform(0.6, 1.0), rng.uniform(0.4, 0.8)])
     p.add_blobs([x, y, z + r[2] * 0.3], r, rng)
+
+
+_MTREE_LIBRARY: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+MTREE_LIBRARY_SIZE = 6
+
+
+def mtree_library() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """A few modular-tree (``m_tree``) branched skeleton meshes, built once per process.
+
+    Each entry: vertices (V, 3) float32 scaled to unit height (base at the origin, z up),
+    triangles (F, 3) int64 (vertex-clustered to ~1/5 of the original), and candidate foliage
+    points (K, 3) on the outer branches (unit-height frame). Seeds are fixed: deterministic.
+    """
+    if _MTREE_LIBRARY:
+        return _MTREE_LIBRARY
+    import m_tree
+    import open3d as o3d
+
+    for k in range(MTREE_LIBRARY_SIZE):
+        trunk = m_tree.TrunkFunction()
+        trunk.seed = 11 + 7 * k
+        trunk.resolution = 1.0
+        branch = m_tree.BranchFunction()
+        branch.seed = 12 + 7 * k
+        branch.resolution = 1.0
+        trunk.add_child(branch)
+        tree = m_tree.Tree()
+        tree.set_trunk_function(trunk)
+        tree.execute_functions()
+        mesher = m_tree.ManifoldMesher()
+        mesher.radial_n_points = 4
+        mesher.smooth_iterations = 0
+        mesh = mesher.mesh_tree(tree)
+        v = np.asarray(mesh.get_vertices(), np.float64).reshape(-1, 3)
+        quads = np.asarray(mesh.get_polygons(), np.int64).reshape(-1, 4)
+        tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+        o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
+                                       o3d.utility.Vector3iVector(tri.astype(np.int32)))
+        o3 = o3.simplify_vertex_clustering(0.12)
+        v = np.asarray(o3.vertices)
+        f = np.asarray(o3.triangles, np.int64)
+        v = v - np.array([0.0, 0.0, v[:, 2].min()])
+        v = v / max(v[:, 2].max(), 1e-6)
+        radial = np.linalg.norm(v[:, :2], axis=1)
+        tips = v[(v[:, 2] > 0.35) & (radial > 0.08)]
+        if len(tips) > 400:
+            tips = tips[np.random.default_rng(k).choice(len(tips), 400, replace=False)]
+        _MTREE_LIBRARY.append((v.astype(np.float32), f, tips.astype(np.float32)))
+    return _MTREE_LIBRARY
+
+
+def _mtree(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
+    """A modular-tree skeleton instance (random library entry, scale, yaw) + foliage cards."""
+    lib = mtree_library()
+    k = int(rng.integers(len(lib)))
+    yaw = rng.uniform(0, 2 * np.pi)
+    # m_tree crowns are ~0.9 of the height wide: squash horizontally a little at random.
+    wide = rng.uniform(0.6, 1.0) * t.crown_scale
+    p.add_instance(k, np.array([t.height * wide, t.height * wide, t.height]), yaw,
+                   np.array([t.x, t.y, t.z - 0.2]))
+    tips = lib[k][2]
+    n = min(len(tips), int(rng.integers(120, 260)))
+    sel = tips[rng.choice(len(tips), n, replace=False)]
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = sel * np.array([t.height * wide, t.height * wide, t.height])
+    world = np.column_stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1],
+                             local[:, 2]]) + np.array([t.x, t.y, t.z - 0.2])
+    _cards(p, rng, world + rng.normal(0, 0.4, size=world.shape), 0.4, keep)

@@ -18,7 +18,14 @@ import numpy as np
 from hotfloc_core.sim.meshes import Primitives, merge
 from hotfloc_core.sim.presets import SimPreset
 from hotfloc_core.sim.terrain import Terrain, Track
-from hotfloc_core.sim.trees import TreeSpec, add_log, add_rock, add_shrub, add_tree
+from hotfloc_core.sim.trees import (
+    TreeSpec,
+    add_log,
+    add_rock,
+    add_shrubs,
+    add_tree,
+    mtree_library,
+)
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +46,7 @@ class World:
     buildings: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     poles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))     # x, y, yaw
     car_slots: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # x, y, yaw
+    tree_cache: dict = field(default_factory=dict, repr=False)  # tree key -> primitive rows
 
 
 @dataclass
@@ -258,13 +266,19 @@ def session_mesh(world: World, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
     p = Primitives()
     w = world.preset.world
     for t in layout.trees:
-        add_tree(p, t, w.crown_density)
+        key = (t.seed, t.state, round(t.crown_scale, 6), round(t.foliage_keep, 6))
+        cached = world.tree_cache.get(key)
+        if cached is None:
+            q = Primitives()
+            add_tree(q, t, w.crown_density)
+            cached = q.rows()
+            world.tree_cache[key] = cached
+        p.extend(cached)
     terrain = world.terrain
     rng = np.random.default_rng([world.seed, 400 + layout.session])
     if len(layout.shrubs):
         z = terrain.height(layout.shrubs[:, :2])
-        for (x, y, h), zz in zip(layout.shrubs, z):
-            add_shrub(p, rng, x, y, zz, h)
+        add_shrubs(p, rng, np.column_stack([layout.shrubs[:, :2], z]), layout.shrubs[:, 2])
     if len(world.logs):
         z = terrain.height(world.logs[:, :2])
         for (x, y, sd), zz in zip(world.logs, z):
@@ -275,7 +289,8 @@ def session_mesh(world: World, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
             add_rock(p, np.random.default_rng(int(sd)), x, y, zz)
     _urban_meshes(p, world, layout)
     verts, faces = terrain.mesh(world.bounds, w.margin_m + 5.0)
-    return merge([(verts, faces), p.to_mesh()])
+    library = mtree_library() if p.inst else None
+    return merge([(verts, faces), p.to_mesh(library)])
 
 
 def _urban_meshes(p: Primitives, world: World, layout: Layout) -> None:
