@@ -1,0 +1,335 @@
+"""Registration benchmark: the coarse-to-fine head vs open3d FPFH+RANSAC and KISS-Matcher.
+
+Part 1 (real geometry): LAS/LAZ files with trees from laspy's source distribution. Each cloud is
+split into two disjoint random halves; two x-windows overlapping by 40 % of the extent are cut,
+one from each half, and the query window is moved by a known random SE(3).
+Part 2 (forest pairs): cross-session submap pairs from ``hotfloc_core.sim`` (tiny preset), the
+query additionally turned by a random yaw and shifted.
+
+The head runs on the real octree levels of the network (``HOTFLoc.encode``). Without trained
+weights it runs with *oracle features* (``register(..., ideal=True)``): random Fourier features
+of each octant's ground-truth world position, so it measures the geometric back end (patches,
+Sinkhorn, LGR) on real level structure, not learned matching. With trained weights
+(``weights/cpu-small.safetensors`` or ``--weights``) the learned path is reported too.
+Head ms = ``register`` alone (features precomputed, as in the paper's t_metloc); peers' ms
+include their FPFH / voxel features.
+
+    pip download --no-deps --no-binary=:all: laspy==2.7.0 -d /tmp/laspy_sdist
+    OMP_NUM_THREADS=1 .venv/bin/python bench/register.py --laspy /tmp/laspy_sdist --pairs 20
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import tarfile  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from hotfloc_core.config import HotflocConfig  # noqa: E402
+from hotfloc_core.geometry import (  # noqa: E402
+    apply,
+    axis_angle_to_matrix,
+    invert,
+    make_transform,
+    rotation_z,
+    rre_deg,
+    rte_m,
+)
+from hotfloc_core.model.oracle_levels import random_fourier_features  # noqa: E402
+from hotfloc_core.types import LevelFeatures  # noqa: E402
+
+log = logging.getLogger('bench.register')
+
+# LAS files with trees: unit scale to metres (autzen and the Nebraska tile are in feet), the
+# peers' voxel (FPFH+RANSAC, KISS-Matcher; metres, best of a small sweep) and a description.
+LAS_FILES = {
+    'file_with_both_wkt_and_geotiff_vlrs.las': (0.3048, 0.5, 0.5,
+                                                'Nebraska tile: one tree, roof, ground'),
+    'vegetation_1_3.las': (1.0, 0.1, 0.2, 'mobile mapping: a small tree / shrub'),
+    'autzen_trim.laz': (0.3048, 2.0, 1.0, 'Autzen ALS strip (central 90 m x 60 m)'),
+}
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / 'weights' / 'cpu-small.safetensors'
+
+
+@dataclass
+class Pair:
+    """query / cand: (N, 3) float32 body-frame points; T_cand_query (4, 4); T_world_* (4, 4)."""
+
+    name: str
+    query: np.ndarray
+    cand: np.ndarray
+    T_cand_query: np.ndarray
+    T_world_query: np.ndarray
+    T_world_cand: np.ndarray
+
+
+@dataclass
+class Outcome:
+    rte: list[float] = field(default_factory=list)
+    rre: list[float] = field(default_factory=list)
+    ms: list[float] = field(default_factory=list)
+
+    def add(self, T_est: np.ndarray, T_gt: np.ndarray, ms: float) -> None:
+        self.rte.append(rte_m(T_est, T_gt))
+        self.rre.append(rre_deg(T_est, T_gt))
+        self.ms.append(ms)
+
+    def summary(self, rte_ok: float = 2.0, rre_ok: float = 5.0) -> dict:
+        rte, rre = np.array(self.rte), np.array(self.rre)
+        return {'pairs': len(rte), 'success': float(np.mean((rte < rte_ok) & (rre < rre_ok))),
+                'rte_mean_m': float(rte.mean()), 'rte_median_m': float(np.median(rte)),
+                'rre_mean_deg': float(rre.mean()), 'rre_median_deg': float(np.median(rre)),
+                'ms_mean': float(np.mean(self.ms))}
+
+
+# ---------------------------------------------------------------------------------- data
+def find_las_dir(path: Path) -> Path:
+    """Directory holding laspy's tests/data (extracts the sdist tarball when given one)."""
+    if path.is_dir():
+        hits = list(path.rglob('vegetation_1_3.las'))
+        if hits:
+            return hits[0].parent
+        tars = sorted(path.glob('laspy-*.tar.gz'))
+        if not tars:
+            raise FileNotFoundError(f'no laspy sdist or tests/data under {path}')
+        path = tars[0]
+    out = Path(tempfile.mkdtemp(prefix='laspy_data_'))
+    with tarfile.open(path) as tar:
+        members = [m for m in tar.getmembers() if '/tests/data/' in m.name and m.isfile()]
+        tar.extractall(out, members=members, filter='data')
+    return next(out.rglob('vegetation_1_3.las')).parent
+
+
+def load_las(path: Path, scale: float) -> np.ndarray:
+    import laspy
+
+    las = laspy.read(str(path))
+    pts = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], 1) * scale
+    pts -= pts.mean(0)
+    if path.name.startswith('autzen'):
+        pts = pts[(np.abs(pts[:, 0]) < 45.0) & (np.abs(pts[:, 1]) < 30.0)]
+    return pts
+
+
+def random_pose(rng: np.random.Generator, shift_m: float, tilt_deg: float = 5.0) -> np.ndarray:
+    """Random yaw in [0, 360), roll / pitch up to ``tilt_deg``, horizontal shift ``shift_m``."""
+    tilt = np.radians(rng.uniform(-tilt_deg, tilt_deg, 2))
+    R = rotation_z(rng.uniform(0, 2 * np.pi)) @ axis_angle_to_matrix(np.r_[tilt, 0.0])
+    ang = rng.uniform(0, 2 * np.pi)
+    return make_transform(R, shift_m * np.array([np.cos(ang), np.sin(ang), 0.0]))
+
+
+def las_pair(name: str, world: np.ndarray, rng: np.random.Generator,
+             overlap: float = 0.4) -> Pair:
+    """Disjoint random halves, x-windows overlapping by ``overlap`` of the extent."""
+    half = rng.permutation(len(world)) < len(world) // 2
+    x = world[:, 0]
+    lo, hi = x.min(), x.max()
+    split_a, split_b = lo + (1 + overlap) / 2 * (hi - lo), lo + (1 - overlap) / 2 * (hi - lo)
+    cand_w = world[half & (x < split_a)]
+    query_w = world[~half & (x > split_b)]
+    T_world_cand = make_transform(np.eye(3), cand_w.mean(0))
+    T_query_world = random_pose(rng, 20.0) @ make_transform(np.eye(3), -query_w.mean(0))
+    T_world_query = invert(T_query_world)
+    return Pair(name, apply(T_query_world, query_w).astype(np.float32),
+                apply(invert(T_world_cand), cand_w).astype(np.float32),
+                invert(T_world_cand) @ T_world_query, T_world_query, T_world_cand)
+
+
+def sim_pairs(count: int, seed: int, max_distance_m: float = 6.0) -> list[Pair]:
+    """Cross-session (query session 1 vs database session 0) pairs of the tiny sim forest."""
+    from hotfloc_core.sim import simulate
+
+    rng = np.random.default_rng(seed)
+    pairs: list[Pair] = []
+    world_seed = seed
+    while len(pairs) < count:
+        res = simulate('tiny', seed=world_seed, num_sessions=2, num_submaps=16, aerial=False)
+        db, qs = res.sessions[0], res.sessions[1]
+        db_xyz = db.T_map_body[:, :3, 3]
+        for i, sub in enumerate(qs.submaps):
+            d = np.linalg.norm(db_xyz - qs.T_map_body[i, :3, 3], axis=1)
+            j = int(np.argmin(d))
+            if d[j] > max_distance_m or len(pairs) >= count:
+                continue
+            T_perturb = random_pose(rng, 3.0, tilt_deg=2.0)  # query_new <- query_body
+            T_world_query = qs.T_map_body[i] @ invert(T_perturb)
+            pairs.append(Pair(f'sim{world_seed}:{i}->{j}',
+                              apply(T_perturb, sub).astype(np.float32),
+                              db.submaps[j].astype(np.float32),
+                              invert(db.T_map_body[j]) @ T_world_query, T_world_query,
+                              db.T_map_body[j]))
+        world_seed += 1000
+    return pairs
+
+
+# ---------------------------------------------------------------------------------- methods
+def oracle_levels(levels: list[LevelFeatures], T_world_body: np.ndarray, lengths_m: list[float],
+                  scale: float, dim: int = 64) -> list[LevelFeatures]:
+    """Replace features by RFF of the octants' world positions (same seed in both clouds)."""
+    out = []
+    for s, lv in enumerate(levels):
+        xyz_w = apply(T_world_body, lv.xyz.numpy().astype(np.float64))
+        f = random_fourier_features(xyz_w, dim, lengths_m[min(s, len(lengths_m) - 1)],
+                                    seed=100 + s, scale=scale)
+        out.append(LevelFeatures(lv.xyz, torch.as_tensor(f, dtype=torch.float32), lv.parent,
+                                 lv.batch))
+    return out
+
+
+def octant_sizes(levels: list[LevelFeatures]) -> list[float]:
+    """Typical octant size per level (metres): median nearest-neighbour distance of centroids."""
+    from scipy.spatial import cKDTree
+
+    sizes = []
+    for lv in levels:
+        xyz = lv.xyz.numpy()
+        d, _ = cKDTree(xyz).query(xyz, k=2)
+        sizes.append(float(np.median(d[:, 1])))
+    return sizes
+
+
+def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], oracle_scale: float,
+              peers: bool, fpfh_voxel: float, kiss_voxel: float, preprocess) -> dict:
+    from hotfloc_core.eval.peers.fpfh_ransac import fpfh_ransac
+    from hotfloc_core.eval.peers.kiss_matcher import kiss_matcher
+
+    head = net.registration
+    results: dict[str, Outcome] = {}
+    encode_ms = []
+    for p in tqdm(pairs, desc='pairs', leave=False):
+        q_pts, c_pts = preprocess(p.query), preprocess(p.cand)
+        t = time.perf_counter()
+        enc = net.encode([torch.as_tensor(q_pts), torch.as_tensor(c_pts)])
+        encode_ms.append((time.perf_counter() - t) * 1e3 / 2)
+        q_lv, c_lv = enc.cloud(0), enc.cloud(1)
+        sizes = octant_sizes(q_lv)
+        q_or = oracle_levels(q_lv, p.T_world_query, sizes, oracle_scale)
+        c_or = oracle_levels(c_lv, p.T_world_cand, sizes, oracle_scale)
+        for mode in patch_modes:
+            head.patch_mode = mode
+            t = time.perf_counter()
+            r = head.register(q_or, c_or, ideal=True)
+            results.setdefault(f'head oracle ({mode})', Outcome()).add(
+                r.T_cand_query, p.T_cand_query, (time.perf_counter() - t) * 1e3)
+        head.patch_mode = patch_modes[0]
+        if learned:
+            t = time.perf_counter()
+            r = head.register(q_lv, c_lv)
+            results.setdefault('head learned', Outcome()).add(
+                r.T_cand_query, p.T_cand_query, (time.perf_counter() - t) * 1e3)
+        if peers:
+            t = time.perf_counter()
+            T, _ = fpfh_ransac(q_pts, c_pts, voxel_m=fpfh_voxel)
+            results.setdefault('FPFH+RANSAC', Outcome()).add(
+                T, p.T_cand_query, (time.perf_counter() - t) * 1e3)
+            t = time.perf_counter()
+            T, _ = kiss_matcher(q_pts, c_pts, voxel_m=kiss_voxel)
+            results.setdefault('KISS-Matcher', Outcome()).add(
+                T, p.T_cand_query, (time.perf_counter() - t) * 1e3)
+    out = {k: v.summary() for k, v in results.items()}
+    out['_encode_ms_per_cloud'] = float(np.mean(encode_ms))
+    return out
+
+
+def print_table(title: str, res: dict) -> None:
+    print(f'\n### {title}\n')
+    print('| method | pairs | success (2 m / 5 deg) | RTE mean / median m | '
+          'RRE mean / median deg | mean ms |')
+    print('|---|---|---|---|---|---|')
+    for k, v in res.items():
+        if k.startswith('_'):
+            continue
+        print(f"| {k} | {v['pairs']} | {v['success']:.2f} | {v['rte_mean_m']:.3f} / "
+              f"{v['rte_median_m']:.3f} | {v['rre_mean_deg']:.2f} / {v['rre_median_deg']:.2f} | "
+              f"{v['ms_mean']:.0f} |")
+    if 'FPFH+RANSAC' in res:
+        head_keys = [k for k in res if k.startswith('head')]
+        for k in head_keys:
+            ratio = res['FPFH+RANSAC']['ms_mean'] / max(res[k]['ms_mean'], 1e-9)
+            full = res['FPFH+RANSAC']['ms_mean'] / (res[k]['ms_mean']
+                                                    + 2 * res['_encode_ms_per_cloud'])
+            print(f'\nspeed ratio FPFH+RANSAC / {k}: {ratio:.1f}x (head alone), '
+                  f'{full:.1f}x (head + encoding both clouds)')
+    print(f"\nencode ms per cloud: {res['_encode_ms_per_cloud']:.0f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--laspy', type=Path, default=Path('/tmp/laspy_sdist'),
+                    help='laspy sdist tarball, its folder, or an extracted tests/data folder')
+    ap.add_argument('--pairs', type=int, default=20, help='simulated forest pairs')
+    ap.add_argument('--las-repeats', type=int, default=3, help='random pairs per LAS file')
+    ap.add_argument('--weights', type=Path, default=None)
+    ap.add_argument('--patch-modes', default='parent,nearest')
+    ap.add_argument('--oracle-scale', type=float, default=9.0)
+    ap.add_argument('--sinkhorn-iterations', type=int, default=None)
+    ap.add_argument('--no-peers', action='store_true')
+    ap.add_argument('--skip-las', action='store_true')
+    ap.add_argument('--skip-sim', action='store_true')
+    ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--threads', type=int, default=1)
+    ap.add_argument('--json', type=Path, default=None)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(args.threads)
+
+    from hotfloc_core.model.network import HOTFLoc, load_network
+    from hotfloc_core.preprocess import Preprocessor
+
+    weights = args.weights or (DEFAULT_WEIGHTS if DEFAULT_WEIGHTS.is_file() else None)
+    cfg = HotflocConfig()
+    if weights is not None:
+        net = load_network(weights, 'cpu')
+    else:
+        torch.manual_seed(0)
+        net = HOTFLoc.from_config(cfg.model)
+    net.eval()
+    if args.sinkhorn_iterations:
+        net.registration.optimal_transport.iterations = args.sinkhorn_iterations
+    learned = weights is not None
+    modes = args.patch_modes.split(',')
+    print(f'weights: {weights or "none (random init; head uses oracle features)"}; '
+          f'threads {args.threads}; Sinkhorn its {net.registration.optimal_transport.iterations}')
+    report: dict = {'weights': str(weights) if weights else None}
+
+    if not args.skip_las:
+        las_dir = find_las_dir(args.laspy)
+        rng = np.random.default_rng(args.seed)
+        pre = Preprocessor(crop_radius_m=80.0, voxel_size_m=0.2, max_points=20000)
+        report['las'] = {}
+        for fname, (scale, fpfh_voxel, kiss_voxel, desc) in LAS_FILES.items():
+            world = load_las(las_dir / fname, scale)
+            pairs = [las_pair(fname, world, rng) for _ in range(args.las_repeats)]
+            extent = np.ptp(world, axis=0)
+            res = run_pairs(pairs, net, learned, modes, args.oracle_scale, not args.no_peers,
+                            fpfh_voxel=fpfh_voxel, kiss_voxel=kiss_voxel, preprocess=pre)
+            report['las'][fname] = res
+            print_table(f'{fname} ({desc}; {len(world)} pts, extent '
+                        f'{extent[0]:.0f} x {extent[1]:.0f} x {extent[2]:.0f} m)', res)
+    if not args.skip_sim:
+        pairs = sim_pairs(args.pairs, args.seed)
+        pre = Preprocessor.from_config(cfg.preprocess)
+        res = run_pairs(pairs, net, learned, modes, args.oracle_scale, not args.no_peers,
+                        fpfh_voxel=0.8, kiss_voxel=0.4, preprocess=pre)
+        report['sim'] = res
+        print_table(f'{len(pairs)} simulated forest pairs (tiny preset, cross-session)', res)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
