@@ -22,7 +22,8 @@ PATCH_MODES = ('parent', 'nearest')
 @dataclass
 class Patches:
     """index: (N_coarse, K) int64 into the fine level, padded with n_fine; mask: (N_coarse, K) bool
-    True for real members; radius: (N_coarse,) float32 metres, max member distance to the node."""
+    True for real members; radius: (N_coarse,) float32 metres, max member distance to the node.
+    K = min(patch_size, largest patch)."""
 
     index: torch.Tensor
     mask: torch.Tensor
@@ -67,21 +68,23 @@ def group_patches(fine_xyz: torch.Tensor, coarse_xyz: torch.Tensor, assignment: 
     their node and truncated to ``patch_size``.
     """
     n, N, dev = len(fine_xyz), len(coarse_xyz), fine_xyz.device
-    index = torch.full((N, patch_size), n, dtype=torch.long, device=dev)
-    mask = torch.zeros((N, patch_size), dtype=torch.bool, device=dev)
-    radius = torch.zeros(N, dtype=fine_xyz.dtype, device=dev)
     keep = torch.nonzero(assignment >= 0, as_tuple=True)[0]
+    node = assignment[keep]
+    counts = torch.bincount(node, minlength=N)
+    # width = the largest patch (<= patch_size): octree patches are mostly far below the cap
+    width = max(1, min(int(patch_size), int(counts.max()) if keep.numel() else 1))
+    index = torch.full((N, width), n, dtype=torch.long, device=dev)
+    mask = torch.zeros((N, width), dtype=torch.bool, device=dev)
+    radius = torch.zeros(N, dtype=fine_xyz.dtype, device=dev)
     if keep.numel() == 0:
         return Patches(index, mask, radius)
-    node = assignment[keep]
     dist = (fine_xyz[keep] - coarse_xyz[node]).norm(dim=1)
     order = torch.argsort(dist, stable=True)
     order = order[torch.argsort(node[order], stable=True)]  # by node, nearest first
     node, keep, dist = node[order], keep[order], dist[order]
-    counts = torch.bincount(node, minlength=N)
     starts = torch.cumsum(counts, 0) - counts
     rank = torch.arange(len(node), device=dev) - starts[node]
-    sel = rank < patch_size
+    sel = rank < width
     index[node[sel], rank[sel]] = keep[sel]
     mask[node[sel], rank[sel]] = True
     radius = radius.scatter_reduce(0, node[sel], dist[sel], reduce='amax', include_self=True)
