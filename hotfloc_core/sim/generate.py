@@ -17,7 +17,7 @@ import numpy as np
 
 from hotfloc_core.errors import ConfigError
 from hotfloc_core.sim.aerial import AerialData, simulate_aerial
-from hotfloc_core.sim.paths import forest_track, session_length_m, street_track, track_length_m
+from hotfloc_core.sim.paths import forest_track, session_length_m, street_network, track_length_m
 from hotfloc_core.sim.presets import SimPreset, get_preset
 from hotfloc_core.sim.session import EPOCH_NS, SessionData, session_scene, simulate_session
 from hotfloc_core.sim.terrain import Terrain
@@ -43,11 +43,12 @@ def make_world(preset: SimPreset, seed: int, num_submaps: int, num_sessions: int
     rng = np.random.default_rng([seed, 0])
     length = track_length_m(spec, num_submaps, num_sessions)
     if preset.world.kind == 'urban':
-        track = street_track(rng, preset.world.block_m, length)
+        track, cross = street_network(rng, preset.world.block_m, length)
+        tracks = [track] + cross
     else:
-        track = forest_track(rng, spec, length, session_length_m(spec, num_submaps))
-    terrain = Terrain(preset.world, [track], np.random.default_rng([seed, 2]))
-    return build_world(preset, seed, [track], terrain)
+        tracks = [forest_track(rng, spec, length, session_length_m(spec, num_submaps))]
+    terrain = Terrain(preset.world, tracks, np.random.default_rng([seed, 2]))
+    return build_world(preset, seed, tracks, terrain)
 
 
 def simulate(preset: str | SimPreset = 'tiny', seed: int = 0, num_sessions: int = 2,

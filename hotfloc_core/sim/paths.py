@@ -56,31 +56,42 @@ def forest_track(rng: np.random.Generator, spec: TrajectorySpec, length: float,
     return Track(pts)
 
 
-def street_track(rng: np.random.Generator, block_m: float, length: float,
-                 step: float = 0.5) -> Track:
-    """Random walk on a rotated street grid (no U-turns), corners rounded."""
+def street_network(rng: np.random.Generator, block_m: float, length: float,
+                   step: float = 0.5) -> tuple[Track, list[Track]]:
+    """Random walk on a rotated street grid (no U-turns, corners rounded) and the untravelled
+    cross streets at each junction it passes (for the layout: buildings line them too)."""
     angle = rng.uniform(0, np.pi / 2)
-    dirs = [np.array([1, 0]), np.array([0, 1]), np.array([-1, 0]), np.array([0, -1])]
+    dirs = [np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([-1.0, 0.0]),
+            np.array([0.0, -1.0])]
     node = np.zeros(2)
     d = int(rng.integers(4))
     corners = [node.copy()]
+    cross = []
     travelled = 0.0
-    while travelled < length + block_m:
+    while travelled < length + 10.0:
         node = node + dirs[d] * block_m
         corners.append(node.copy())
         travelled += block_m
-        d = (d + int(rng.choice([0, 0, 1, 3]))) % 4
-    corners = np.array(corners)
-    dense = [corners[0]]
-    for a, b in zip(corners[:-1], corners[1:]):
-        k = int(block_m / step)
-        dense.extend(a + (b - a) * (np.arange(1, k + 1) / k)[:, None])
-    dense = np.array(dense)
-    kernel = np.ones(15) / 15  # ~7 m corner radius
-    sm = np.column_stack([np.convolve(np.pad(dense[:, i], 7, mode='edge'), kernel, 'valid')
-                          for i in range(2)])
+        new_d = (d + int(rng.choice([0, 0, 1, 3]))) % 4
+        for k in range(4):  # stubs of the other streets at this junction
+            if k not in (new_d, (d + 2) % 4):
+                cross.append(np.array([node, node + dirs[k] * block_m * 0.6]))
+        d = new_d
     R = rotation_z(angle)[:2, :2]
-    return Track(sm @ R.T)
+
+    def dense(points: np.ndarray) -> np.ndarray:
+        out = [points[0]]
+        for a, b in zip(points[:-1], points[1:]):
+            k = max(int(np.linalg.norm(b - a) / step), 1)
+            out.extend(a + (b - a) * (np.arange(1, k + 1) / k)[:, None])
+        return np.array(out)
+
+    main = dense(np.array(corners))
+    kernel = np.ones(15) / 15  # ~7 m corner radius
+    main = np.column_stack([np.convolve(np.pad(main[:, i], 7, mode='edge'), kernel, 'valid')
+                            for i in range(2)])
+    main = main[:int((length + 10.0) / step) + 1]
+    return Track(main @ R.T), [Track(dense(c) @ R.T) for c in cross]
 
 
 @dataclass

@@ -200,7 +200,7 @@ def _urban() -> SimPreset:
                         terrain_amplitude_m=0.6, terrain_wavelength_m=200.0, terrain_slope=0.01,
                         terrain_roughness_m=0.01, terrain_res_m=1.0, rut_depth_m=0.0,
                         corridor_clearance_m=7.0, buildings_per_km=45.0, poles_per_km=40.0,
-                        cars_per_km=50.0, street_trees_per_km=30.0),
+                        cars_per_km=90.0, street_trees_per_km=30.0),
         changes=ChangeSpec(p_fall=0.0, p_cut=0.01, saplings_per_ha=0.0, p_car_moved=0.8),
         sensor=dataclasses.replace(SENSORS['os1_64'], mount_height_m=2.0),
         trajectory=TrajectorySpec(speed_mps=6.0, lateral_offset_m=(1.5, 3.5),

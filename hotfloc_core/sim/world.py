@@ -156,8 +156,9 @@ def _urban_layout(world: World, rng: np.random.Generator) -> None:
     w = world.preset.world
     clear = w.corridor_clearance_m
     buildings, poles, slots, trees_xy = [], [], [], []
-    for tr in world.tracks:
+    for ti, tr in enumerate(world.tracks):
         L = tr.length
+        main = ti == 0
 
         def along(per_km, offset, jitter=0.0, tr=tr, L=L):
             if per_km <= 0:
@@ -183,6 +184,8 @@ def _urban_layout(world: World, rng: np.random.Generator) -> None:
                     buildings.append([c[0], c[1], width, depth, rng.uniform(4.0, 24.0), yaw,
                                       rng.integers(1 << 31)])
                 s += width + rng.uniform(1.0, 8.0)
+        if not main:
+            continue
         pxy, pyaw = along(w.poles_per_km, clear - 0.5, 3.0)
         poles += [[x, y, a] for (x, y), a in zip(pxy, pyaw)]
         cxy, cyaw = along(w.cars_per_km * 2, clear - 1.8, 1.0)
@@ -318,6 +321,15 @@ def _urban_meshes(p: Primitives, world: World, layout: Layout) -> None:
         base = np.column_stack([q[:, :2], z - 0.2])
         top = np.column_stack([q[:, :2], z + h])
         p.add_segments(base, top, 0.14, 0.09)
+        # Arm towards the street (poles alternate sides, so towards the nearest track point).
+        tr = world.tracks[0]
+        _, idx = tr.tree.query(q[:, :2])
+        towards = tr.points[idx] - q[:, :2]
+        towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-6)
+        arm_end = top + np.column_stack([towards * 1.8, np.full(len(q), 0.3)])
+        p.add_segments(top - np.array([0, 0, 0.3]), arm_end, 0.05, 0.05)
+        p.add_boxes(arm_end - np.array([0, 0, 0.15]), np.array([0.7, 0.35, 0.2]),
+                    np.arctan2(towards[:, 1], towards[:, 0]))
     if len(layout.cars):
         cars = layout.cars
         z = terrain.height(cars[:, :2])
