@@ -312,7 +312,9 @@ class LevelLayout:
 
     def scatter(self, x: Tensor) -> Tensor:
         """(K, C) level-order rows -> (P, C) padded rows (zeros in padding)."""
-        return x.new_zeros(self.num_rows, x.shape[1]).index_copy(0, self.slot, x)
+        out = x.new_zeros(self.num_rows, x.shape[1])
+        out.index_copy_(0, self.slot, x)
+        return out
 
     def gather(self, x: Tensor) -> Tensor:
         """(P, C) padded rows -> (K, C) real rows in level order."""

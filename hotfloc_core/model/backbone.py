@@ -1,8 +1,8 @@
 """HOTFormerLoc-lite: octree transformer with relay tokens, S levels fine -> coarse.
 
 Layout (S = len(channels), default 3; octree depth D, stem_down s, level-0 depth L = D - s):
-- stem: per-point MLP on (normalised xyz, offset inside its depth-D cell) -> max-pool into the
-  depth-D octants -> s stride-2 octree convs -> level 0 (depth L, channels[0]).
+- stem: point moments of every depth-D octant (position, offset in the cell, covariance, log
+  count) -> Linear -> s stride-2 octree convs -> level 0 (depth L, channels[0]).
 - level 0 ("OctFormer" level): num_blocks[0] windowed transformer blocks (window patch_size,
   dilation alternating 1 / dilation), each preceded by a conditional positional encoding (CPE).
 - pyramid: level 1 = Downsample(level 0) at depth L - 1; level j + 1 = Downsample(initial level j).
@@ -40,39 +40,56 @@ class BackboneOutput:
     octree: Octree
 
 
-class PointStem(nn.Module):
-    """Per-point MLP -> max-pool into depth-D octants -> ``stem_down`` stride-2 convs."""
+STEM_FEATURES = 13  # position (3), offset in cell (3), point covariance (6), log count (1)
+
+
+def octant_moments(octree: Octree) -> Tensor:
+    """(K_D, 13) float32 point statistics of the finest octants, in cell units.
+
+    Columns: normalised centroid (3, cube units), centroid offset from the cell centre (3,
+    half-cells, in [-1, 1]), covariance of the octant's points (xx, xy, xz, yy, yz, zz,
+    half-cells squared), log(point count). Sums only, so independent of point order.
+    """
+    finest = octree.levels[octree.max_depth]
+    half_cells = 2 ** finest.depth / 2
+    centre = (finest.cells.to(torch.float32) + 0.5) / half_cells - 1
+    offset = (finest.centroid_norm - centre) * half_cells
+    d = (octree.points_norm - finest.centroid_norm[finest.point_index]) * half_cells
+    iu = torch.triu_indices(3, 3, device=d.device)
+    prods = d[:, iu[0]] * d[:, iu[1]]  # (N, 6)
+    cov = torch.zeros(len(finest), 6, device=d.device).index_add_(0, finest.point_index, prods)
+    count = finest.count.to(torch.float32)[:, None]
+    return torch.cat([finest.centroid_norm, offset, cov / count, torch.log(count)], 1)
+
+
+class OctantStem(nn.Module):
+    """Point moments of the depth-D octants -> Linear + LN + GELU -> ``stem_down`` stride-2
+    octree convs (each LN + GELU) down to the level-0 depth."""
 
     def __init__(self, out_dim: int, stem_down: int) -> None:
         super().__init__()
         widths = [max(8, out_dim // 2 ** (stem_down - i)) for i in range(stem_down + 1)]
         widths[-1] = out_dim
-        self.point_mlp = nn.Sequential(nn.Linear(6, widths[0]), nn.LayerNorm(widths[0]),
-                                       nn.GELU(), nn.Linear(widths[0], widths[0]))
-        self.pool_norm = nn.LayerNorm(widths[0])
+        self.embed = nn.Sequential(nn.Linear(STEM_FEATURES, widths[0]), nn.LayerNorm(widths[0]),
+                                   nn.GELU())
         self.downs = nn.ModuleList(OctreeDownsample(widths[i], widths[i + 1], bias=False, act=True)
                                    for i in range(stem_down))
 
-    def forward(self, octree: Octree, depth_out: int, target: Tensor, num_out: int) -> Tensor:
-        """Features of the depth ``depth_out`` octants, written to rows ``target // 8`` of a
-        (num_out, C) output (``target`` = output row * 8 + child slot of each octant at
-        depth_out + 1, see OctreeDownsample)."""
-        finest = octree.levels[octree.max_depth]
-        cell_units = 2 ** (finest.depth - 1)
-        local = (octree.points_norm - finest.centroid_norm[finest.point_index]) * cell_units
-        h = self.point_mlp(torch.cat([octree.points_norm, local], 1))
-        idx = finest.point_index[:, None].expand(-1, h.shape[1])
-        x = h.new_zeros(len(finest), h.shape[1]).scatter_reduce(0, idx, h, 'amax',
-                                                                include_self=False)
-        x = self.pool_norm(x)
-        depth = finest.depth
+    def forward(self, octree: Octree, target: Tensor, num_out: int) -> Tensor:
+        """(num_out, C) features of the level-0 octants, at rows ``target // 8``.
+
+        ``target`` (K,) int64 = output row * 8 + child slot for each octant one depth below
+        level 0 (or output row * 8 for the level-0 octants themselves when stem_down = 0).
+        """
+        x = self.embed(octant_moments(octree))
+        depth = octree.max_depth
         for i, down in enumerate(self.downs):
             lv = octree.levels[depth]
             last = i == len(self.downs) - 1
             tgt = target if last else lv.parent * 8 + lv.child_slot
             x = down(x, tgt, num_out if last else len(octree.levels[depth - 1]))
             depth -= 1
-        if not self.downs:  # stem_down = 0: the finest octants are the output octants
+        if not self.downs:  # stem_down = 0: the finest octants are the level-0 octants
             x = x.new_zeros(num_out, x.shape[1]).index_copy(0, target // 8, x)
         return x
 
@@ -137,7 +154,7 @@ class HOTFormerBackbone(nn.Module):
         self.cpe_taps = cpe_taps
         n0, n1 = num_blocks
         rates = torch.linspace(0, drop_path, n0 + n1).tolist()
-        self.stem = PointStem(channels[0], stem_down)
+        self.stem = OctantStem(channels[0], stem_down)
         self.level0_cpe = nn.ModuleList(ConditionalPosEnc(channels[0], cpe_taps)
                                         for _ in range(n0))
         self.level0_blocks = nn.ModuleList(
@@ -196,7 +213,7 @@ class HOTFormerBackbone(nn.Module):
             target = layouts[0].slot[finer.parent] * 8 + finer.child_slot
         else:
             target = layouts[0].slot * 8
-        x = self.stem(octree, levels[0].depth, target, layouts[0].num_rows)
+        x = self.stem(octree, target, layouts[0].num_rows)
         x = self._level0(x, octree, levels[0], layouts[0])
         xs = [x]
         # Pyramid levels from the initial features of the next finer level.

@@ -101,7 +101,8 @@ class OctreeDownsample(nn.Module):
         self.act = act
 
     def forward(self, x: Tensor, target: Tensor, num_out: int) -> Tensor:
-        buf = x.new_zeros(num_out * 8, x.shape[1]).index_copy(0, target, x)
+        buf = x.new_zeros(num_out * 8, x.shape[1])
+        buf.index_copy_(0, target, x)  # in place on a fresh buffer: no clone
         out = self.norm(self.linear(buf.view(num_out, 8 * x.shape[1])))
         return F.gelu(out) if self.act else out
 
