@@ -40,12 +40,16 @@ def write_plots(run: EvalRun, out_dir: str | Path, radii_m: list[float],
     for ax, m in zip(axes.flat, methods):
         d = pq[m]
         ax.scatter(run.db_xy[:, 0], run.db_xy[:, 1], s=6, c='0.8', label='map entries')
+        ev = d.evaluated
         err = np.clip(np.where(np.isfinite(d.rte_m), d.rte_m, 20.0), 0, 20.0)
-        sc = ax.scatter(d.gt_xy[:, 0], d.gt_xy[:, 1], c=err, cmap='viridis', vmin=0, vmax=20,
-                        s=14, label='queries (RTE)')
-        fail = ~d.reg_success
+        sc = ax.scatter(d.gt_xy[ev, 0], d.gt_xy[ev, 1], c=err[ev], cmap='viridis', vmin=0,
+                        vmax=20, s=14, label='queries (RTE)')
+        fail = ev & ~d.reg_success
         ax.scatter(d.gt_xy[fail, 0], d.gt_xy[fail, 1], marker='x', c='red', s=22,
                    label='registration failure')
+        if (~ev).any():
+            ax.scatter(d.gt_xy[~ev, 0], d.gt_xy[~ev, 1], marker='+', c='0.5', s=22,
+                       label='skipped (no map entry near)')
         ax.set_title(m)
         ax.set_aspect('equal', adjustable='datalim')
         ax.set_xlabel('x (m)')
