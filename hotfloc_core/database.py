@@ -31,6 +31,8 @@ from hotfloc_core.types import LevelFeatures
 
 __all__ = ['MapDatabase', 'MapDatabaseWriter']
 log = logging.getLogger(__name__)
+# faiss logs every SIMD variant it fails to load at INFO, which reads like an error.
+logging.getLogger('faiss.loader').setLevel(logging.WARNING)
 
 
 class MapDatabase:
