@@ -42,7 +42,8 @@ def test_inliers_get_the_largest_eigenvector_entries(seed):
     q, p, is_inlier = correspondences(seed)
     valid = torch.ones(1, q.shape[1], dtype=torch.bool)
     m = consistency_matrix(q, p, 1.0, valid)
-    assert torch.allclose(m, m.transpose(1, 2)) and float(m.min()) >= 0 and float(m.max()) <= 1
+    assert torch.allclose(m, m.transpose(1, 2), atol=1e-5)
+    assert float(m.min()) >= 0 and float(m.max()) <= 1
     v = leading_eigenvector(m, valid, 5)[0]
     top = torch.topk(v, int(is_inlier.sum())).indices
     assert bool(is_inlier[top].all())

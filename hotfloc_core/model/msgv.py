@@ -132,14 +132,6 @@ class MSGV(nn.Module):
             return torch.zeros(0, device=query[0].xyz.device if query else 'cpu')
         if len(query) < self.num_levels or any(len(c) < self.num_levels for c in candidates):
             raise ModelError(f'MSGV needs {self.num_levels} levels per cloud')
-        # Chunks of candidates keep the (chunk, N, N) intermediates cache-sized: on CPU that is
-        # several times faster than one (k, N, N) pass and gives identical results.
-        chunk = self.candidate_chunk
-        return torch.cat([self._chunk_logits(query, candidates[i:i + chunk])
-                          for i in range(0, len(candidates), chunk)])
-
-    def _chunk_logits(self, query: list[LevelFeatures],
-                      candidates: list[list[LevelFeatures]]) -> torch.Tensor:
         eigvecs, scores = [], []
         for s in range(self.num_levels):
             v_hat, sc = self.level_consistency(s, query[s], [c[s] for c in candidates])
@@ -163,13 +155,19 @@ class MSGV(nn.Module):
         matches = [self._match(q_xyz, fq, *self._capped(c), mlp, lam) for c in cands]
         corr_q = torch.stack([m[0] for m in matches])                       # (k, lam, 3)
         corr_p = torch.stack([m[1] for m in matches])                       # (k, lam, 3)
-        conf = torch.stack([m[2] for m in matches])                         # (k, lam)
+        conf = torch.stack([m[2] for m in matches]) if self.soft_matching else None
         valid = torch.stack([m[3] for m in matches])                        # (k, lam) bool
-        m = consistency_matrix(corr_q, corr_p, self.sigma_d_m[s], valid)    # (k, lam, lam)
-        if self.soft_matching:
-            m = m * conf[:, :, None] * conf[:, None, :]
-        v = leading_eigenvector(m, valid, self.power_iterations)
-        return sorted_minmax(v, valid), spectral_score(m, v, valid)
+        # Chunks of candidates keep the (chunk, lam, lam) intermediates cache-sized: on CPU
+        # that is several times faster than one (k, lam, lam) pass, with identical results.
+        out_v, out_sc = [], []
+        for i in range(0, len(cands), self.candidate_chunk):
+            part = slice(i, i + self.candidate_chunk)
+            m = consistency_matrix(corr_q[part], corr_p[part], self.sigma_d_m[s], valid[part],
+                                   None if conf is None else conf[part])   # (c, lam, lam)
+            v = leading_eigenvector(m, valid[part], self.power_iterations)
+            out_v.append(sorted_minmax(v, valid[part]))
+            out_sc.append(spectral_score(m, v, valid[part]))
+        return torch.cat(out_v), torch.cat(out_sc)
 
     def _match(self, q_xyz: torch.Tensor, fq: torch.Tensor | None, p_xyz: torch.Tensor,
                p_feat: torch.Tensor, mlp: nn.Module, lam: int

@@ -12,41 +12,57 @@ import torch
 def coordinate_subset(xyz: torch.Tensor, cap: int) -> torch.Tensor:
     """Indices (min(N, cap),) int64 of a deterministic, order-independent subset of points.
 
-    The subset keeps the ``cap`` points with the smallest hash of their millimetre-quantised
-    coordinates, a spatially uniform pseudo-random choice that does not depend on the order of
-    the points (so permuting a cloud keeps the same subset). xyz: (N, 3) metres.
+    Keeps the ``cap`` points with the smallest hash of their float32 coordinate bits: a spatially
+    uniform pseudo-random choice that does not depend on the order of the points (permuting a
+    cloud keeps the same subset) and is the same on every run. xyz: (N, 3) metres.
     """
     n = int(xyz.shape[0])
     if n <= cap:
         return torch.arange(n, device=xyz.device)
-    q = torch.round(xyz.detach().double() * 1000.0).long()
-    h = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
-    h = h ^ (h >> 17)
-    h = h * 0x5BD1E995
-    h = h ^ (h >> 15)
-    keep = torch.argsort(h, stable=True)[:cap]
-    return torch.sort(keep).values
+    bits = xyz.detach().float().contiguous().view(torch.int32)
+    h = (bits[:, 0] * -1640531535) ^ (bits[:, 1] * 805459861) ^ (bits[:, 2] * 1234567891)
+    h = (h ^ (h >> 15)) * 739986093
+    return torch.topk(h ^ (h >> 13), cap, largest=False, sorted=False).indices
 
 
-def pairwise_distance(x: torch.Tensor) -> torch.Tensor:
-    """Euclidean distances (B, n, n) between the points of x (B, n, 3); finite gradients at 0."""
+def pairwise_distance(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
+    """Euclidean distances (B, n, n) between the points of x (B, n, 3); finite gradients at 0.
+
+    ``inplace`` (no autograd) reuses the one (B, n, n) buffer for every step.
+    """
     sq = (x * x).sum(-1)
-    d2 = sq[:, :, None] + sq[:, None, :] - 2.0 * torch.bmm(x, x.transpose(1, 2))
-    return torch.sqrt(d2.clamp(min=1e-12))
+    d2 = torch.baddbmm(sq[:, :, None], x, x.transpose(1, 2), alpha=-2.0)
+    if inplace:
+        return d2.add_(sq[:, None, :]).clamp_(min=1e-12).sqrt_()
+    return torch.sqrt((d2 + sq[:, None, :]).clamp(min=1e-12))
 
 
 def consistency_matrix(q_xyz: torch.Tensor, p_xyz: torch.Tensor, sigma_d_m: float,
-                       valid: torch.Tensor) -> torch.Tensor:
+                       valid: torch.Tensor, confidence: torch.Tensor | None = None
+                       ) -> torch.Tensor:
     """Pairwise length-consistency M (B, n, n) in [0, 1] of correspondences (q_i, p_i).
 
-    m_ij = max(0, 1 - c_ij^2 / sigma_d^2), c_ij = | |q_i - q_j| - |p_i - p_j| |.
-    q_xyz, p_xyz: (B, n, 3) metres in the query / candidate frame; valid: (B, n) bool. Rows and
-    columns of invalid correspondences are zero (diagonal included).
+    m_ij = max(0, 1 - c_ij^2 / sigma_d^2) * w_i * w_j, c_ij = | |q_i - q_j| - |p_i - p_j| |.
+    q_xyz, p_xyz: (B, n, 3) metres in the query / candidate frame; valid: (B, n) bool;
+    confidence w: optional (B, n) in [0, 1] (ones when None). Rows and columns of invalid
+    correspondences are zero (diagonal included). Without autograd it runs in place.
     """
-    c = pairwise_distance(q_xyz) - pairwise_distance(p_xyz)
-    m = (1.0 - c * c / (sigma_d_m * sigma_d_m)).clamp(min=0.0)
-    pair_valid = valid[:, :, None] & valid[:, None, :]
-    return m * pair_valid.to(m.dtype)
+    inplace = not (torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (q_xyz, p_xyz, confidence)))
+    c = pairwise_distance(q_xyz, inplace)
+    if inplace:
+        m = c.sub_(pairwise_distance(p_xyz, inplace)).square_()
+        m = m.mul_(-1.0 / (sigma_d_m * sigma_d_m)).add_(1.0).clamp_(min=0.0)
+    else:
+        c = c - pairwise_distance(p_xyz)
+        m = (1.0 - c * c / (sigma_d_m * sigma_d_m)).clamp(min=0.0)
+    w = None if bool(valid.all()) else valid.to(m.dtype)
+    if confidence is not None:
+        w = confidence if w is None else confidence * w
+    if w is not None:
+        m = m.mul_(w[:, :, None]).mul_(w[:, None, :]) if inplace else \
+            m * w[:, :, None] * w[:, None, :]
+    return m
 
 
 def leading_eigenvector(m: torch.Tensor, valid: torch.Tensor, iterations: int) -> torch.Tensor:
