@@ -109,7 +109,8 @@ def _pipeline(msg):
     return out
 
 
-@settings(max_examples=150, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=2000, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(layouts())
 def test_valid_layouts_decode_exactly(case):
     msg, ref = case
@@ -118,7 +119,8 @@ def test_valid_layouts_decode_exactly(case):
     _pipeline(msg)
 
 
-@settings(max_examples=150, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=2000, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(corrupted())
 def test_corrupted_layouts_raise_input_error_or_decode(msg):
     try:

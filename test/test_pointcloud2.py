@@ -111,3 +111,46 @@ def test_bad_sizes_raise(change):
 def test_not_a_message():
     with pytest.raises(InputError, match='not a PointCloud2'):
         decode_pointcloud2(object())
+
+
+def test_rclpy_message():
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    pts = np.random.default_rng(4).normal(size=(9, 3)).astype(np.float32)
+    e = encode_xyz(pts)
+    msg = PointCloud2(height=1, width=9, is_bigendian=False, point_step=12, row_step=108,
+                      data=e['data'].tobytes(), is_dense=True,
+                      fields=[PointField(name=n, offset=o, datatype=d, count=c)
+                              for n, o, d, c in e['fields']])
+    np.testing.assert_array_equal(decode_pointcloud2(msg), pts)
+
+
+def test_mcap_ros2_message(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from mcap_ros2.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    text, _ = get_typestore(Stores.ROS2_JAZZY).generate_msgdef('sensor_msgs/msg/PointCloud2',
+                                                                ros_version=2)
+    pts = np.random.default_rng(5).normal(size=(6, 3)).astype(np.float32)
+    e = encode_xyz(pts)
+    with open(tmp_path / 'c.mcap', 'wb') as fh:
+        w = Writer(fh)
+        schema = w.register_msgdef('sensor_msgs/msg/PointCloud2', text)
+        w.write_message('/submap', schema, {
+            'header': {'stamp': {'sec': 1, 'nanosec': 2}, 'frame_id': 'base_link'},
+            'height': 1, 'width': 6, 'is_bigendian': False, 'point_step': 12, 'row_step': 72,
+            'fields': [{'name': n, 'offset': o, 'datatype': d, 'count': c}
+                       for n, o, d, c in e['fields']],
+            'data': e['data'].tobytes(), 'is_dense': True}, log_time=5, publish_time=5)
+        w.finish()
+    with open(tmp_path / 'c.mcap', 'rb') as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        (msg,) = [m for _, _, _, m in reader.iter_decoded_messages()]
+    np.testing.assert_array_equal(decode_pointcloud2(msg), pts)
+    from hotfloc_core.io import bags
+
+    ((stamp, got),) = list(bags.read_clouds(tmp_path / 'c.mcap'))
+    assert stamp == 1_000_000_002
+    np.testing.assert_array_equal(got, pts)
