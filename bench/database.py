@@ -45,6 +45,9 @@ def build(path: Path, n: int, points: list[int], seed: int = 0) -> dict:
                                     torch.from_numpy(rng.normal(size=(k, d)).astype(np.float32)),
                                     torch.from_numpy(parent), torch.zeros(k, dtype=torch.long)))
         pool.append(lv)
+    import psutil
+
+    rss0 = psutil.Process().memory_info().rss
     t0 = time.perf_counter()
     with MapDatabaseWriter(path, 'bench', LEVEL_DIMS, f'synthetic {n}', overwrite=True) as w:
         for i in tqdm(range(n), desc=f'write {n}', unit='entry', leave=False, mininterval=5):
@@ -53,8 +56,10 @@ def build(path: Path, n: int, points: list[int], seed: int = 0) -> dict:
             T[:3, 3] = rng.uniform(-1000, 1000, 3)
             w.add(pool[i % len(pool)], d / np.linalg.norm(d), T, i)
     seconds = time.perf_counter() - t0
+    build_rss = (psutil.Process().memory_info().rss - rss0) / 2 ** 20
     size = sum(f.stat().st_size for f in path.iterdir())
-    return {'build_s': seconds, 'entries_per_s': n / seconds, 'size_mb': size / 2 ** 20}
+    return {'build_s': seconds, 'entries_per_s': n / seconds, 'size_mb': size / 2 ** 20,
+            'build_rss_mb': build_rss}
 
 
 def measure(path: Path, index: str, queries: int = 200) -> dict:
@@ -128,12 +133,14 @@ def main() -> int:
             shutil.rmtree(root, ignore_errors=True)
     print(f'points per level per entry {points}, dims {LEVEL_DIMS}, descriptor {DESC_DIM}, '
           f'OMP_NUM_THREADS={env["OMP_NUM_THREADS"]}')
-    print('| entries | index | size MB | build s | open s | search ms p50 / mean / p95, k=20 | '
-          'recall@1 | levels() ms | RSS increase MB | verify s |')
-    print('|---|---|---|---|---|---|---|---|---|---|')
+    print('| entries | index | size MB | build s | build RSS MB | open s | '
+          'search ms p50 / mean / p95, k=20 | recall@1 | levels() ms | RSS increase MB | '
+          'verify s |')
+    print('|---|---|---|---|---|---|---|---|---|---|---|')
     for r in rows:
         print(f"| {r['entries']} | {r['index']} | {r['size_mb']:.0f} | {r['build_s']:.1f} | "
-              f"{r['open_s']:.3f} | {r['search_ms_p50']:.2f} / {r['search_ms_mean']:.2f} / "
+              f"{r['build_rss_mb']:.0f} | {r['open_s']:.3f} | "
+              f"{r['search_ms_p50']:.2f} / {r['search_ms_mean']:.2f} / "
               f"{r['search_ms_p95']:.2f} | "
               f"{r['recall_at_1']:.3f} | {r['levels_ms_mean']:.3f} | "
               f"{r['rss_increase_mb']:.0f} | {r['verify_s']:.2f} |")
