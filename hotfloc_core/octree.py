@@ -211,7 +211,8 @@ def build_octree(clouds: list[Tensor], max_depth: int, min_depth: int = 1,
         levels[depth] = level
         if depth == min_depth:
             break
-        parent_keys, parent = torch.unique(keys >> 3, sorted=True, return_inverse=True)
+        # keys are sorted, so their parents' keys are too: a run-length unique suffices
+        parent_keys, parent = torch.unique_consecutive(keys >> 3, return_inverse=True)
         level.parent = parent
         Kp = parent_keys.shape[0]
         count = torch.zeros(Kp, dtype=torch.long, device=keys.device).index_add_(0, parent, count)

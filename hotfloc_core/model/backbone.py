@@ -52,8 +52,8 @@ def octant_moments(octree: Octree) -> Tensor:
     """
     finest = octree.levels[octree.max_depth]
     half_cells = 2 ** finest.depth / 2
-    centre = (finest.cells.to(torch.float32) + 0.5) / half_cells - 1
-    offset = (finest.centroid_norm - centre) * half_cells
+    scaled = (finest.centroid_norm + 1) * half_cells  # cube -> cell units, in [0, 2^D)
+    offset = (scaled - scaled.floor()) * 2 - 1  # the centroid lies inside its own cell
     d = (octree.points_norm - finest.centroid_norm[finest.point_index]) * half_cells
     iu = torch.triu_indices(3, 3, device=d.device)
     prods = d[:, iu[0]] * d[:, iu[1]]  # (N, 6)

@@ -68,9 +68,11 @@ class OctreeDWConv(nn.Module):
         self.weight = nn.Parameter(torch.randn(taps, channels) * (1.0 / taps))
 
     def forward(self, x: Tensor, neighbours: Tensor) -> Tensor:
-        out = x.index_select(0, neighbours[0]) * self.weight[0]
-        for k in range(1, neighbours.shape[0]):
-            out = torch.addcmul(out, x.index_select(0, neighbours[k]), self.weight[k])
+        weights = self.weight.unbind(0)  # one autograd node instead of one select per tap
+        rows = neighbours.unbind(0)
+        out = x.index_select(0, rows[0]) * weights[0]
+        for w, r in zip(weights[1:], rows[1:]):
+            out = torch.addcmul(out, x.index_select(0, r), w)
         return out
 
 
@@ -119,7 +121,8 @@ class WindowAttention(nn.Module):
     def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
         W, T, C = x.shape
         qkv = self.qkv(x).view(W, T, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=mask)
+        q, k, v = qkv.unbind(0)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.proj(out.transpose(1, 2).reshape(W, T, C))
 
 
