@@ -188,3 +188,17 @@ def test_mixed_presets_vary_by_seed():
     assert a.to_dict() != b.to_dict()
     names = {get_preset('mixed', s).world.layout for s in range(12)}
     assert len(names) >= 2
+
+
+@pytest.mark.parametrize('name', ['eucalypt_dense', 'pine_plantation', 'open_woodland', 'urban',
+                                  'mixed'])
+def test_every_preset_yields_lidar_submaps(name):
+    res = simulate(name, seed=2, num_sessions=1, num_submaps=1, aerial=False)
+    pts = res.sessions[0].submaps[0]
+    crop = res.preset.trajectory.crop_radius_m
+    assert len(pts) > 2000
+    assert np.linalg.norm(pts, axis=1).max() <= crop + 1e-3
+    # Ground below the sensor and structure above it (trunks, crowns or buildings).
+    h = res.preset.sensor.mount_height_m
+    assert np.mean(pts[:, 2] < -h + 1.0) > 0.1
+    assert np.mean(pts[:, 2] > 0.5) > 0.02

@@ -177,7 +177,8 @@ def _pine_plantation() -> SimPreset:
                         logs_per_ha=20.0, rocks_per_ha=2.0, terrain_amplitude_m=1.5,
                         terrain_slope=0.02, corridor_clearance_m=2.0),
         changes=ChangeSpec(p_fall=0.01, p_cut=0.04, saplings_per_ha=10.0, p_shed=0.05),
-        sensor=dataclasses.replace(SENSORS['os1_64']))
+        sensor=dataclasses.replace(SENSORS['os1_64']),
+        trajectory=TrajectorySpec(scan_spacing_m=1.5))
 
 
 def _open_woodland() -> SimPreset:

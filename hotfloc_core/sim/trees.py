@@ -142,33 +142,35 @@ def _pine(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> 
     crown_base = rng.uniform(0.45, 0.65)
     spacing = rng.uniform(0.55, 0.85) / t.height
     whorls = np.arange(0.12, 0.98, spacing)
+    # Dead whorls below the live crown survive as stubs half of the time.
+    live = whorls >= crown_base
+    whorls = whorls[live | (rng.uniform(size=len(whorls)) < 0.5)]
+    live = whorls >= crown_base
+    if len(whorls) == 0:
+        return
+    k = rng.integers(3, 6, size=len(whorls))
+    wi = np.repeat(np.arange(len(whorls)), k)
+    slot = np.arange(len(wi)) - np.repeat(np.cumsum(k) - k, k)
+    az = (rng.uniform(0, 2 * np.pi, size=len(whorls))[wi] + slot * 2 * np.pi / k[wi]
+          + rng.normal(0, 0.3, size=len(wi)))
+    f = whorls[wi]
+    alive = live[wi]
+    rel = np.clip((f - crown_base) / (1.0 - crown_base), 0.0, 1.0)
     l_max = t.height * rng.uniform(0.13, 0.18) * t.crown_scale
-    seg_p0, seg_p1, needle = [], [], []
-    for f in whorls:
-        c = _along(pts, np.array([f]))[0]
-        k = int(rng.integers(3, 6))
-        az = rng.uniform(0, 2 * np.pi) + np.arange(k) * 2 * np.pi / k + rng.normal(0, 0.3, k)
-        if f < crown_base:  # dead stubs below the live crown
-            if rng.uniform() < 0.5:
-                continue
-            ln = rng.uniform(0.2, 0.7, size=k)
-            elev = np.radians(rng.uniform(-15, 10, size=k))
-            seg_p0.append(np.repeat(c[None], k, 0))
-            seg_p1.append(c + _direction(az, elev) * ln[:, None])
-            continue
-        rel = (f - crown_base) / (1.0 - crown_base)
-        ln = l_max * (1.0 - rel) ** 0.8 * rng.uniform(0.7, 1.1, size=k) + 0.3
-        elev = np.radians(rng.uniform(-10, 25, size=k))
-        ends = c + _direction(az, elev) * ln[:, None]
-        seg_p0.append(np.repeat(c[None], k, 0))
-        seg_p1.append(ends)
-        for j in range(k):
-            q = rng.uniform(0.3, 1.0, size=max(2, int(ln[j] / 0.5)))
-            needle.append(c + (ends[j] - c) * q[:, None] + rng.normal(0, 0.15, (len(q), 3)))
-    if seg_p0:
-        p.add_segments(np.concatenate(seg_p0), np.concatenate(seg_p1), 0.03, 0.01)
-    if needle:
-        _cards(p, rng, np.concatenate(needle), 0.35, keep)
+    ln = np.where(alive, l_max * (1.0 - rel) ** 0.8 * rng.uniform(0.7, 1.1, size=len(wi)) + 0.3,
+                  rng.uniform(0.2, 0.7, size=len(wi)))
+    elev = np.radians(np.where(alive, rng.uniform(-10, 25, size=len(wi)),
+                               rng.uniform(-15, 10, size=len(wi))))
+    base = _along(pts, f)
+    ends = base + _direction(az, elev) * ln[:, None]
+    p.add_segments(base, ends, 0.03, 0.01)
+    # Needle clumps along the live branches, one per ~0.8 m.
+    n_cards = np.where(alive, np.maximum(1, (ln / 0.8).astype(int)), 0)
+    bi = np.repeat(np.arange(len(wi)), n_cards)
+    if len(bi):
+        q = rng.uniform(0.3, 1.0, size=len(bi))[:, None]
+        c = base[bi] + (ends[bi] - base[bi]) * q + rng.normal(0, 0.2, (len(bi), 3))
+        _cards(p, rng, c, 0.45, keep)
 
 
 def _conifer(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
