@@ -12,7 +12,7 @@ of each octant's ground-truth world position, so it measures the geometric back 
 Sinkhorn, LGR) on real level structure, not learned matching. With trained weights
 (``weights/cpu-small.safetensors`` or ``--weights``) the learned path is reported too.
 Head ms = ``register`` alone (features precomputed, as in the paper's t_metloc); peers' ms
-include their FPFH / voxel features.
+include their FPFH / voxel features. CPU ms = process CPU time (robust on a shared machine).
 
     pip download --no-deps --no-binary=:all: laspy==2.7.0 -d /tmp/laspy_sdist
     OMP_NUM_THREADS=1 .venv/bin/python bench/register.py --laspy /tmp/laspy_sdist --pairs 20
@@ -80,18 +80,21 @@ class Outcome:
     rte: list[float] = field(default_factory=list)
     rre: list[float] = field(default_factory=list)
     ms: list[float] = field(default_factory=list)
+    cpu_ms: list[float] = field(default_factory=list)
 
-    def add(self, T_est: np.ndarray, T_gt: np.ndarray, ms: float) -> None:
+    def add(self, T_est: np.ndarray, T_gt: np.ndarray, clock: tuple[float, float]) -> None:
+        """clock: (wall s, process CPU s) at the start of the call."""
+        self.ms.append((time.perf_counter() - clock[0]) * 1e3)
+        self.cpu_ms.append((time.process_time() - clock[1]) * 1e3)
         self.rte.append(rte_m(T_est, T_gt))
         self.rre.append(rre_deg(T_est, T_gt))
-        self.ms.append(ms)
 
     def summary(self, rte_ok: float = 2.0, rre_ok: float = 5.0) -> dict:
         rte, rre = np.array(self.rte), np.array(self.rre)
         return {'pairs': len(rte), 'success': float(np.mean((rte < rte_ok) & (rre < rre_ok))),
                 'rte_mean_m': float(rte.mean()), 'rte_median_m': float(np.median(rte)),
                 'rre_mean_deg': float(rre.mean()), 'rre_median_deg': float(np.median(rre)),
-                'ms_mean': float(np.mean(self.ms))}
+                'ms_mean': float(np.mean(self.ms)), 'cpu_ms_mean': float(np.mean(self.cpu_ms))}
 
 
 # ---------------------------------------------------------------------------------- data
@@ -176,6 +179,10 @@ def sim_pairs(count: int, seed: int, max_distance_m: float = 6.0) -> list[Pair]:
 
 
 # ---------------------------------------------------------------------------------- methods
+def _clock() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
 def oracle_levels(levels: list[LevelFeatures], T_world_body: np.ndarray, lengths_m: list[float],
                   scale: float, dim: int = 64) -> list[LevelFeatures]:
     """Replace features by RFF of the octants' world positions (same seed in both clouds)."""
@@ -211,59 +218,56 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
     encode_ms = []
     for p in tqdm(pairs, desc='pairs', leave=False):
         q_pts, c_pts = preprocess(p.query), preprocess(p.cand)
-        t = time.perf_counter()
+        t = time.process_time()
         enc = net.encode([torch.as_tensor(q_pts), torch.as_tensor(c_pts)])
-        encode_ms.append((time.perf_counter() - t) * 1e3 / 2)
+        encode_ms.append((time.process_time() - t) * 1e3 / 2)
         q_lv, c_lv = enc.cloud(0), enc.cloud(1)
         sizes = octant_sizes(q_lv)
         q_or = oracle_levels(q_lv, p.T_world_query, sizes, oracle_scale)
         c_or = oracle_levels(c_lv, p.T_world_cand, sizes, oracle_scale)
         for mode in patch_modes:
             head.patch_mode = mode
-            t = time.perf_counter()
+            t = _clock()
             r = head.register(q_or, c_or, ideal=True)
             results.setdefault(f'head oracle ({mode})', Outcome()).add(
-                r.T_cand_query, p.T_cand_query, (time.perf_counter() - t) * 1e3)
+                r.T_cand_query, p.T_cand_query, t)
         head.patch_mode = patch_modes[0]
         if learned:
-            t = time.perf_counter()
+            t = _clock()
             r = head.register(q_lv, c_lv)
-            results.setdefault('head learned', Outcome()).add(
-                r.T_cand_query, p.T_cand_query, (time.perf_counter() - t) * 1e3)
+            results.setdefault('head learned', Outcome()).add(r.T_cand_query, p.T_cand_query, t)
         if peers:
-            t = time.perf_counter()
+            t = _clock()
             T, _ = fpfh_ransac(q_pts, c_pts, voxel_m=fpfh_voxel)
-            results.setdefault('FPFH+RANSAC', Outcome()).add(
-                T, p.T_cand_query, (time.perf_counter() - t) * 1e3)
-            t = time.perf_counter()
+            results.setdefault('FPFH+RANSAC', Outcome()).add(T, p.T_cand_query, t)
+            t = _clock()
             T, _ = kiss_matcher(q_pts, c_pts, voxel_m=kiss_voxel)
-            results.setdefault('KISS-Matcher', Outcome()).add(
-                T, p.T_cand_query, (time.perf_counter() - t) * 1e3)
+            results.setdefault('KISS-Matcher', Outcome()).add(T, p.T_cand_query, t)
     out = {k: v.summary() for k, v in results.items()}
-    out['_encode_ms_per_cloud'] = float(np.mean(encode_ms))
+    out['_encode_cpu_ms_per_cloud'] = float(np.mean(encode_ms))
     return out
 
 
 def print_table(title: str, res: dict) -> None:
     print(f'\n### {title}\n')
     print('| method | pairs | success (2 m / 5 deg) | RTE mean / median m | '
-          'RRE mean / median deg | mean ms |')
-    print('|---|---|---|---|---|---|')
+          'RRE mean / median deg | CPU ms | wall ms |')
+    print('|---|---|---|---|---|---|---|')
     for k, v in res.items():
         if k.startswith('_'):
             continue
         print(f"| {k} | {v['pairs']} | {v['success']:.2f} | {v['rte_mean_m']:.3f} / "
               f"{v['rte_median_m']:.3f} | {v['rre_mean_deg']:.2f} / {v['rre_median_deg']:.2f} | "
-              f"{v['ms_mean']:.0f} |")
+              f"{v['cpu_ms_mean']:.0f} | {v['ms_mean']:.0f} |")
     if 'FPFH+RANSAC' in res:
         head_keys = [k for k in res if k.startswith('head')]
         for k in head_keys:
-            ratio = res['FPFH+RANSAC']['ms_mean'] / max(res[k]['ms_mean'], 1e-9)
-            full = res['FPFH+RANSAC']['ms_mean'] / (res[k]['ms_mean']
-                                                    + 2 * res['_encode_ms_per_cloud'])
-            print(f'\nspeed ratio FPFH+RANSAC / {k}: {ratio:.1f}x (head alone), '
+            peer = res['FPFH+RANSAC']['cpu_ms_mean']
+            ratio = peer / max(res[k]['cpu_ms_mean'], 1e-9)
+            full = peer / (res[k]['cpu_ms_mean'] + 2 * res['_encode_cpu_ms_per_cloud'])
+            print(f'\nCPU-time ratio FPFH+RANSAC / {k}: {ratio:.1f}x (head alone), '
                   f'{full:.1f}x (head + encoding both clouds)')
-    print(f"\nencode ms per cloud: {res['_encode_ms_per_cloud']:.0f}")
+    print(f"\nencode CPU ms per cloud: {res['_encode_cpu_ms_per_cloud']:.0f}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -74,6 +74,25 @@ def transform_points(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     return pts.to(torch.float64) @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
 
 
+def squared_residuals(T: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+    """||R src + t - dst||^2 for (4, 4) or (H, 4, 4) T and (M, 3) pairs -> (M,) or (H, M) float64.
+
+    Expanded as |s|^2 + |d|^2 + |t|^2 + 2 (R^T t).s - 2 t.d - 2 vec(R).vec(d s^T): one
+    (H, 15) x (15, M) GEMM instead of H batched point transforms (many hypotheses are cheap)."""
+    single = T.dim() == 2
+    T = T.to(torch.float64).reshape(-1, 4, 4)
+    src = src.to(torch.float64)
+    dst = dst.to(torch.float64)
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    coef = torch.cat([2.0 * (R.transpose(1, 2) @ t[..., None])[..., 0], -2.0 * t,
+                      -2.0 * R.reshape(-1, 9)], 1)  # (H, 15)
+    basis = torch.cat([src, dst, (dst[:, :, None] * src[:, None, :]).reshape(-1, 9)], 1)
+    res = coef @ basis.T + ((src ** 2).sum(1) + (dst ** 2).sum(1))[None] \
+        + (t ** 2).sum(1)[:, None]
+    res = res.clamp(min=0.0)
+    return res[0] if single else res
+
+
 @dataclass
 class LGRResult:
     """Output of ``local_to_global``.
@@ -94,7 +113,7 @@ class LGRResult:
 def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
                     corr_weights: torch.Tensor, acceptance_radius_m: float,
                     correspondence_threshold: int = 3, refinement_steps: int = 5,
-                    hypothesis_chunk: int = 64) -> LGRResult:
+                    hypothesis_chunk: int = 128) -> LGRResult:
     """Local-to-global registration over B patch pairs.
 
     src_patches: (B, K, 3) query patch points; dst_patches: (B, L, 3) candidate patch points
@@ -123,7 +142,7 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
         best_count, T = -1, eye
         for start in range(0, hyps.shape[0], hypothesis_chunk):
             chunk = hyps[start:start + hypothesis_chunk]  # (H, 4, 4)
-            res = ((transform_points(chunk, src[None]) - dst[None]) ** 2).sum(-1)  # (H, M)
+            res = squared_residuals(chunk, src, dst)  # (H, M)
             n_in = (res < tau2).sum(1)
             i = int(torch.argmax(n_in))
             if int(n_in[i]) > best_count:
@@ -132,9 +151,9 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
         T = weighted_kabsch(src, dst, weights)
 
     for _ in range(refinement_steps):
-        inl = ((transform_points(T, src) - dst) ** 2).sum(-1) < tau2
+        inl = squared_residuals(T, src, dst) < tau2
         if int(inl.sum()) < 3:
             break
         T = weighted_kabsch(src, dst, weights * inl)
-    inliers = ((transform_points(T, src) - dst) ** 2).sum(-1) < tau2
+    inliers = squared_residuals(T, src, dst) < tau2
     return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()))
