@@ -47,7 +47,7 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     coarse_dim: 128  # range [8, 1024]
     fine_dim: 64  # range [8, 1024]
     num_correspondences: 128  # range [1, 4096]
-    patch_mode: parent  # one of parent|nearest
+    patch_mode: nearest  # one of parent|nearest
     patch_size: 64  # points, range [4, 1024]
     sinkhorn_iterations: 50  # range [1, 500]
     confidence_threshold: 0.05  # range [0.0, 1.0]

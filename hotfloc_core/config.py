@@ -108,7 +108,7 @@ class RegistrationConfig:
     coarse_dim: int = spec(128, lo=8, hi=1024)
     fine_dim: int = spec(64, lo=8, hi=1024)
     num_correspondences: int = spec(128, lo=1, hi=4096)
-    patch_mode: str = spec('parent', choices=('parent', 'nearest'))
+    patch_mode: str = spec('nearest', choices=('parent', 'nearest'))
     patch_size: int = spec(64, lo=4, hi=1024, unit='points')
     sinkhorn_iterations: int = spec(50, lo=1, hi=500)
     confidence_threshold: float = spec(0.05, lo=0.0, hi=1.0)

@@ -54,7 +54,7 @@ class RegistrationHead(nn.Module):
     def __init__(self, level_dims: list[int], hidden_dim: int = 64, num_heads: int = 4,
                  blocks: list[str] | None = None, sigma_d_m: float = 4.8,
                  sigma_a_deg: float = 15.0, angle_k: int = 3, coarse_dim: int = 128,
-                 fine_dim: int = 64, num_correspondences: int = 128, patch_mode: str = 'parent',
+                 fine_dim: int = 64, num_correspondences: int = 128, patch_mode: str = 'nearest',
                  patch_size: int = 64, sinkhorn_iterations: int = 50,
                  confidence_threshold: float = 0.05, mutual_topk: int = 2,
                  acceptance_radius_m: float = 1.6, correspondence_threshold: int = 3,
