@@ -202,3 +202,21 @@ def test_every_preset_yields_lidar_submaps(name):
     h = res.preset.sensor.mount_height_m
     assert np.mean(pts[:, 2] < -h + 1.0) > 0.1
     assert np.mean(pts[:, 2] > 0.5) > 0.02
+
+
+def test_deciduous_trees_lose_leaves_in_winter():
+    from hotfloc_core.sim.generate import make_world
+    from hotfloc_core.sim.world import session_layout, session_season
+
+    p = get_preset('tiny')
+    p.changes.deciduous_fraction, p.changes.p_shed = 1.0, 0.0
+    world = make_world(p, 4, 4, 2)
+    seasons = [session_season(world, k) for k in range(4)]
+    assert sorted(seasons) == sorted(['summer', 'autumn', 'winter', 'spring'])
+    keep = {}
+    for k, season in enumerate(seasons):
+        trees = session_layout(world, k).trees[:len(world.trees)]
+        keep[season] = np.mean([t.foliage_keep for t in trees if t.species == 'broadleaf'])
+        other = [t.foliage_keep for t in trees if t.species == 'eucalypt']
+        assert other and min(other) == 1.0  # evergreen
+    assert keep['winter'] < 0.1 < keep['autumn'] < keep['spring'] < keep['summer'] == 1.0

@@ -21,7 +21,7 @@ from hotfloc_core.sim.paths import forest_track, session_length_m, street_networ
 from hotfloc_core.sim.presets import SimPreset, get_preset
 from hotfloc_core.sim.session import EPOCH_NS, SessionData, session_scene, simulate_session
 from hotfloc_core.sim.terrain import Terrain
-from hotfloc_core.sim.world import World, build_world
+from hotfloc_core.sim.world import World, build_world, session_season
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +135,8 @@ def world_summary(res: SimResult) -> dict:
                       'triangles': s.num_triangles,
                       'mean_points': float(np.mean([len(p) for p in s.submaps])),
                       'start_ns': int(s.stamps_ns[0]), 'end_ns': int(s.stamps_ns[-1]),
-                      'direction': 'reverse' if s.index % 2 else 'forward'}
+                      'direction': 'reverse' if s.index % 2 else 'forward',
+                      'season': session_season(w, s.index)}
                      for s in res.sessions],
         'track_xy_m': np.round(track, 2).tolist(),
         'timings_s': {k: round(v, 3) for k, v in res.timings_s.items()},

@@ -16,7 +16,8 @@ class SpinningLidar:
         self.spec = spec
         rng = np.random.default_rng([seed, 900])
         lo, hi = spec.vfov_deg
-        elev = np.linspace(lo, hi, spec.beams)
+        u = np.linspace(-1.0, 1.0, spec.beams)
+        elev = (lo + hi) / 2 + (hi - lo) / 2 * np.sign(u) * np.abs(u) ** spec.beam_gamma
         # Per-unit calibration: small fixed beam-angle errors.
         elev = elev + rng.normal(0.0, 0.05 * (hi - lo) / max(spec.beams, 2), size=spec.beams)
         self.elev = np.radians(elev)

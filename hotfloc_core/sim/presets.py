@@ -30,6 +30,7 @@ class SensorSpec:
     mount_height_m: float = 1.8
     mount_tilt_deg: float = 0.0
     mount_spin: bool = False                   # tilted sensor on a motor (Wild-Places style)
+    beam_gamma: float = 1.0                    # > 1 packs beams towards the FOV centre
 
 
 SENSORS: dict[str, SensorSpec] = {
@@ -38,7 +39,8 @@ SENSORS: dict[str, SensorSpec] = {
     'os1_32': SensorSpec('os1_32', 32, (-22.5, 22.5), 1024, 80.0, 0.8, 0.02, 0.1),
     'os1_64': SensorSpec('os1_64', 64, (-22.5, 22.5), 1024, 90.0, 0.8, 0.02, 0.12),
     'os0_128': SensorSpec('os0_128', 128, (-45.0, 45.0), 512, 50.0, 0.5, 0.015, 0.15),
-    'vls128': SensorSpec('vls128', 128, (-25.0, 15.0), 900, 120.0, 0.8, 0.02, 0.15),
+    'vls128': SensorSpec('vls128', 128, (-25.0, 15.0), 900, 120.0, 0.8, 0.02, 0.15,
+                         beam_gamma=1.8),
 }
 
 
@@ -106,6 +108,7 @@ class ChangeSpec:
     p_shed: float = 0.15                       # probability a tree sheds foliage
     shed_keep: float = 0.5                     # foliage kept when shedding
     p_car_moved: float = 0.7
+    deciduous_fraction: float = 0.0            # of broadleaf / mtree trees: leaf-off in winter
 
 
 @dataclass
@@ -189,6 +192,7 @@ def _open_woodland() -> SimPreset:
                         height_m=(6.0, 22.0), trunk_radius_m=(0.12, 0.6), lean_std_deg=8.0,
                         undergrowth_per_ha=400.0, logs_per_ha=15.0, rocks_per_ha=40.0,
                         terrain_amplitude_m=5.0, terrain_wavelength_m=120.0),
+        changes=ChangeSpec(deciduous_fraction=0.6),
         sensor=dataclasses.replace(SENSORS['hdl32']))
 
 
@@ -202,7 +206,8 @@ def _urban() -> SimPreset:
                         terrain_roughness_m=0.01, terrain_res_m=1.0, rut_depth_m=0.0,
                         corridor_clearance_m=7.0, buildings_per_km=45.0, poles_per_km=40.0,
                         cars_per_km=90.0, street_trees_per_km=30.0),
-        changes=ChangeSpec(p_fall=0.0, p_cut=0.01, saplings_per_ha=0.0, p_car_moved=0.8),
+        changes=ChangeSpec(p_fall=0.0, p_cut=0.01, saplings_per_ha=0.0, p_car_moved=0.8,
+                           deciduous_fraction=0.8),
         sensor=dataclasses.replace(SENSORS['os1_64'], mount_height_m=2.0),
         trajectory=TrajectorySpec(speed_mps=6.0, lateral_offset_m=(1.5, 3.5),
                                   scan_spacing_m=1.5, submap_spacing_m=4.0, window_m=16.0,
@@ -271,16 +276,20 @@ def mixed_preset(seed: int) -> SimPreset:
     c.saplings_per_ha = float(rng.uniform(0.0, 80.0))
     c.crown_growth = float(rng.uniform(0.0, 0.2))
     c.p_shed = float(rng.uniform(0.0, 0.4))
+    c.deciduous_fraction = float(rng.choice([0.0, rng.uniform(0.0, 1.0)]))
+    w.terrain_roughness_m = float(rng.uniform(0.01, 0.08))
     sensor = SENSORS[str(rng.choice(sorted(SENSORS)))]
     p.sensor = dataclasses.replace(
         sensor, mount_height_m=float(rng.uniform(1.2, 2.4)),
         mount_tilt_deg=float(rng.choice([0.0, 0.0, rng.uniform(-20.0, 20.0), 45.0])),
         mount_spin=bool(rng.uniform() < 0.25),
-        range_noise_m=float(rng.uniform(0.005, 0.04)), dropout=float(rng.uniform(0.0, 0.3)))
+        range_noise_m=float(rng.uniform(0.005, 0.04)), dropout=float(rng.uniform(0.0, 0.3)),
+        beam_gamma=float(rng.choice([sensor.beam_gamma, rng.uniform(1.0, 2.0)])))
     t = p.trajectory
     t.turn_sigma = float(rng.uniform(0.02, 0.09))
     t.lateral_offset_m = (float(rng.uniform(0.0, 1.0)), float(rng.uniform(1.0, 3.0)))
     t.wobble_deg = float(rng.uniform(0.3, 4.0))
+    t.window_m = float(rng.uniform(8.0, 20.0))
     t.drift_scale_std = float(rng.uniform(0.0, 0.02))
     t.drift_yaw_deg_per_100m = float(rng.uniform(0.0, 3.0))
     p.name = f'mixed_{seed}'

@@ -219,6 +219,16 @@ def _urban_layout(world: World, rng: np.random.Generator) -> None:
         world.trees += _make_trees(rng, world.preset, xy, world.terrain)
 
 
+SEASONS = ('summer', 'autumn', 'winter', 'spring')
+SEASON_LEAF_KEEP = {'summer': 1.0, 'autumn': 0.55, 'winter': 0.08, 'spring': 0.7}
+
+
+def session_season(world: World, session: int) -> str:
+    """Season of a session: sessions are ~3 months apart, the first one's season is random."""
+    first = int(np.random.default_rng([world.seed, 77]).integers(4))
+    return SEASONS[(first + session) % 4]
+
+
 def session_layout(world: World, session: int) -> Layout:
     """The world as it is in ``session`` (changes applied cumulatively from session 1)."""
     c = world.preset.changes
@@ -244,8 +254,14 @@ def session_layout(world: World, session: int) -> Layout:
             d = _track_distance(world.tracks, xy)
             xy = xy[(d > w.corridor_clearance_m) & (d < w.margin_m)]
             trees += _make_trees(rng, world.preset, xy, world.terrain, height_range=(1.2, 4.5))
+    season = session_season(world, session)
+    keep = SEASON_LEAF_KEEP[season]
+    for t in trees:
+        if t.species in ('broadleaf', 'mtree') and (t.seed % 1000) < 1000 * c.deciduous_fraction:
+            t.foliage_keep *= keep
     rng = np.random.default_rng([world.seed, 200 + session])
-    shrubs = _uniform(rng, rng.poisson(w.undergrowth_per_ha * area), world.bounds)
+    shrub_density = w.undergrowth_per_ha * (0.6 if season == 'winter' else 1.0)
+    shrubs = _uniform(rng, rng.poisson(shrub_density * area), world.bounds)
     if len(shrubs):
         d = _track_distance(world.tracks, shrubs)
         shrubs = shrubs[(d > 1.2) & (d < w.margin_m)]
