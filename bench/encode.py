@@ -6,6 +6,11 @@ and 60k-point submaps, the parameter count and the peak resident memory, plus th
 
     .venv/bin/python bench/encode.py [--threads 2] [--repeats 30] [--sizes 5000 20000 60000]
         [--config config/model_paper.yaml] [--weights W] [--train-batch 4] [--sim]
+        [--omp-wait passive|active]
+
+``--omp-wait`` sets OMP_WAIT_POLICY before torch starts: on a machine shared with other busy
+processes, ``passive`` stops idle OpenMP threads from spinning (2 threads are otherwise many
+times slower than 1 under load).
 """
 
 from __future__ import annotations
@@ -18,11 +23,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+if __name__ == '__main__' and '--omp-wait' in sys.argv:  # must precede the first torch import
+    os.environ['OMP_WAIT_POLICY'] = sys.argv[sys.argv.index('--omp-wait') + 1].upper()
+
+import torch  # noqa: E402
 from forest_cloud import forest_submap  # noqa: E402
 
 from hotfloc_core.config import load_config  # noqa: E402
@@ -92,6 +100,8 @@ def main() -> int:
     ap.add_argument('--train-batch', type=int, default=0,
                     help='also time forward+backward of this many 20k-point clouds')
     ap.add_argument('--sim', action='store_true', help='also time simulator submaps')
+    ap.add_argument('--omp-wait', choices=('passive', 'active'), default=None,
+                    help='OMP_WAIT_POLICY for this run (default: the environment)')
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -106,7 +116,7 @@ def main() -> int:
     print(f'model {net.model_cfg.name}: channels {net.level_dims}, '
           f'blocks {net.model_cfg.backbone.num_blocks}, backbone+pooling {count / 1e6:.2f} M '
           f'parameters; torch {torch.__version__}, {args.threads} threads, '
-          f'{os.cpu_count()} CPUs')
+          f"{os.cpu_count()} CPUs, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '-')}")
     print(f'load average before: {os.getloadavg()[0]:.2f}; RSS after model build '
           f'{peak_rss_mb():.0f} MB')
     print('| points | octants per level | mean ms | p95 ms | min ms | CPU ms | peak RSS MB |')

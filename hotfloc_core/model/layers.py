@@ -72,7 +72,8 @@ class OctreeDWConv(nn.Module):
         rows = neighbours.unbind(0)
         out = x.index_select(0, rows[0]) * weights[0]
         for w, r in zip(weights[1:], rows[1:]):
-            out = torch.addcmul(out, x.index_select(0, r), w)
+            # in place is autograd-safe here: no backward node saved ``out`` itself
+            out.addcmul_(x.index_select(0, r), w)
         return out
 
 
