@@ -108,8 +108,20 @@ def test_bag_roundtrip_rosbags(run_dir: Path):
     assert all(m.header.frame_id == 'odom' and m.child_frame_id == 'base_link' for _, m in odom)
     rate = (len(odom) - 1) / ((odom[-1][0] - odom[0][0]) * 1e-9)
     assert rate >= 9.9
-    # Odometry drifts but stays locally consistent with the ground truth.
-    assert len(odom) > 10 * len(clouds)
+    # The twist integrates to the pose change (yaw rate about body z).
+    q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y,
+                   m.pose.pose.orientation.z, m.pose.pose.orientation.w] for _, m in odom])
+    yaw = np.unwrap([np.arctan2(R[1, 0], R[0, 0]) for R in map(quat_to_matrix, q)])
+    t_s = np.array([s for s, _ in odom]) * 1e-9
+    wz = np.array([m.twist.twist.angular.z for _, m in odom])
+    assert abs(np.sum(wz[1:] * np.diff(t_s)) - (yaw[-1] - yaw[0])) < 0.05
+    # Odometry drifts, but between consecutive submaps it agrees with the ground truth.
+    o_xyz = np.array([[m.pose.pose.position.x, m.pose.pose.position.y,
+                       m.pose.pose.position.z] for _, m in odom])
+    o_at = o_xyz[np.searchsorted(t_s, stamps * 1e-9 - 1e-6)]
+    step_gt = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    step_odom = np.linalg.norm(np.diff(o_at, axis=0), axis=1)
+    np.testing.assert_allclose(step_odom, step_gt, rtol=0.1, atol=0.1)
 
 
 def test_bag_roundtrip_mcap_ros2(run_dir: Path):

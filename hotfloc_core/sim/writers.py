@@ -67,6 +67,15 @@ def pointcloud2(ts, points: np.ndarray, stamp_ns: int, frame: str = 'base_link')
         data=pts.view(np.uint8).reshape(-1), is_dense=True)
 
 
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, rad) of a (3, 3) rotation (angles below pi)."""
+    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return skew / 2.0
+    return skew * (angle / (2.0 * np.sin(angle)))
+
+
 def write_bag(path: Path, session, storage: str = 'mcap') -> None:
     """rosbag2 of one SessionData (see module doc for topics)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -98,7 +107,9 @@ def write_bag(path: Path, session, storage: str = 'mcap') -> None:
             if kind == 0:
                 T = session.T_odom_body[i]
                 prev = session.T_odom_body[max(i - 1, 0)]
-                v = np.linalg.solve(prev, T)[:3, 3] / max(dt[i], 1e-3)
+                inc = np.linalg.solve(prev, T)
+                v = inc[:3, 3] / max(dt[i], 1e-3)
+                w = _rotvec(inc[:3, :3]) / max(dt[i], 1e-3)
                 msg = t['nav_msgs/msg/Odometry'](
                     header=_header(ts, stamp, 'odom'), child_frame_id='base_link',
                     pose=t['geometry_msgs/msg/PoseWithCovariance'](pose=_pose(ts, T),
@@ -107,7 +118,8 @@ def write_bag(path: Path, session, storage: str = 'mcap') -> None:
                         twist=t['geometry_msgs/msg/Twist'](
                             linear=t['geometry_msgs/msg/Vector3'](x=float(v[0]), y=float(v[1]),
                                                                   z=float(v[2])),
-                            angular=t['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)),
+                            angular=t['geometry_msgs/msg/Vector3'](x=float(w[0]), y=float(w[1]),
+                                                                   z=float(w[2]))),
                         covariance=cov))
                 writer.write(c_odom, stamp, ts.serialize_cdr(msg, 'nav_msgs/msg/Odometry'))
             else:
