@@ -137,11 +137,11 @@ def test_covariance_symmetric_pd_and_grows_with_fewer_or_noisier_inliers():
     assert np.trace(noisier) > 8 * np.trace(base)
 
 
-def _left_perturbation(T_est, T_true):
-    """(6,) (dt, dtheta) with T_est = Exp(delta) T_true (small-angle)."""
+def _pose_error(T_est, T_true):
+    """(6,) (position error, rotation error in target axes; small-angle)."""
     dR = T_est[:3, :3] @ T_true[:3, :3].T
     dtheta = 0.5 * np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
-    return np.r_[T_est[:3, 3] - dR @ T_true[:3, 3], dtheta]
+    return np.r_[T_est[:3, 3] - T_true[:3, 3], dtheta]
 
 
 def test_covariance_matches_monte_carlo_spread_of_kabsch():
@@ -151,10 +151,14 @@ def test_covariance_matches_monte_carlo_spread_of_kabsch():
     noise = 0.05
     dst = _apply(T, src)[None] + rng.normal(0, noise, (300, 200, 3))
     est = weighted_kabsch(torch.tensor(src).expand(300, -1, -1), torch.tensor(dst)).numpy()
-    deltas = np.stack([_left_perturbation(e, T) for e in est])
+    deltas = np.stack([_pose_error(e, T) for e in est])
     empirical = np.cov(deltas.T)
     predicted = registration_covariance(src, dst[0], est[0])
     np.testing.assert_allclose(np.diag(predicted), np.diag(empirical), rtol=0.35)
+    # the position / rotation coupling is captured too (off-diagonal blocks)
+    np.testing.assert_allclose(predicted[:3, 3:], empirical[:3, 3:],
+                               atol=0.35 * np.sqrt(np.outer(np.diag(predicted)[:3],
+                                                            np.diag(predicted)[3:])).max())
 
 
 def test_covariance_needs_three_pairs():

@@ -1,10 +1,12 @@
 """6x6 pose covariance of a point-to-point registration from its inlier geometry.
 
-Model: the pose is perturbed on the left in the target (candidate) frame,
-``T <- Exp([dt, dtheta]) T``, so a transformed source point x = R s + t moves by
-``dx = dt - [x]_x dtheta``. The Gauss-Newton Hessian is H = sum_i J_i^T J_i with
-J_i = [I, -[x_i]_x] and the covariance sigma^2 H^-1, sigma^2 the per-coordinate inlier residual
-variance. Order (x, y, z, rot x, rot y, rot z); metres^2 and rad^2.
+Parameterisation (the ROS PoseWithCovariance one): position error of the source origin and
+rotation error, both in target-frame axes. A perturbed pose rotates by dtheta about the
+transformed source origin t and shifts by dp, so a transformed source point x = R s + t moves by
+``dx = dp - [x - t]_x dtheta``. The Gauss-Newton Hessian is H = sum_i J_i^T J_i with
+J_i = [I, -[x_i - t]_x] and the covariance sigma^2 H^-1, sigma^2 the per-coordinate inlier
+residual variance. Order (x, y, z, rot x, rot y, rot z); metres^2 and rad^2. Re-expressing it in
+another frame only needs blockdiag(R, R).
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ def registration_covariance(src: np.ndarray, dst: np.ndarray, T_dst_src: np.ndar
     dof = max(3 * n - 6, 1)
     sigma2 = max(float((w[:, None] * res ** 2).sum()) / dof, MIN_SIGMA_M ** 2)
 
-    J = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew(x)], axis=2)  # (N, 3, 6)
+    lever = x - T_dst_src[:3, 3]
+    J = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew(lever)], axis=2)  # (N,3,6)
     H = np.einsum('n,nij,nik->jk', w, J, J)
     H = 0.5 * (H + H.T)
     H += np.eye(6) * (1e-9 * max(np.trace(H), 1e-12))  # keeps degenerate geometry invertible
