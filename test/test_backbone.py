@@ -130,3 +130,20 @@ def test_from_config_and_bad_configs():
         small_backbone(octree_depth=3, stem_down=1)
     with pytest.raises(ConfigError):
         PyramidAttnPool([32, 16], [10, 4], 256)  # 14 tokens / 4 = 3 does not divide 256
+
+
+def test_octree_conv_gradients_are_exact():
+    from hotfloc_core.model.layers import OctreeDownsample, OctreeDWConv
+
+    g = torch.Generator().manual_seed(3)
+    conv = OctreeDWConv(4, 7).double()
+    x = torch.randn(10, 4, dtype=torch.float64, generator=g, requires_grad=True)
+    nbr = torch.randint(0, 10, (7, 10), generator=g)
+    assert torch.autograd.gradcheck(lambda a: conv(a, nbr), (x,))
+    down = OctreeDownsample(4, 5).double()
+    target = torch.tensor([0, 3, 7, 9, 12, 17, 22, 30, 31, 8])  # row * 8 + slot, 4 parents
+    assert torch.autograd.gradcheck(lambda a: down(a, target, 4), (x,))
+    # forward value of the DW conv = explicit sum over taps
+    with torch.no_grad():
+        expect = sum(x[nbr[k]] * conv.weight[k] for k in range(7))
+        torch.testing.assert_close(conv(x, nbr), expect)
