@@ -91,7 +91,8 @@ def build_map(source_path: str | Path, out_path: str | Path,
                                    f'{out_path} was not written')
     return {'map': str(Path(out_path)), 'source': source.describe(),
             'entries': writer.entries - first_entry, 'entries_total': writer.entries,
-            'skipped_no_pose': source.skipped_no_pose, **stats,
+            'skipped_no_pose': source.skipped_no_pose, 'skipped_unreadable': source.skipped_bad,
+            **stats,
             'seconds': round(time.perf_counter() - t0, 3)}
 
 

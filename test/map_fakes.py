@@ -78,10 +78,11 @@ def random_pose(rng: np.random.Generator) -> np.ndarray:
 
 def write_bag(path, storage: str, clouds, cloud_stamps_ns, poses, pose_stamps_ns,
               pose_type: str = 'PoseStamped', pose_topic: str = '/gt_pose',
-              cloud_topic: str = '/submap', extra_topics: bool = True):
+              cloud_topic: str = '/submap', extra_topics: bool = True, drop_z_at=()):
     """Write a tiny rosbag2 (storage 'mcap' or 'sqlite3') with rosbags: PointCloud2 clouds and
     poses of ``pose_type`` (PoseStamped, PoseWithCovarianceStamped, Odometry or TF with child
-    frame base_link). ``extra_topics`` adds a /odom Odometry and a /status String topic."""
+    frame base_link). ``extra_topics`` adds a /odom Odometry and a /status String topic; clouds
+    whose index is in ``drop_z_at`` are written without their z field (unusable messages)."""
     from pathlib import Path
 
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -102,9 +103,10 @@ def write_bag(path, storage: str, clouds, cloud_stamps_ns, poses, pose_stamps_ns
         return t['geometry_msgs/msg/Pose'](t['geometry_msgs/msg/Point'](*T[:3, 3]),
                                            t['geometry_msgs/msg/Quaternion'](*q))
 
-    def cloud_msg(pts, ns):
+    def cloud_msg(pts, ns, drop_z=False):
         e = encode_xyz(pts)
-        fields = [t['sensor_msgs/msg/PointField'](n, o, d, c) for n, o, d, c in e['fields']]
+        fields = [t['sensor_msgs/msg/PointField'](n, o, d, c) for n, o, d, c in e['fields']
+                  if not (drop_z and n == 'z')]
         return t['sensor_msgs/msg/PointCloud2'](header(ns, 'base_link'), 1, e['width'], fields,
                                                 False, 12, e['row_step'], e['data'], True)
 
@@ -134,8 +136,9 @@ def write_bag(path, storage: str, clouds, cloud_stamps_ns, poses, pose_stamps_ns
 
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     msgs = []
-    for pts, ns in zip(clouds, cloud_stamps_ns):
-        msgs.append((cloud_topic, 'sensor_msgs/msg/PointCloud2', cloud_msg(pts, ns), ns))
+    for i, (pts, ns) in enumerate(zip(clouds, cloud_stamps_ns)):
+        msgs.append((cloud_topic, 'sensor_msgs/msg/PointCloud2',
+                     cloud_msg(pts, ns, i in drop_z_at), ns))
     for T, ns in zip(poses, pose_stamps_ns):
         msgs.append((pose_topic, *pose_of(pose_type, T, ns), ns))
         if extra_topics:

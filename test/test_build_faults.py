@@ -141,3 +141,25 @@ def test_fallback_swap_without_renameat2(tmp_path, old_map, monkeypatch):
     _build(_dataset(tmp_path / 'new', 4, 5), path, overwrite=True)
     assert len(MapDatabase.open(path, verify=True)) == 4
     assert sorted(p.name for p in tmp_path.iterdir()) == ['map', 'new', 'old']
+
+
+def test_unreadable_clouds_are_skipped_and_counted(tmp_path):
+    from map_fakes import write_bag
+
+    from hotfloc_core.errors import InputError
+    from hotfloc_core.io import open_source
+
+    rng = np.random.default_rng(6)
+    clouds = [random_cloud(rng, 300) for _ in range(4)]
+    poses = [make_transform(np.eye(3), [2.0 * i, 0, 0]) for i in range(4)]
+    stamps = [i * 10**9 for i in range(4)]
+    bag = write_bag(tmp_path / 'bag', 'mcap', clouds, stamps, poses, stamps, drop_z_at=(2,))
+    s = _build(bag, tmp_path / 'map_bag')
+    assert (s['entries'], s['skipped_unreadable']) == (3, 1)
+    np.testing.assert_allclose(MapDatabase.open(tmp_path / 'map_bag').poses[:, 0, 3], [0, 2, 6])
+    folder = write_folder_dataset(tmp_path / 'ds', clouds, poses, stamps)
+    (folder / 'submaps' / '000001.npy').write_bytes(b'\x93NUMPY garbage')
+    s = _build(folder, tmp_path / 'map_folder')
+    assert (s['entries'], s['skipped_unreadable']) == (3, 1)
+    with pytest.raises(InputError, match=r"lacks field\(s\) \['z'\]"):
+        list(open_source(bag, skip_bad=False))

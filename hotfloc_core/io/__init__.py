@@ -24,16 +24,21 @@ log = logging.getLogger(__name__)
 class SubmapSource:
     """Iterable of ``(Submap, T_map_body (4, 4) float64)`` from a bag or a folder dataset.
 
-    ``len()`` is the number of clouds in the source; clouds without a pose (outside the pose
-    span or across a gap > max_gap_s) are skipped and counted in ``skipped_no_pose``.
+    ``len()`` is the number of clouds in the source. Clouds without a pose (outside the pose
+    span or across a gap > max_gap_s) are skipped and counted in ``skipped_no_pose``; with
+    ``skip_bad`` (default) an unreadable cloud (corrupt message or file, missing x/y/z, ...)
+    is logged, skipped and counted in ``skipped_bad``, otherwise its InputError propagates.
     """
 
     def __init__(self, path: str | Path, cloud_topic: str | None = None,
-                 pose_topic: str | None = None, max_gap_s: float = 1.0) -> None:
+                 pose_topic: str | None = None, max_gap_s: float = 1.0,
+                 skip_bad: bool = True) -> None:
         from hotfloc_core.io import bags, folders
 
         self.path = Path(path)
+        self.skip_bad = skip_bad
         self.skipped_no_pose = 0
+        self.skipped_bad = 0
         if folders.is_folder_dataset(self.path):
             self.kind = 'folder'
             self._rows = folders.read_poses_csv(self.path)
@@ -61,31 +66,46 @@ class SubmapSource:
             return f'folder {self.path}'
         return f'bag {self.path} clouds {self.cloud_topic} poses {self.pose_topic}'
 
+    def _bad(self, where: int | str, exc: InputError) -> None:
+        if not self.skip_bad:
+            raise exc
+        self.skipped_bad += 1
+        log.warning('skipping unreadable cloud (%s): %s', where, exc)
+
     def __iter__(self) -> Iterator[tuple[Submap, np.ndarray]]:
+        self.skipped_no_pose = self.skipped_bad = 0
+        yield from self._iter_folder() if self.kind == 'folder' else self._iter_bag()
+        if self.skipped_no_pose or self.skipped_bad:
+            log.warning('%s: %d clouds skipped without a pose within the max gap, %d '
+                        'unreadable', self.path, self.skipped_no_pose, self.skipped_bad)
+
+    def _iter_folder(self) -> Iterator[tuple[Submap, np.ndarray]]:
+        from hotfloc_core.io.folders import load_cloud
         from hotfloc_core.types import Submap
 
-        self.skipped_no_pose = 0
-        if self.kind == 'folder':
-            from hotfloc_core.io.folders import load_cloud
+        for row in self._rows:
+            try:
+                points = load_cloud(row.path)
+            except InputError as exc:
+                self._bad(row.path.name, exc)
+                continue
+            yield Submap(points, row.stamp_ns, 'base_link'), row.T_map_body
 
-            for row in self._rows:
-                yield Submap(load_cloud(row.path), row.stamp_ns, 'base_link'), row.T_map_body
-            return
+    def _iter_bag(self) -> Iterator[tuple[Submap, np.ndarray]]:
         from hotfloc_core.io.bags import iter_cloud_messages
+        from hotfloc_core.types import Submap
 
-        for stamp, points, frame in iter_cloud_messages(self.path, self.cloud_topic):
+        for stamp, points, frame in iter_cloud_messages(self.path, self.cloud_topic,
+                                                        on_error=self._bad):
             T = self._interp.at(stamp)
             if T is None:
                 self.skipped_no_pose += 1
                 log.debug('cloud at %d ns has no pose within the max gap; skipped', stamp)
                 continue
             yield Submap(points, stamp, frame or 'base_link'), T
-        if self.skipped_no_pose:
-            log.warning('%s: %d clouds skipped (no pose within the max gap)', self.path,
-                        self.skipped_no_pose)
 
 
 def open_source(path: str | Path, cloud_topic: str | None = None, pose_topic: str | None = None,
-                max_gap_s: float = 1.0) -> SubmapSource:
+                max_gap_s: float = 1.0, skip_bad: bool = True) -> SubmapSource:
     """Bag or folder dataset at ``path`` as an iterable of ``(Submap, T_map_body)``."""
-    return SubmapSource(path, cloud_topic, pose_topic, max_gap_s)
+    return SubmapSource(path, cloud_topic, pose_topic, max_gap_s, skip_bad)

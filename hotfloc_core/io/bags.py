@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -162,16 +162,31 @@ def stamp_ns(header: Any, fallback_ns: int) -> int:
     return ns if ns > 0 else int(fallback_ns)
 
 
-def iter_cloud_messages(path: str | Path, topic: str | None = None
+def iter_cloud_messages(path: str | Path, topic: str | None = None,
+                        on_error: Callable[[int, InputError], None] | None = None
                         ) -> Iterator[tuple[int, np.ndarray, str]]:
-    """Yield ``(stamp_ns, points (N, 3) float32, frame_id)`` of a PointCloud2 topic, bag order."""
+    """Yield ``(stamp_ns, points (N, 3) float32, frame_id)`` of a PointCloud2 topic, bag order.
+
+    A message that cannot be deserialised or decoded raises InputError, or, when ``on_error``
+    is given, is reported as ``on_error(record_time_ns, error)`` and skipped.
+    """
     with open_bag(path) as reader:
         topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
         topic = resolve_cloud_topic(path, topic, topics)
         conns = [c for c in reader.connections if c.topic == topic]
         for conn, t_ns, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            yield stamp_ns(msg.header, t_ns), decode_pointcloud2(msg), str(msg.header.frame_id)
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                item = (stamp_ns(msg.header, t_ns), decode_pointcloud2(msg),
+                        str(msg.header.frame_id))
+            except Exception as exc:  # corrupt CDR surfaces as struct/index/value errors
+                err = exc if isinstance(exc, InputError) else InputError(
+                    f'{path}: {topic} message at {t_ns} ns is corrupt: {exc}')
+                if on_error is None:
+                    raise err from exc
+                on_error(int(t_ns), err)
+                continue
+            yield item
 
 
 def count_messages(path: str | Path, topic: str) -> int:
