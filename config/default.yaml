@@ -27,11 +27,11 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     global_dim: 256  # range [16, 4096]
     mixer_depth: 4  # range [0, 16]
   msgv:  # Learnable multi-scale geometric verification (levels ordered fine -> coarse).
-    num_correspondences: [512, 256, 128]  # range [4, 4096]
+    num_correspondences: [256, 128, 64]  # range [4, 4096]
     sigma_d_m: [5.0, 5.0, 5.0]  # m, range [0.01, 100.0]
-    feat_dim: 64  # range [8, 1024]
+    feat_dim: 32  # range [8, 1024]
     power_iterations: 5  # range [1, 100]
-    max_points_per_level: 1024  # points, range [16, 100000]
+    max_points_per_level: 512  # points, range [16, 100000]
     soft_matching: true
     temperature: 0.1  # range [0.0001, 10.0]
     use_spectral_score: true
@@ -62,7 +62,7 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
 sgv:  # SpectralGV handcrafted re-ranker.
   level: 0  # range [0, 8]
   d_thresh_m: 1.6  # m, range [0.01, 100.0]
-  max_points: 1024  # points, range [16, 100000]
+  max_points: 512  # points, range [16, 100000]
   power_iterations: 5  # range [1, 100]
 retrieval:  # Global-descriptor search over the map database (faiss inner product).
   top_k: 20  # candidates, range [1, 1000]

@@ -66,13 +66,17 @@ class PoolingConfig:
 
 @dataclass
 class MSGVConfig:
-    """Learnable multi-scale geometric verification (levels ordered fine -> coarse)."""
+    """Learnable multi-scale geometric verification (levels ordered fine -> coarse).
 
-    num_correspondences: list[int] = spec([512, 256, 128], lo=4, hi=4096)
+    CPU-sized defaults (k = 20 in ~30 ms on 2 cores); the paper uses num_correspondences
+    [512, 256, 128], feat_dim 128 and all octants (no max_points_per_level cap).
+    """
+
+    num_correspondences: list[int] = spec([256, 128, 64], lo=4, hi=4096)
     sigma_d_m: list[float] = spec([5.0, 5.0, 5.0], lo=0.01, hi=100.0, unit='m')
-    feat_dim: int = spec(64, lo=8, hi=1024)
+    feat_dim: int = spec(32, lo=8, hi=1024)
     power_iterations: int = spec(5, lo=1, hi=100)
-    max_points_per_level: int = spec(1024, lo=16, hi=100_000, unit='points')
+    max_points_per_level: int = spec(512, lo=16, hi=100_000, unit='points')
     soft_matching: bool = spec(True)
     temperature: float = spec(0.1, lo=1e-4, hi=10.0)
     use_spectral_score: bool = spec(True)
@@ -91,7 +95,7 @@ class SGVConfig:
 
     level: int = spec(0, lo=0, hi=8)
     d_thresh_m: float = spec(1.6, lo=0.01, hi=100.0, unit='m')
-    max_points: int = spec(1024, lo=16, hi=100_000, unit='points')
+    max_points: int = spec(512, lo=16, hi=100_000, unit='points')
     power_iterations: int = spec(5, lo=1, hi=100)
 
 
