@@ -33,18 +33,27 @@ def relative_gt(T_map_cand: np.ndarray, T_map_query: np.ndarray) -> np.ndarray:
 def load_map_clouds(source: str | Path, database, preprocessor, cloud_topic: str | None = None,
                     pose_topic: str | None = None) -> dict[int, np.ndarray]:
     """Re-read the map's source and return {entry index: (N, 3) float32 preprocessed body-frame
-    points}, matched to map entries by stamp (entries are a subset when keyframes were dropped).
+    points}, matched to map entries by stamp and pose (entries are a subset when keyframes were
+    dropped; aerial tiles share one stamp).
 
     Raises InputError when no entry of the map can be found in ``source``.
     """
     from hotfloc_core.io import open_source
 
-    by_stamp = {int(database.stamp(i)): i for i in range(len(database))}
+    by_stamp: dict[int, list[int]] = {}
+    for i in range(len(database)):
+        by_stamp.setdefault(int(database.stamp(i)), []).append(i)
+    poses = map_poses(database)
     clouds: dict[int, np.ndarray] = {}
-    for submap, _ in open_source(source, cloud_topic, pose_topic):
-        i = by_stamp.get(int(submap.stamp_ns))
-        if i is None:
+    for submap, T in open_source(source, cloud_topic, pose_topic):
+        ids = by_stamp.get(int(submap.stamp_ns))
+        if not ids:
             continue
+        # Entries can share a stamp (aerial tiles of one flight): the nearest pose decides.
+        d = np.linalg.norm(poses[ids, :3, 3] - np.asarray(T)[:3, 3], axis=1)
+        if d.min() > 0.5:
+            continue
+        i = ids[int(d.argmin())]
         try:
             clouds[i] = preprocessor(submap.points)
         except InputError as exc:
