@@ -68,3 +68,27 @@ def test_via_ros_poses_are_scored_by_stamp():
     assert m['success_rate_all'] == pytest.approx(1 / 3)
     assert m['rte_m'] == pytest.approx(3.0)         # (0 + 6) / 2 estimates
     assert m['accepted_rate'] == pytest.approx(2 / 3)
+
+
+def test_map_clouds_match_by_stamp_and_pose(tmp_path):
+    from hotfloc_core.eval.ground_truth import load_map_clouds
+    from hotfloc_core.io.folders import write_folder_dataset
+
+    rng = np.random.default_rng(0)
+    clouds = [rng.normal(size=(50, 3)).astype(np.float32) + i for i in range(3)]
+    poses = [make_transform(np.eye(3), [10.0 * i, 0, 0]) for i in (2, 0, 1)]
+    write_folder_dataset(tmp_path / 'src', clouds, poses, [7, 7, 7])   # one shared stamp
+
+    class DB(TinyDB):
+        def stamp(self, i):
+            return 7
+
+    got = load_map_clouds(tmp_path / 'src', DB(), lambda p: p)
+    assert sorted(got) == [0, 1, 2]
+    for entry, src in ((2, 0), (0, 1), (1, 2)):   # entry i sits at x = 10 i
+        np.testing.assert_array_equal(got[entry], clouds[src])
+    with pytest.raises(InputError):
+        class Other(DB):
+            def stamp(self, i):
+                return 8
+        load_map_clouds(tmp_path / 'src', Other(), lambda p: p)
