@@ -110,6 +110,23 @@ def test_bad_cloud_is_an_error_and_the_next_cloud_localises(live):
     assert proc.alive()
 
 
+def test_reload_to_a_bad_path_keeps_the_old_map(live, tmp_path):
+    tm, proc, probe = live
+    marker = tmp_path / 'pwned'
+    for bad in (f'$(touch {marker})', str(tmp_path / 'missing_map'), '~/map'):
+        assert probe.set_parameter('map_path', bad).successful
+        res = probe.trigger(probe.reload, timeout=TIMEOUT_S)
+        assert not res.success and repr(bad) in res.message
+        assert 'keeping the previous map' in res.message
+    assert not marker.exists()  # parameters are paths, never shell text
+    stamp = int(tm.stamps_ns[3]) + 21
+    probe.cloud_pub.publish(_cloud(tm, 3, stamp))
+    assert probe.wait_for(lambda: _pose_for(probe, stamp), TIMEOUT_S), proc.log_text()
+    T = pose_to_matrix(_pose_for(probe, stamp)[0].pose.pose)
+    assert _errors(T, tm.T_map_body[3])[0] < 2.0  # still the original map
+    assert probe.set_parameter('map_path', str(tm.map_path)).successful
+
+
 def test_reload_map_while_clouds_arrive(live, tmp_path):
     tm, proc, probe = live
     shifted = write_shifted_map(tm, tmp_path / 'map_b', (100.0, 0.0, 0.0))

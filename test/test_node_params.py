@@ -101,3 +101,14 @@ def test_reload_to_bad_path_reports_and_keeps_running(bare_node, tmp_path):
     res = probe.trigger(probe.relocalise)
     assert res.success
     assert proc.alive()
+
+
+def test_paths_in_parameters_are_not_expanded_or_executed(bare_node, tmp_path):
+    proc, probe = bare_node
+    marker = tmp_path / 'pwned'
+    for path in (f'$(touch {marker})', f'`touch {marker}`', '~/map', '$HOME/map'):
+        assert probe.set_parameter('map_path', path).successful
+        res = probe.trigger(probe.reload, timeout=120)
+        assert not res.success and repr(path) in res.message, res.message
+    assert not marker.exists()
+    assert proc.alive()

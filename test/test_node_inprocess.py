@@ -1,0 +1,54 @@
+"""LocaliserNode in the test process (real rclpy, no map): rate limit, relocalise, live params."""
+
+from __future__ import annotations
+
+import rclpy
+from rclpy.parameter import Parameter
+from ros_harness import unique_domain_id
+
+from hotfloc_ros.localiser_node import LocaliserNode
+
+
+def _node():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=unique_domain_id())
+    return ctx, LocaliserNode(context=ctx)
+
+
+def _close(ctx, node):
+    node.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
+def test_rate_limit_uses_submap_stamps_and_relocalise_overrides_it():
+    ctx, node = _node()
+    try:
+        assert not node._rate_limited(0, 0.0)
+        node._last_stamp_ns = 1_000_000_000
+        assert node._rate_limited(1_400_000_000, 2.0)  # 0.4 s later, limit 2 Hz
+        assert not node._rate_limited(1_500_000_000, 2.0)  # 0.5 s later: allowed
+        assert not node._rate_limited(900_000_000, 2.0)  # stamps went back (bag loop)
+        node._on_relocalise(None, type('R', (), {})())
+        assert not node._rate_limited(1_100_000_000, 2.0)  # forced once
+        assert node._rate_limited(1_100_000_000, 2.0)
+    finally:
+        _close(ctx, node)
+
+
+def test_parameter_changes_are_validated_and_queued_for_the_localiser():
+    ctx, node = _node()
+    try:
+        res = node.set_parameters([Parameter('accept.min_inliers', value=25),
+                                   Parameter('map_frame', value='world')])
+        assert all(r.successful for r in res)
+        assert node.cfg.accept.min_inliers == 25 and node.cfg.node.map_frame == 'world'
+        assert node._pending == {'accept.min_inliers'}
+        res = node.set_parameters([Parameter('preprocess.voxel_size_m', value=-1.0)])
+        assert not res[0].successful and 'minimum' in res[0].reason
+        assert node.cfg.preprocess.voxel_size_m == 0.4
+        res = node.set_parameters([Parameter('input_mode', value='scans')])
+        assert not res[0].successful  # read-only descriptor
+        assert node.get_parameter('input_mode').value == 'submap'
+    finally:
+        _close(ctx, node)
