@@ -148,35 +148,35 @@ def normalise_clouds(clouds: list[Tensor], coordinates: str = 'cartesian'
         if c.shape[0] == 0:
             raise InputError(f'cloud {i}: no points')
     device = clouds[0].device
-    points_m = torch.cat([c.to(device=device, dtype=torch.float32) for c in clouds], 0)
-    if not bool(torch.isfinite(points_m).all()):
-        raise InputError('clouds contain NaN or infinite coordinates')
+    clouds = [c.to(device=device, dtype=torch.float32) for c in clouds]
+    if coordinates not in ('cartesian', 'cylindrical'):
+        raise InputError(f"unknown coordinates '{coordinates}' (cartesian|cylindrical)")
+    norms, shifts, scales = [], [], []
+    for i, c in enumerate(clouds):  # per cloud: B is small, the work is vectorised over points
+        if not bool(torch.isfinite(c).all()):
+            raise InputError(f'cloud {i}: NaN or infinite coordinates')
+        lo, hi = c.amin(0), c.amax(0)
+        shift = (lo + hi) / 2
+        centred = c - shift
+        if coordinates == 'cartesian':
+            scale = ((hi - lo).amax() / (2 * CUBE_MARGIN)).clamp(min=1e-3)
+            norm = centred / scale
+        else:
+            # Scale so that the xy radius and |z| both fit inside the unit cylinder.
+            radius = centred[:, :2].norm(dim=1)
+            scale = (torch.maximum(radius.amax(), centred[:, 2].abs().amax())
+                     / CUBE_MARGIN).clamp(min=1e-3)
+            rho = (radius / scale * 2 - 1).clamp(-CUBE_MARGIN, CUBE_MARGIN)
+            phi = torch.atan2(centred[:, 1], centred[:, 0]) / math.pi * CUBE_MARGIN
+            norm = torch.stack([rho, phi, centred[:, 2] / scale], 1)
+        norms.append(norm)
+        shifts.append(shift)
+        scales.append(scale)
     sizes = torch.tensor([c.shape[0] for c in clouds], device=device)
     point_batch = torch.repeat_interleave(torch.arange(len(clouds), device=device), sizes)
-    B = len(clouds)
-    idx3 = point_batch[:, None].expand(-1, 3)
-    lo = torch.full((B, 3), math.inf, device=device).scatter_reduce(
-        0, idx3, points_m, 'amin', include_self=True)
-    hi = torch.full((B, 3), -math.inf, device=device).scatter_reduce(
-        0, idx3, points_m, 'amax', include_self=True)
-    shift = (lo + hi) / 2
-    centred = points_m - shift[point_batch]
-    if coordinates == 'cartesian':
-        scale = ((hi - lo).amax(1) / (2 * CUBE_MARGIN)).clamp(min=1e-3)
-        points_norm = centred / scale[point_batch, None]
-    elif coordinates == 'cylindrical':
-        # Scale so that the xy radius and |z| both fit inside the unit cylinder.
-        radial = torch.cat([centred[:, :2].norm(dim=1, keepdim=True), centred[:, 2:].abs()], 1)
-        extent = torch.zeros(B, device=device).scatter_reduce(
-            0, point_batch, radial.amax(1), 'amax', include_self=True)
-        scale = (extent / CUBE_MARGIN).clamp(min=1e-3)
-        p = centred / scale[point_batch, None]
-        rho = p[:, :2].norm(dim=1) * 2 - 1
-        phi = torch.atan2(p[:, 1], p[:, 0]) / math.pi * CUBE_MARGIN
-        points_norm = torch.stack([rho.clamp(-CUBE_MARGIN, CUBE_MARGIN), phi, p[:, 2]], 1)
-    else:
-        raise InputError(f"unknown coordinates '{coordinates}' (cartesian|cylindrical)")
-    return points_m, points_norm, point_batch, shift, scale
+    points_m = clouds[0] if len(clouds) == 1 else torch.cat(clouds, 0)
+    points_norm = norms[0] if len(norms) == 1 else torch.cat(norms, 0)
+    return points_m, points_norm, point_batch, torch.stack(shifts), torch.stack(scales)
 
 
 def build_octree(clouds: list[Tensor], max_depth: int, min_depth: int = 1,
@@ -195,29 +195,24 @@ def build_octree(clouds: list[Tensor], max_depth: int, min_depth: int = 1,
     point_keys = point_batch * (8 ** max_depth) + morton_encode(cells)
 
     keys, point_index = torch.unique(point_keys, sorted=True, return_inverse=True)
-    K = keys.shape[0]
-    ones = torch.ones(points_m.shape[0], dtype=torch.long, device=points_m.device)
-    count = torch.zeros(K, dtype=torch.long, device=keys.device).index_add_(0, point_index, ones)
-    sum_m = torch.zeros(K, 3, device=keys.device).index_add_(0, point_index, points_m)
-    sum_n = torch.zeros(K, 3, device=keys.device).index_add_(0, point_index, points_norm)
+    # One scatter for all sums: metric xyz (3), normalised xyz (3), count (1).
+    stacked = torch.cat([points_m, points_norm, torch.ones_like(points_m[:, :1])], 1)
+    sums = stacked.new_zeros(keys.shape[0], 7).index_add_(0, point_index, stacked)
 
     levels: dict[int, OctreeLevel] = {}
     depth = max_depth
     while True:
         batch = keys // (8 ** depth)
-        cnt = count.unsqueeze(1).float()
-        level = OctreeLevel(depth, keys, batch, sum_n / cnt, sum_m / cnt, count,
-                            torch.full_like(keys, -1), point_index)
+        mean = sums[:, :6] / sums[:, 6:]
+        level = OctreeLevel(depth, keys, batch, mean[:, 3:], mean[:, :3],
+                            sums[:, 6].round().long(), torch.full_like(keys, -1), point_index)
         levels[depth] = level
         if depth == min_depth:
             break
         # keys are sorted, so their parents' keys are too: a run-length unique suffices
         parent_keys, parent = torch.unique_consecutive(keys >> 3, return_inverse=True)
         level.parent = parent
-        Kp = parent_keys.shape[0]
-        count = torch.zeros(Kp, dtype=torch.long, device=keys.device).index_add_(0, parent, count)
-        sum_m = torch.zeros(Kp, 3, device=keys.device).index_add_(0, parent, sum_m)
-        sum_n = torch.zeros(Kp, 3, device=keys.device).index_add_(0, parent, sum_n)
+        sums = sums.new_zeros(parent_keys.shape[0], 7).index_add_(0, parent, sums)
         point_index = parent[point_index]
         keys = parent_keys
         depth -= 1

@@ -51,15 +51,16 @@ def octant_moments(octree: Octree) -> Tensor:
     half-cells squared), log(point count). Sums only, so independent of point order.
     """
     finest = octree.levels[octree.max_depth]
-    half_cells = 2 ** finest.depth / 2
-    scaled = (finest.centroid_norm + 1) * half_cells  # cube -> cell units, in [0, 2^D)
-    offset = (scaled - scaled.floor()) * 2 - 1  # the centroid lies inside its own cell
-    d = (octree.points_norm - finest.centroid_norm[finest.point_index]) * half_cells
-    iu = torch.triu_indices(3, 3, device=d.device)
-    prods = d[:, iu[0]] * d[:, iu[1]]  # (N, 6)
-    cov = torch.zeros(len(finest), 6, device=d.device).index_add_(0, finest.point_index, prods)
+    scaled = (octree.points_norm + 1) * (2 ** finest.depth / 2)  # cube -> cells, [0, 2^D)
+    local = (scaled - scaled.floor()) * 2 - 1  # position inside the own cell, [-1, 1)
+    iu = torch.triu_indices(3, 3, device=local.device)
+    stacked = torch.cat([local, local[:, iu[0]] * local[:, iu[1]]], 1)  # (N, 9)
+    sums = stacked.new_zeros(len(finest), 9).index_add_(0, finest.point_index, stacked)
     count = finest.count.to(torch.float32)[:, None]
-    return torch.cat([finest.centroid_norm, offset, cov / count, torch.log(count)], 1)
+    mean = sums / count
+    offset = mean[:, :3]
+    cov = mean[:, 3:] - offset[:, iu[0]] * offset[:, iu[1]]
+    return torch.cat([finest.centroid_norm, offset, cov, torch.log(count)], 1)
 
 
 class OctantStem(nn.Module):
