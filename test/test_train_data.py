@@ -82,6 +82,8 @@ def test_find_sessions_and_worlds(runs):
     assert single[0][0] == s[0][0]          # same world key from a session path
     with pytest.raises(InputError):
         find_sessions(runs[0] / 'folders' / 'session_00' / 'submaps')
+    both = find_sessions(runs[0].parent)           # a folder of runs = several worlds
+    assert len(both) == 4 and len({w for w, _ in both}) == 2
 
 
 def test_submap_set_distances_and_cache(submaps, runs, tmp_path_factory):

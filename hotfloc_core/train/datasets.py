@@ -31,9 +31,17 @@ CACHE_VERSION = 1
 def find_sessions(path: str | Path) -> list[tuple[str, Path]]:
     """Folder-dataset sessions under ``path`` as (world key, session dir), sorted.
 
-    ``path`` is a simulator run (has ``folders/``), a folder of sessions, or one session.
+    ``path`` is a simulator run (has ``folders/``), a folder of such runs, a folder of
+    sessions, or one session.
     """
     p = Path(path)
+    runs = sorted(d for d in p.iterdir() if (d / 'folders').is_dir()) if p.is_dir() else []
+    if runs and not (p / 'folders').is_dir():
+        # Simulator runs write world.json last: skip runs still being generated.
+        done = [r for r in runs if (r / 'world.json').is_file()] or runs
+        if len(done) < len(runs):
+            log.warning('%s: skipping %d unfinished runs', p, len(runs) - len(done))
+        return [s for r in done for s in find_sessions(r)]
     if (p / 'poses.csv').is_file():
         world = p.parent.parent if p.parent.name == 'folders' else p
         return [(str(world.resolve()), p)]

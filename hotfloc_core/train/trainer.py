@@ -84,6 +84,7 @@ class Trainer:
                                                   self.tc.val_queries, self.tc.seed)
         self.augment = Augmenter.from_config(self.tc.augment)
         self.progress = Progress()
+        self._stop_requested = False
         self.optimizer = self._make_optimizer()
         self.sampler = self._make_sampler()
         self.train_log = CsvLog(self.out / 'train_log.csv')
@@ -129,6 +130,15 @@ class Trainer:
         save_checkpoint(path, self.net, self.optimizer, vars(self.progress).copy(), self.rng,
                         to_dict(self.cfg.model))
         return path
+
+    def start_from(self, path: str | Path, stage: int = 2) -> None:
+        """Fine-tune: take the model weights of a training checkpoint (RNG, optimiser and
+        progress start fresh) and begin at ``stage`` (the paper's stage 2 from stage 1)."""
+        load_checkpoint(path, self.net, self.device)
+        self.progress = Progress(stage=stage)
+        self.optimizer = self._make_optimizer()
+        self.sampler = self._make_sampler()
+        log.info('initialised from %s, starting at stage %d', path, stage)
 
     def resume(self, path: Path | None = None) -> None:
         """Restore model, optimiser, RNGs and progress from a checkpoint."""
@@ -314,11 +324,13 @@ class Trainer:
                 elif time.monotonic() - last_ckpt > self.tc.checkpoint_every_s:
                     self.save()
                     last_ckpt = time.monotonic()
-                if max_minutes is not None and time.monotonic() - start > 60 * max_minutes:
+                out_of_time = max_minutes is not None and \
+                    time.monotonic() - start > 60 * max_minutes
+                if out_of_time or self._stop_requested:
                     self.save()
                     bar.close()
-                    log.info('time budget of %.1f min reached at global step %d',
-                             max_minutes, p.global_step)
+                    log.info('stopping at global step %d (%s); checkpoint saved', p.global_step,
+                             'time budget' if out_of_time else 'stop requested')
                     return p
             bar.close()
             if total and p.step % sc.steps_per_epoch:
@@ -331,6 +343,10 @@ class Trainer:
                 self.sampler = self._make_sampler()
         self.save()
         return p
+
+    def request_stop(self) -> None:
+        """Ask ``fit`` to checkpoint and return after the current step (signal-safe)."""
+        self._stop_requested = True
 
     def best_export(self) -> Path | None:
         """Path of the best exported network: stage 2 if it ran, else stage 1."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import shutil
+import signal
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -21,6 +22,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='copy the best network to this path at the end '
                              '(e.g. weights/cpu-small.safetensors)')
     parser.add_argument('--device', default=None, help='override train.device (cpu, cuda:0)')
+    parser.add_argument('--init-from', default=None, metavar='CHECKPOINT',
+                        help='start from the weights of a training checkpoint (fresh optimiser)')
+    parser.add_argument('--start-stage', type=int, choices=(1, 2), default=2,
+                        help='stage to begin at with --init-from (default 2)')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,7 +38,11 @@ def run(args: argparse.Namespace) -> int:
     trainer = Trainer(cfg, out)
     if args.resume and trainer.checkpoint_path.is_file():
         trainer.resume()
+    elif args.init_from:
+        trainer.start_from(args.init_from, args.start_stage)
     if args.max_minutes is None or args.max_minutes > 0:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: trainer.request_stop())
         trainer.fit(args.max_minutes)
     if args.export:
         best = trainer.best_export()

@@ -1,0 +1,67 @@
+"""Generate the synthetic training / validation worlds used for weights/cpu-small.safetensors.
+
+Training: randomised forests (`mixed` preset family, every world's structure, species, sensor
+and change rates drawn from its seed). Validation: other `mixed` seeds. The named presets
+(eucalypt_dense, pine_plantation, open_woodland, urban) are never used, so any evaluation on them
+is on held-out worlds.
+
+    .venv/bin/python bench/make_training_data.py data/train            # the shipped recipe
+    .venv/bin/python bench/make_training_data.py data/train --train-seeds 1000-1003 --submaps 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+TRAIN_SEEDS = '1000-1013'
+VAL_SEEDS = '2000-2001'
+
+
+def seed_range(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(','):
+        lo, _, hi = part.partition('-')
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('out', help='output folder (train/mixed_<seed>, val/mixed_<seed>)')
+    ap.add_argument('--train-seeds', default=TRAIN_SEEDS)
+    ap.add_argument('--val-seeds', default=VAL_SEEDS)
+    ap.add_argument('--sessions', type=int, default=2)
+    ap.add_argument('--submaps', type=int, default=50, help='submaps per session')
+    args = ap.parse_args(argv)
+
+    from tqdm import tqdm
+
+    from hotfloc_core.sim import generate
+
+    out = Path(args.out)
+    jobs = [('train', s) for s in seed_range(args.train_seeds)] + \
+           [('val', s) for s in seed_range(args.val_seeds)]
+    manifest = []
+    for split, seed in tqdm(jobs, desc='worlds'):
+        run = out / split / f'mixed_{seed}'
+        if (run / 'world.json').is_file():
+            manifest.append(json.loads((run / 'world.json').read_text())['preset'])
+            continue
+        t0 = time.perf_counter()
+        generate(run, 'mixed', seed, num_sessions=args.sessions, num_submaps=args.submaps,
+                 write_bags=False, aerial=False, summary=False)
+        manifest.append(f'mixed_{seed}')
+        print(f'{split} mixed_{seed}: {time.perf_counter() - t0:.1f} s', flush=True)
+    (out / 'MANIFEST.json').write_text(json.dumps({
+        'train_seeds': seed_range(args.train_seeds), 'val_seeds': seed_range(args.val_seeds),
+        'sessions': args.sessions, 'submaps_per_session': args.submaps, 'preset': 'mixed'},
+        indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
