@@ -80,6 +80,7 @@ class WorldSpec:
     crown_density: float = 1.0                 # leaf-card multiplier
     undergrowth_per_ha: float = 800.0
     shrub_height_m: tuple[float, float] = (0.4, 2.0)
+    grass_per_m2: float = 0.25                 # low ground-cover cards (tussocks, litter)
     logs_per_ha: float = 30.0
     rocks_per_ha: float = 20.0
     terrain_amplitude_m: float = 3.0
@@ -187,7 +188,7 @@ def _pine_plantation() -> SimPreset:
 def _open_woodland() -> SimPreset:
     return SimPreset(
         'open_woodland',
-        world=WorldSpec(tree_density_per_ha=90.0, layout='clustered',
+        world=WorldSpec(tree_density_per_ha=140.0, layout='clustered',
                         species=SpeciesMix(eucalypt=0.4, broadleaf=0.4, mtree=0.15, snag=0.05),
                         height_m=(6.0, 22.0), trunk_radius_m=(0.12, 0.6), lean_std_deg=8.0,
                         undergrowth_per_ha=400.0, logs_per_ha=15.0, rocks_per_ha=40.0,
@@ -204,6 +205,7 @@ def _urban() -> SimPreset:
                         undergrowth_per_ha=0.0, logs_per_ha=0.0, rocks_per_ha=0.0,
                         terrain_amplitude_m=0.6, terrain_wavelength_m=200.0, terrain_slope=0.01,
                         terrain_roughness_m=0.01, terrain_res_m=1.0, rut_depth_m=0.0,
+                        grass_per_m2=0.0,
                         corridor_clearance_m=7.0, buildings_per_km=45.0, poles_per_km=40.0,
                         cars_per_km=90.0, street_trees_per_km=30.0),
         changes=ChangeSpec(p_fall=0.0, p_cut=0.01, saplings_per_ha=0.0, p_car_moved=0.8,
@@ -265,6 +267,7 @@ def mixed_preset(seed: int) -> SimPreset:
     w.lean_std_deg = float(rng.uniform(1.0, 10.0))
     w.crown_density = float(rng.uniform(0.5, 1.6))
     w.undergrowth_per_ha = float(rng.uniform(0.0, 2500.0))
+    w.grass_per_m2 = float(rng.uniform(0.0, 0.8))
     w.logs_per_ha = float(rng.uniform(0.0, 80.0))
     w.rocks_per_ha = float(rng.uniform(0.0, 60.0))
     w.terrain_amplitude_m = float(rng.uniform(0.3, 8.0))

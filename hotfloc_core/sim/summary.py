@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from hotfloc_core.geometry import apply
+from hotfloc_core.sim.world import session_season
 
 
 def _figure():
@@ -17,6 +18,11 @@ def _figure():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _thin(points: np.ndarray, n: int = 12000) -> np.ndarray:
+    """At most n points, evenly strided (keeps PNGs small)."""
+    return points[::max(1, len(points) // n)]
 
 
 def plot_world(path: Path, res) -> None:
@@ -61,7 +67,7 @@ def plot_world(path: Path, res) -> None:
     ax.set_title(f'{res.preset.name} seed {res.seed}: world, trajectories, aerial tiles')
     ax.legend(loc='upper right', fontsize=7, markerscale=1.5)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
@@ -72,12 +78,12 @@ def plot_submaps(path: Path, res, count: int = 3) -> None:
     idx = np.linspace(0, len(s0.submaps) - 1, min(count, len(s0.submaps))).astype(int)
     fig, axes = plt.subplots(2, len(idx), figsize=(5 * len(idx), 8), squeeze=False)
     for col, i in enumerate(idx):
-        p = s0.submaps[i]
+        p = _thin(s0.submaps[i])
         o = np.argsort(p[:, 2])
         ax = axes[0, col]
         ax.scatter(p[o, 0], p[o, 1], c=p[o, 2], s=0.3, cmap='viridis')
         ax.set_aspect('equal')
-        ax.set_title(f'{s0.name} submap {i}: {len(p)} pts (top)')
+        ax.set_title(f'{s0.name} submap {i}: {len(s0.submaps[i])} pts (top)')
         ax = axes[1, col]
         band = np.abs(p[:, 1]) < 4.0
         ax.scatter(p[band, 0], p[band, 2], c=p[band, 2], s=0.5, cmap='viridis')
@@ -85,7 +91,7 @@ def plot_submaps(path: Path, res, count: int = 3) -> None:
         ax.set_title('side view, |y| < 4 m')
         ax.set_xlabel('x [m]')
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=70)
     plt.close(fig)
 
 
@@ -100,20 +106,22 @@ def plot_aerial(path: Path, res) -> None:
     k = int(np.argmin(np.linalg.norm(centres - T[:2, 3], axis=1)))
     tile = apply(a.T_map_tile[k], a.tiles[k])
     ground = apply(T, s0.submaps[j])
+    band = np.abs(tile[:, 1] - T[1, 3]) < 3
+    gband = np.abs(ground[:, 1] - T[1, 3]) < 3
+    tile_side, ground_side = tile[band], ground[gband]
+    tile, ground = _thin(tile, 20000), _thin(ground, 8000)
     fig, axes = plt.subplots(1, 2, figsize=(14, 6.5))
     axes[0].scatter(tile[:, 0], tile[:, 1], c=tile[:, 2], s=0.3, cmap='terrain')
     axes[0].scatter(ground[:, 0], ground[:, 1], s=0.1, c='r', alpha=0.3)
     axes[0].set_aspect('equal')
     axes[0].set_title(f'aerial tile {k} (terrain colours) + ground submap {j} (red), map frame')
-    band = np.abs(tile[:, 1] - T[1, 3]) < 3
-    gband = np.abs(ground[:, 1] - T[1, 3]) < 3
-    axes[1].scatter(tile[band, 0], tile[band, 2], s=0.5, c='tab:green', label='aerial')
-    axes[1].scatter(ground[gband, 0], ground[gband, 2], s=0.5, c='r', label='ground')
+    axes[1].scatter(tile_side[:, 0], tile_side[:, 2], s=0.5, c='tab:green', label='aerial')
+    axes[1].scatter(ground_side[:, 0], ground_side[:, 2], s=0.5, c='r', label='ground')
     axes[1].set_aspect('equal')
     axes[1].legend()
     axes[1].set_title('side view, 6 m slice through the submap centre')
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=70)
     plt.close(fig)
 
 
@@ -129,11 +137,14 @@ def write_summary(out: Path, res) -> None:
              f'- trees {len(w.trees)}, logs {len(w.logs)}, rocks {len(w.rocks)}, '
              f'buildings {len(w.buildings)}, poles {len(w.poles)}, car slots {len(w.car_slots)}',
              f'- sensor: {res.preset.sensor.name} ({res.preset.sensor.beams} beams, '
-             f'{res.preset.sensor.vfov_deg} deg, {res.preset.sensor.max_range_m} m)',
+             f'{res.preset.sensor.vfov_deg} deg, {res.preset.sensor.max_range_m} m, '
+             f'tilt {res.preset.sensor.mount_tilt_deg:.0f} deg'
+             f"{', spinning mount' if res.preset.sensor.mount_spin else ''})",
              f'- aerial tiles: {len(res.aerial.tiles) if res.aerial else 0}', '',
-             '| session | submaps | mean points | triangles | seconds |', '|---|---|---|---|---|']
+             '| session | season | submaps | mean points | triangles | seconds |',
+             '|---|---|---|---|---|---|']
     for s in res.sessions:
-        lines.append(f'| {s.name} | {len(s.submaps)} | '
+        lines.append(f'| {s.name} | {session_season(w, s.index)} | {len(s.submaps)} | '
                      f'{np.mean([len(p) for p in s.submaps]):.0f} | {s.num_triangles} | '
                      f'{s.seconds:.1f} |')
     lines += ['', 'Timings (s): ' + ', '.join(f'{k} {v:.1f}' for k, v in res.timings_s.items()),

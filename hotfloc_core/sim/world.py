@@ -298,6 +298,16 @@ def session_mesh(world: World, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
     if len(layout.shrubs):
         z = terrain.height(layout.shrubs[:, :2])
         add_shrubs(p, rng, np.column_stack([layout.shrubs[:, :2], z]), layout.shrubs[:, 2])
+    if w.grass_per_m2 > 0:
+        b = world.bounds
+        season = session_season(world, layout.session)
+        n = rng.poisson(w.grass_per_m2 * (0.5 if season == 'winter' else 1.0)
+                        * (b[2] - b[0]) * (b[3] - b[1]))
+        xy = _uniform(rng, n, b)
+        d = _track_distance(world.tracks, xy) if len(xy) else np.zeros(0)
+        xy = xy[(d > 0.4) & (d < w.margin_m)]
+        z = terrain.height(xy) + rng.uniform(0.0, 0.3, size=len(xy))
+        p.add_cards(np.column_stack([xy, z]), rng.uniform(0.1, 0.25, size=len(xy)), rng)
     if len(world.logs):
         z = terrain.height(world.logs[:, :2])
         for (x, y, sd), zz in zip(world.logs, z):
