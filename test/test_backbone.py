@@ -147,3 +147,12 @@ def test_octree_conv_gradients_are_exact():
     with torch.no_grad():
         expect = sum(x[nbr[k]] * conv.weight[k] for k in range(7))
         torch.testing.assert_close(conv(x, nbr), expect)
+
+
+def test_degenerate_clouds_give_finite_unit_descriptors(model):
+    clouds = [torch.zeros(1, 3), torch.full((50, 3), 2.5), _cloud(300, 10),
+              torch.tensor([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0]])]
+    out, g = _run(model, clouds)
+    assert all(bool(torch.isfinite(f).all()) for f in out.feats)
+    torch.testing.assert_close(g.norm(dim=1), torch.ones(4))
+    assert [int((lv.batch == 0).sum()) for lv in out.levels] == [1, 1, 1]
