@@ -293,6 +293,9 @@ def mixed_preset(seed: int) -> SimPreset:
     t.lateral_offset_m = (float(rng.uniform(0.0, 1.0)), float(rng.uniform(1.0, 3.0)))
     t.wobble_deg = float(rng.uniform(0.3, 4.0))
     t.window_m = float(rng.uniform(8.0, 20.0))
+    # Keep the ray budget per metre of travel bounded: dense sensors sweep less often.
+    rays = p.sensor.beams * p.sensor.azimuth_steps
+    t.scan_spacing_m = float(np.clip(rays / 40000.0, 1.0, 2.5))
     t.drift_scale_std = float(rng.uniform(0.0, 0.02))
     t.drift_yaw_deg_per_100m = float(rng.uniform(0.0, 3.0))
     p.name = f'mixed_{seed}'
