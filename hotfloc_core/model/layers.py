@@ -1,6 +1,7 @@
 """Building blocks of the octree transformer (plain PyTorch, CPU-friendly, device-agnostic).
 
-Token tensors are (K, C) float32 rows in octree level order; windowed tensors are (W, T, C).
+Token tensors are (P, C) float32 rows in a level's padded window layout (see
+``hotfloc_core.octree.LevelLayout``); windowed tensors are (W, T, C).
 """
 
 from __future__ import annotations
