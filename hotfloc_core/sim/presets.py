@@ -77,7 +77,8 @@ class WorldSpec:
     height_m: tuple[float, float] = (12.0, 30.0)
     trunk_radius_m: tuple[float, float] = (0.1, 0.45)
     lean_std_deg: float = 5.0
-    crown_density: float = 1.0                 # leaf-card multiplier
+    crown_density: float = 1.0                 # leaf-card count multiplier
+    leaf_scale: float = 1.0                    # leaf-card size multiplier
     undergrowth_per_ha: float = 800.0
     shrub_height_m: tuple[float, float] = (0.4, 2.0)
     grass_per_m2: float = 0.25                 # low ground-cover cards (tussocks, litter)
@@ -266,6 +267,7 @@ def mixed_preset(seed: int) -> SimPreset:
     w.trunk_radius_m = (float(rng.uniform(0.06, 0.15)), float(rng.uniform(0.2, 0.6)))
     w.lean_std_deg = float(rng.uniform(1.0, 10.0))
     w.crown_density = float(rng.uniform(0.5, 1.6))
+    w.leaf_scale = float(rng.uniform(0.6, 1.6))
     w.undergrowth_per_ha = float(rng.uniform(0.0, 2500.0))
     w.grass_per_m2 = float(rng.uniform(0.0, 0.8))
     w.logs_per_ha = float(rng.uniform(0.0, 80.0))

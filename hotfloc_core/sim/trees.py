@@ -32,6 +32,7 @@ class TreeSpec:
     crown_scale: float = 1.0
     foliage_keep: float = 1.0
     state: str = 'standing'       # standing | fallen | cut
+    leaf_scale: float = 1.0       # foliage card size multiplier (crown porosity)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -82,6 +83,9 @@ def _cards(p: Primitives, rng: np.random.Generator, centres: np.ndarray, size: f
            keep: float) -> None:
     if keep < 1.0:
         centres = centres[rng.uniform(size=len(centres)) < keep]
+    elif keep > 1.0:  # denser crowns: extra cards jittered around existing ones
+        extra = centres[rng.uniform(size=len(centres)) < keep - 1.0]
+        centres = np.concatenate([centres, extra + rng.normal(0.0, 0.3, size=extra.shape)])
     if len(centres):
         p.add_cards(centres, size * rng.uniform(0.7, 1.3, size=len(centres)), rng)
 
@@ -128,12 +132,13 @@ def _eucalypt(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float)
     c = np.repeat(ends, counts, 0)
     r = np.repeat(rad, counts, 0)
     d = _unit(rng.normal(size=(len(c), 3)))
-    _cards(p, rng, c + d * rng.uniform(0, 1, size=(len(c), 1)) ** 0.6 * r, 0.4, keep)
+    pts = c + d * rng.uniform(0, 1, size=(len(c), 1)) ** 0.6 * r
+    _cards(p, rng, pts, 0.4 * t.leaf_scale, keep)
     # A few epicormic shoots on the trunk.
     m = int(rng.integers(0, 6))
     if m:
         c = _along(pts, rng.uniform(0.15, 0.6, size=m)) + rng.normal(0, 0.3, size=(m, 3))
-        _cards(p, rng, c, 0.3, keep)
+        _cards(p, rng, c, 0.3 * t.leaf_scale, keep)
 
 
 def _pine(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
@@ -170,7 +175,7 @@ def _pine(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> 
     if len(bi):
         q = rng.uniform(0.3, 1.0, size=len(bi))[:, None]
         c = base[bi] + (ends[bi] - base[bi]) * q + rng.normal(0, 0.2, (len(bi), 3))
-        _cards(p, rng, c, 0.45, keep)
+        _cards(p, rng, c, 0.45 * t.leaf_scale, keep)
 
 
 def _conifer(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) -> None:
@@ -184,7 +189,7 @@ def _conifer(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) 
     rad = r_max * (1.0 - (f - base_f) / (1.0 - base_f)) * rng.uniform(0.3, 1.0, size=n) ** 0.5
     az = rng.uniform(0, 2 * np.pi, size=n)
     c = c + np.stack([rad * np.cos(az), rad * np.sin(az), -0.3 * rad], -1)
-    _cards(p, rng, c, 0.35, keep)
+    _cards(p, rng, c, 0.35 * t.leaf_scale, keep)
     k = max(4, n // 12)
     sel = rng.choice(n, size=k, replace=False)
     p.add_segments(_along(pts, f[sel]), c[sel], 0.03, 0.01)
@@ -206,7 +211,8 @@ def _broadleaf(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float
     vr = crown_h * {'ellipsoid': 0.45, 'sphere': 0.5, 'flat': 0.3}[shape] * t.crown_scale
     centre = top + np.array([0, 0, crown_h * 0.55])
     n = int(rng.integers(180, 320) * min(max(t.height / 14, 0.5), 1.6))
-    _cards(p, rng, _ellipsoid(rng, n, centre, np.array([hr, hr, vr]), 0.35), 0.4, keep)
+    pts = _ellipsoid(rng, n, centre, np.array([hr, hr, vr]), 0.35)
+    _cards(p, rng, pts, 0.4 * t.leaf_scale, keep)
     # Secondary branches from the leaders into the crown.
     m = 3 * k
     b0 = np.repeat(top[None], m, 0) + (np.repeat(ends - top, 3, 0) * rng.uniform(
@@ -346,4 +352,4 @@ def _mtree(p: Primitives, t: TreeSpec, rng: np.random.Generator, keep: float) ->
     local = sel * np.array([t.height * wide, t.height * wide, t.height])
     world = np.column_stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1],
                              local[:, 2]]) + np.array([t.x, t.y, t.z - 0.2])
-    _cards(p, rng, world + rng.normal(0, 0.4, size=world.shape), 0.4, keep)
+    _cards(p, rng, world + rng.normal(0, 0.4, size=world.shape), 0.4 * t.leaf_scale, keep)

@@ -122,7 +122,7 @@ def _make_trees(rng: np.random.Generator, preset: SimPreset, xy: np.ndarray,
     z = terrain.height(xy)
     seeds = rng.integers(1 << 62, size=len(xy))
     return [TreeSpec(float(x), float(y), float(zz), str(s), float(h), float(r), float(a),
-                     float(le), int(sd))
+                     float(le), int(sd), leaf_scale=w.leaf_scale)
             for (x, y), zz, s, h, r, a, le, sd in zip(xy, z, species, heights, radii, lean_az,
                                                       lean, seeds)]
 
@@ -285,7 +285,8 @@ def session_mesh(world: World, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
     p = Primitives()
     w = world.preset.world
     for t in layout.trees:
-        key = (t.seed, t.state, round(t.crown_scale, 6), round(t.foliage_keep, 6))
+        key = (t.seed, t.state, round(t.crown_scale, 6), round(t.foliage_keep, 6),
+               t.leaf_scale)
         cached = world.tree_cache.get(key)
         if cached is None:
             q = Primitives()
