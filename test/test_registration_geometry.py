@@ -221,3 +221,15 @@ def test_self_attention_shortcut_equals_projecting_every_embedding():
         o = torch.einsum('hij,jhd->ihd', torch.softmax(logits / 2.0, -1), v).reshape(9, 16)
         ref = layer.ffn(layer.norm(x + layer.out(o)))
     np.testing.assert_allclose(out.numpy(), ref.numpy(), atol=1e-5)
+
+
+def test_lgr_without_proposing_patches_falls_back_to_a_global_solve():
+    rng = np.random.default_rng(5)
+    T = _random_T(rng)
+    src = torch.tensor(rng.uniform(-20, 20, (40, 4, 3)))
+    dst = torch.tensor(_apply(T, src.numpy()) + rng.normal(0, 0.01, (40, 4, 3)))
+    w = torch.zeros(40, 4, 4, dtype=torch.float64)
+    w[:, 0, 0] = w[:, 1, 1] = 1.0  # 2 correspondences per patch: below the threshold of 3
+    res = local_to_global(src, dst, w, acceptance_radius_m=0.5, correspondence_threshold=3)
+    assert res.num_hypotheses == 0 and res.weights.numel() == 80
+    assert rte_m(res.T_dst_src.numpy(), T) < 0.02 and int(res.inliers.sum()) == 80

@@ -156,3 +156,13 @@ def test_training_losses_without_overlap_are_zero_but_backpropagate():
     out = head.training_losses(q, c, torch.tensor(far))
     assert float(out['fine']) == 0.0
     (out['coarse'] + out['fine']).backward()
+
+
+def test_featureless_input_returns_zero_inliers_with_huge_covariance():
+    q, c, _ = oracle_pair(0)
+    blank = [LevelFeatures(lv.xyz, torch.zeros_like(lv.feats) if s == 0 else lv.feats,
+                           lv.parent, lv.batch) for s, lv in enumerate(q)]
+    res = _head().register(blank, c, ideal=True)
+    assert res.inlier_count == 0 and res.inlier_ratio == 0.0 and res.fitness == 0.0
+    np.testing.assert_array_equal(res.T_cand_query, np.eye(4))
+    assert np.linalg.eigvalsh(res.covariance).min() >= 1e5
