@@ -103,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
                                           rerankers=tuple(rerankers))
         poses = replay_via_ros(queries=args.queries, map_path=args.map, weights=args.weights,
                                config=cfg, reranker=rerankers[0], cloud_topic=args.cloud_topic,
-                               gt_topic=args.gt_topic)
+                               gt_topic=args.gt_topic, limit=args.limit,
+                               progress=not args.no_progress)
         run_data = run_from_poses(localiser.database, queries, poses, rerankers[0],
                                   limit=args.limit)
     else:
