@@ -87,11 +87,12 @@ def write_plots(run: EvalRun, out_dir: str | Path, radii_m: list[float],
         for ax, e in zip(axes, (d.rte_m[d.evaluated], d.rre_deg[d.evaluated])):
             if len(e) == 0:
                 continue
-            s = np.sort(e)
+            s = np.sort(np.maximum(e, 1e-3))   # log axis; inf (no estimate) stays off-plot
             ax.step(s, np.arange(1, len(s) + 1) / len(s) * 100, where='post', label=m)
     for ax, thr, name in zip(axes, (success_rte_m, success_rre_deg), ('RTE (m)', 'RRE (deg)')):
         ax.axvline(thr, color='k', ls='--', lw=0.8)
-        ax.set_xscale('symlog', linthresh=0.1)
+        ax.set_xscale('log')
+        ax.set_xlim(1e-2, 200)
         ax.set_xlabel(name)
         ax.set_ylabel('queries (%)')
         ax.set_ylim(0, 101)
