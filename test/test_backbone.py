@@ -132,21 +132,35 @@ def test_from_config_and_bad_configs():
         PyramidAttnPool([32, 16], [10, 4], 256)  # 14 tokens / 4 = 3 does not divide 256
 
 
-def test_octree_conv_gradients_are_exact():
-    from hotfloc_core.model.layers import OctreeDownsample, OctreeDWConv
+@pytest.mark.parametrize('taps', [7, 27])
+def test_octree_conv_gradients_are_exact(taps):
+    from hotfloc_core.model.layers import ConditionalPosEnc, OctreeDownsample
+    from hotfloc_core.octree import build_octree, level_layout
 
+    tree = build_octree([_cloud(150, 11), _cloud(60, 12)], 4, 4)
+    lv = tree.levels[4]
+    lay = level_layout(lv.batch, 2, size=8)
+    nbr = lay.padded_neighbours(tree.neighbours(4, taps))
+    valid = lay.valid[:, None].double()
     g = torch.Generator().manual_seed(3)
-    conv = OctreeDWConv(4, 7).double()
-    x = torch.randn(10, 4, dtype=torch.float64, generator=g, requires_grad=True)
-    nbr = torch.randint(0, 10, (7, 10), generator=g)
-    assert torch.autograd.gradcheck(lambda a: conv(a, nbr), (x,))
-    down = OctreeDownsample(4, 5).double()
+    cpe = ConditionalPosEnc(3, taps).double()
+    x = torch.randn(lay.num_rows, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    # the symmetric (gather-only) backward against numerical differentiation
+    assert torch.autograd.gradcheck(lambda a: cpe(a, nbr, valid), (x,))
+    # and against plain autograd of the explicit tap sum, including the weight gradient
+    w = cpe.conv.weight
+    out = cpe.conv(x * valid, nbr)
+    ref = sum((x * valid)[nbr[k]] * w[k] for k in range(taps))
+    torch.testing.assert_close(out, ref)
+    probe = torch.randn(out.shape, dtype=torch.float64, generator=g)
+    gx, gw = torch.autograd.grad((out * probe).sum(), (x, w))
+    rx, rw = torch.autograd.grad((ref * probe).sum(), (x, w))
+    torch.testing.assert_close(gx, rx)
+    torch.testing.assert_close(gw, rw)
+    down = OctreeDownsample(3, 5).double()
     target = torch.tensor([0, 3, 7, 9, 12, 17, 22, 30, 31, 8])  # row * 8 + slot, 4 parents
-    assert torch.autograd.gradcheck(lambda a: down(a, target, 4), (x,))
-    # forward value of the DW conv = explicit sum over taps
-    with torch.no_grad():
-        expect = sum(x[nbr[k]] * conv.weight[k] for k in range(7))
-        torch.testing.assert_close(conv(x, nbr), expect)
+    xs = x[:10].detach().requires_grad_()
+    assert torch.autograd.gradcheck(lambda a: down(a, target, 4), (xs,))
 
 
 def test_degenerate_clouds_give_finite_unit_descriptors(model):

@@ -57,25 +57,66 @@ class Mlp(nn.Module):
         return self.fc2(F.gelu(self.fc1(x)))
 
 
+def _opposite_taps(taps: int) -> list[int]:
+    """Index of the negated offset of every stencil slot (OFFSETS_7 / OFFSETS_27 order)."""
+    from hotfloc_core.octree import OFFSETS_7, OFFSETS_27
+
+    offsets = {7: OFFSETS_7, 27: OFFSETS_27}[taps].tolist()
+    return [offsets.index([-a for a in o]) for o in offsets]
+
+
+def _dw_gather_sum(x: Tensor, rows: tuple[Tensor, ...], weights: tuple[Tensor, ...]) -> Tensor:
+    out = x.index_select(0, rows[0]) * weights[0]
+    for w, r in zip(weights[1:], rows[1:]):
+        out.addcmul_(x.index_select(0, r), w)
+    return out
+
+
+class _SymmetricDWConv(torch.autograd.Function):
+    """Depth-wise conv whose backward is another gather (no scatter): the neighbour relation
+    of an octree stencil is symmetric, so the input gradient is the conv of the output gradient
+    with each tap's weight moved to the opposite tap. Requires: every empty neighbour points at
+    the last row (the sink), whose input is zero, and padded rows point only at the sink."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, neighbours: Tensor, opposite: list[int]
+                ) -> Tensor:
+        ctx.save_for_backward(x, weight, neighbours)
+        ctx.opposite = opposite
+        return _dw_gather_sum(x, neighbours.unbind(0), weight.unbind(0))
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        x, weight, neighbours = ctx.saved_tensors
+        g = grad_out.clone()
+        g[-1] = 0  # the sink stands for empty neighbours: nothing flows back through it
+        grad_x = grad_w = None
+        rows = [neighbours[k] for k in ctx.opposite]  # row i -> the row whose tap k is i
+        if ctx.needs_input_grad[0]:
+            grad_x = _dw_gather_sum(g, tuple(rows), weight.unbind(0))
+        if ctx.needs_input_grad[1]:
+            # sum_i g[i] x[nbr_k(i)] = sum_j x[j] g[nbr_opposite(k)(j)]
+            grad_w = torch.stack([(g.index_select(0, r) * x).sum(0) for r in rows])
+        return grad_x, grad_w, None, None
+
+
 class OctreeDWConv(nn.Module):
     """Depth-wise octree conv over a neighbour table (gather-accumulate, no bias).
 
-    weight: (taps, C). ``forward(x (P, C), neighbours (taps, P) int64)``; neighbour rows must be
-    zero where a neighbour is empty (the caller zeroes the sink row).
+    weight: (taps, C). ``forward(x (P, C), neighbours (taps, P) int64)``: empty neighbours and
+    padding rows must point at the last row (the sink), and the caller zeroes the input rows
+    of padding (``x * valid``), so the sink contributes nothing.
     """
 
     def __init__(self, channels: int, taps: int) -> None:
         super().__init__()
         self.weight = nn.Parameter(torch.randn(taps, channels) * (1.0 / taps))
+        self.opposite = _opposite_taps(taps)
 
     def forward(self, x: Tensor, neighbours: Tensor) -> Tensor:
-        weights = self.weight.unbind(0)  # one autograd node instead of one select per tap
-        rows = neighbours.unbind(0)
-        out = x.index_select(0, rows[0]) * weights[0]
-        for w, r in zip(weights[1:], rows[1:]):
-            # in place is autograd-safe here: no backward node saved ``out`` itself
-            out.addcmul_(x.index_select(0, r), w)
-        return out
+        if torch.is_grad_enabled() and (x.requires_grad or self.weight.requires_grad):
+            return _SymmetricDWConv.apply(x, self.weight, neighbours, self.opposite)
+        return _dw_gather_sum(x, neighbours.unbind(0), self.weight.unbind(0))
 
 
 class ConditionalPosEnc(nn.Module):
