@@ -5,8 +5,12 @@ octants fine -> coarse); features are random (timing does not depend on their va
 
     .venv/bin/python bench/rerank.py [--k 20] [--threads 2] [--repeats 10]
         [--sizes 5000,1200,200] [--dims 64,128,64] [--caps 1024,512] [--lambdas 512,256,128 ...]
+    .venv/bin/python bench/rerank.py --ablation [--steps 150] [--seeds 3]
 
 Prints one line per configuration: median / min wall ms per query and CPU ms per query.
+``--ablation`` instead trains MSGV with soft vs hard matching on synthetic pairs whose features
+carry a dominant nuisance component (so the feature MLPs must learn to ignore it) and prints the
+held-out pairwise accuracy P(beta_pos > beta_neg) and BCE of each.
 """
 
 from __future__ import annotations
@@ -48,6 +52,84 @@ def time_reranker(reranker, query, cands, repeats: int) -> tuple[float, float, f
     return statistics.median(walls), min(walls), statistics.median(cpus)
 
 
+def _ablation_cloud(gen: torch.Generator, worlds: list[tuple[torch.Tensor, torch.Tensor]],
+                    nuisance: float, keep: float = 0.8) -> list[LevelFeatures]:
+    """One observation of a world: random rigid pose, ``keep`` share of each level, noisy feats.
+
+    worlds: per level (W_s, 3) metres and (W_s, d) unit identity features; feats =
+    [ids, nuisance * N(0, 1)] so raw cosine similarity is dominated by the nuisance.
+    """
+    yaw = float(torch.rand(1, generator=gen)) * 6.283
+    c, s = float(np.cos(yaw)), float(np.sin(yaw))
+    rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    shift = (torch.rand(3, generator=gen) - 0.5) * 10.0
+    out = []
+    for world, ids in worlds:
+        n = int(round(keep * len(world)))
+        pick = torch.randperm(len(world), generator=gen)[:n]
+        xyz = world[pick] @ rot.T + shift + 0.05 * torch.randn(n, 3, generator=gen)
+        feats = torch.cat([ids[pick], nuisance * torch.randn(n, ids.shape[1], generator=gen)], 1)
+        out.append(LevelFeatures(xyz, feats, torch.full((n,), -1, dtype=torch.long),
+                                 torch.zeros(n, dtype=torch.long)))
+    return out
+
+
+def _ablation_triplet(gen: torch.Generator, sizes: list[int], nuisance: float):
+    """(query, positive, negative) levels: the positive observes the query's world."""
+    def worlds():
+        box = torch.tensor([40.0, 40.0, 8.0])
+        return [((torch.rand(n, 3, generator=gen) - 0.5) * box,
+                 torch.nn.functional.normalize(torch.randn(n, 8, generator=gen), dim=1))
+                for n in sizes]
+    same, other = worlds(), worlds()
+    return (_ablation_cloud(gen, same, nuisance), _ablation_cloud(gen, same, nuisance),
+            _ablation_cloud(gen, other, nuisance))
+
+
+def ablation(steps: int, seeds: int, nuisance: float, lr: float) -> None:
+    """Soft vs hard matching: train on synthetic triplets, report held-out accuracy and BCE."""
+    sizes, lam = [160, 80, 40], [48, 24, 12]
+    print(f'ablation: steps={steps} seeds={seeds} sizes={sizes} lambda={lam} '
+          f'nuisance={nuisance} lr={lr}')
+    fixed = MSGV.fixed_identity(lam, [2.0, 2.0, 2.0])
+    test_gen = torch.Generator().manual_seed(10_000)
+    with torch.no_grad():
+        wins = sum(int(b[0] > b[1]) for b in (
+            fixed(q, [p, n]) for q, p, n in (_ablation_triplet(test_gen, sizes, nuisance)
+                                             for _ in range(50))))
+    print(f'fixed identity weights (no training): held-out accuracy {wins / 50:.3f}')
+    for soft in (True, False):
+        accs, bces = [], []
+        for seed in range(seeds):
+            torch.manual_seed(seed)
+            msgv = MSGV([16, 16, 16], lam, [2.0, 2.0, 2.0], feat_dim=16,
+                        soft_matching=soft, temperature=0.1)
+            opt = torch.optim.Adam(msgv.parameters(), lr=lr)
+            gen = torch.Generator().manual_seed(100 + seed)
+            target = torch.tensor([1.0, 0.0])
+            for _ in tqdm(range(steps), desc=f'{"soft" if soft else "hard"} seed {seed}',
+                          leave=False):
+                q, p, n = _ablation_triplet(gen, sizes, nuisance)
+                loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                    msgv.logits(q, [p, n]), target)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            test_gen = torch.Generator().manual_seed(10_000)
+            wins, bce = 0, 0.0
+            with torch.no_grad():
+                for _ in range(50):
+                    q, p, n = _ablation_triplet(test_gen, sizes, nuisance)
+                    logit = msgv.logits(q, [p, n])
+                    wins += int(logit[0] > logit[1])
+                    bce += float(torch.nn.functional.binary_cross_entropy_with_logits(
+                        logit, target))
+            accs.append(wins / 50)
+            bces.append(bce / 50)
+        print(f'{"soft" if soft else "hard"} matching: held-out accuracy '
+              f'{np.mean(accs):.3f} (per seed {accs}), BCE {np.mean(bces):.3f}')
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--k', type=int, default=20)
@@ -59,8 +141,16 @@ def main() -> None:
     ap.add_argument('--lambdas', nargs='*', default=[],
                     help='MSGV num_correspondences settings to try, e.g. 512,256,128')
     ap.add_argument('--hard', action='store_true', help='also time hard (argmax) matching')
+    ap.add_argument('--ablation', action='store_true', help='soft vs hard matching training')
+    ap.add_argument('--steps', type=int, default=150)
+    ap.add_argument('--seeds', type=int, default=3)
+    ap.add_argument('--nuisance', type=float, default=0.8)
+    ap.add_argument('--lr', type=float, default=3e-3)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.ablation:
+        ablation(args.steps, args.seeds, args.nuisance, args.lr)
+        return
     sizes = [int(x) for x in args.sizes.split(',')]
     dims = [int(x) for x in args.dims.split(',')]
     gen = torch.Generator().manual_seed(0)

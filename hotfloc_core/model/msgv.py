@@ -7,10 +7,13 @@ leading eigenvector (power iteration), sorted and min-max normalised, plus the s
 v^T M v / n of every level feed an MLP that outputs the fitness beta in [0, 1].
 
 Beyond the reference (where only the output MLP learns), ``soft_matching`` makes the matching
-differentiable: the candidate side of each correspondence is the softmax(similarity / T)-weighted
-mean of the candidate centroids, and each correspondence carries a feature-similarity confidence
-c_i in [0, 1] that scales M (m_ij * c_i * c_j). BCE on beta then trains the feature MLPs (and the
-backbone) too. With ``soft_matching=False`` matching is argmax / top-k as in the reference.
+differentiable: (1) each correspondence carries a feature-similarity confidence
+c_i = (1 + cos_i) / 2 in [0, 1] that scales M (m_ij * c_i * c_j), and (2) the candidate side of a
+correspondence is the hard best match in the forward pass with the gradient of the
+softmax(similarity / T)-weighted mean of the candidate centroids (straight-through; a fully soft
+position blurs towards the cloud centre while features are still ambiguous, which destroyed the
+consistency signal in our tests). BCE on beta then trains the feature MLPs (and the backbone).
+With ``soft_matching=False`` matching is argmax / top-k with c_i = 1, as in the reference.
 """
 
 from __future__ import annotations
@@ -35,19 +38,51 @@ from hotfloc_core.types import LevelFeatures
 log = logging.getLogger(__name__)
 
 
-def _feature_mlp(in_dim: int, out_dim: int) -> nn.Module:
-    return nn.Sequential(nn.Linear(in_dim, 2 * in_dim), nn.GELU(), nn.Linear(2 * in_dim, out_dim))
+class FeatureMLP(nn.Module):
+    """Per-level feature projection (N, C) -> (N, D): MLP(C -> 2C -> D, GELU) + linear skip.
+
+    The MLP's output layer starts at zero and the skip at a (semi-)orthogonal projection, so an
+    untrained MSGV matches on (a norm- and angle-preserving projection of) the raw backbone
+    features instead of on randomly mixed ones; training then learns the residual.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(in_dim, 2 * in_dim), nn.GELU(),
+                                 nn.Linear(2 * in_dim, out_dim))
+        nn.init.zeros_(self.mlp[2].weight)
+        nn.init.zeros_(self.mlp[2].bias)
+        self.skip = nn.Linear(in_dim, out_dim, bias=False)
+        nn.init.orthogonal_(self.skip.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x) + self.skip(x)
 
 
 class FitnessMLP(nn.Module):
-    """Learned head: (k, in_dim) concatenated eigenvectors (+ scores) -> logits (k,)."""
+    """Learned head: (k, in_dim) concatenated eigenvectors (+ S scores last) -> logits (k,).
 
-    def __init__(self, in_dim: int, hidden: int):
+    With spectral scores it starts as the monotone prior gain * (mean score - offset) (learnable
+    gain and offset, output layer of the MLP zero-initialised) and the MLP learns a residual on
+    top: a short CPU training then refines multi-scale SGV instead of starting from chance.
+    """
+
+    def __init__(self, in_dim: int, hidden: int, num_scores: int = 0):
         super().__init__()
+        self.num_scores = num_scores
         self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, 1))
+        if num_scores:
+            nn.init.zeros_(self.mlp[2].weight)
+            nn.init.zeros_(self.mlp[2].bias)
+            self.score_gain = nn.Parameter(torch.tensor(10.0))
+            self.score_offset = nn.Parameter(torch.tensor(0.2))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.mlp(x)[:, 0]
+        out = self.mlp(x)[:, 0]
+        if self.num_scores:
+            mean_score = x[:, -self.num_scores:].mean(1)
+            out = out + self.score_gain * (mean_score - self.score_offset)
+        return out
 
 
 class MeanSpectralScoreHead(nn.Module):
@@ -88,10 +123,11 @@ class MSGV(nn.Module):
         self.use_spectral_score = bool(use_spectral_score)
         self.candidate_chunk = max(1, int(candidate_chunk))
         self.feature_mlps = nn.ModuleList(
-            _feature_mlp(level_dims[s], feat_dim) for s in range(self.num_levels))
+            FeatureMLP(level_dims[s], feat_dim) for s in range(self.num_levels))
         in_dim = sum(self.num_correspondences) + (self.num_levels if use_spectral_score else 0)
         hidden = max(1, int(round(in_dim * output_mlp_ratio)))
-        self.head: nn.Module = FitnessMLP(in_dim, hidden)
+        self.head: nn.Module = FitnessMLP(in_dim, hidden,
+                                          self.num_levels if use_spectral_score else 0)
 
     @classmethod
     def from_config(cls, cfg: MSGVConfig, level_dims: list[int]) -> MSGV:
@@ -174,9 +210,10 @@ class MSGV(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Top-lam correspondences of one candidate, padded to lam.
 
-        Returns corr_q (lam, 3) query-frame metres, corr_p (lam, 3) candidate-frame metres
-        (soft: similarity-weighted mean of candidate centroids), conf (lam,) feature confidence
-        in [0, 1] (ones when hard) and valid (lam,) bool.
+        Returns corr_q (lam, 3) query-frame metres, corr_p (lam, 3) candidate-frame metres of
+        the best match (soft: its gradient is that of the similarity-weighted mean of the
+        candidate centroids), conf (lam,) feature confidence (1 + cos) / 2 in [0, 1] (ones when
+        hard) and valid (lam,) bool.
         """
         n_corr = min(lam, len(q_xyz)) if len(p_xyz) else 0
         valid = torch.arange(lam, device=q_xyz.device) < n_corr
@@ -188,14 +225,22 @@ class MSGV(nn.Module):
         best_sim, best_j = sim.max(dim=1)                                    # (Nq,)
         sel = best_sim.topk(n_corr).indices                                  # (n,)
         corr_q = q_xyz[sel]
-        if self.soft_matching:
-            sim_sel = sim[sel]                                               # (n, Np)
-            w = torch.softmax(sim_sel / self.temperature, dim=1)
-            corr_p = w @ p_xyz                                               # (n, 3)
-            conf = 0.5 * ((w * sim_sel).sum(1) + 1.0)                        # (n,) in [0, 1]
-        else:
-            corr_p = p_xyz[best_j[sel]]
-            conf = q_xyz.new_ones(n_corr)
-        pad = lam - n_corr
+        corr_p = p_xyz[best_j[sel]]                                          # (n, 3) hard
+        if not self.soft_matching:
+            return self._pad(corr_q, corr_p, q_xyz.new_ones(n_corr), valid, lam)
+        conf = 0.5 * (best_sim[sel] + 1.0)                                   # (n,) in [0, 1]
+        if torch.is_grad_enabled() and sim.requires_grad:
+            # Straight-through: the forward keeps the hard match, the backward follows the
+            # softmax(sim / T)-weighted mean of the candidate centroids.
+            w = torch.softmax(sim[sel] / self.temperature, dim=1)            # (n, Np)
+            soft_p = w @ p_xyz
+            corr_p = corr_p + (soft_p - soft_p.detach())
+        return self._pad(corr_q, corr_p, conf, valid, lam)
+
+    @staticmethod
+    def _pad(corr_q: torch.Tensor, corr_p: torch.Tensor, conf: torch.Tensor,
+             valid: torch.Tensor, lam: int
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        pad = lam - int(corr_q.shape[0])
         return (F.pad(corr_q, (0, 0, 0, pad)), F.pad(corr_p, (0, 0, 0, pad)),
                 F.pad(conf, (0, pad)), valid)
