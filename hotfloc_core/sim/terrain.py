@@ -48,6 +48,9 @@ class Track:
         return dist, lat
 
 
+RIBBON_HALF_WIDTH_M = 3.0
+
+
 class Terrain:
     def __init__(self, spec: WorldSpec, tracks: list[Track], rng: np.random.Generator) -> None:
         self.spec = spec
@@ -102,7 +105,36 @@ class Terrain:
         a = (ii * nx + jj).ravel()
         centres = xy[a] + res / 2
         dist = np.min(np.stack([tr.tree.query(centres)[0] for tr in self.tracks]), axis=0)
-        a = a[dist < keep_within_m]
+        ribbon = self.spec.rut_depth_m > 0
+        half = RIBBON_HALF_WIDTH_M
+        # Where a fine ribbon carries the ruts, drop the coarse cells well inside it.
+        a = a[(dist < keep_within_m) & (~ribbon | (dist > half - res))]
         faces = np.concatenate([np.column_stack([a, a + 1, a + nx + 1]),
                                 np.column_stack([a, a + nx + 1, a + nx])])
-        return verts, faces
+        if not ribbon:
+            return verts, faces
+        parts_v, parts_f = [verts], [faces]
+        offset = len(verts)
+        for tr in self.tracks:
+            v, f = self._ribbon(tr, half)
+            parts_v.append(v)
+            parts_f.append(f + offset)
+            offset += len(v)
+        return np.concatenate(parts_v), np.concatenate(parts_f)
+
+    def _ribbon(self, track: Track, half: float, res: float = 0.2
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Fine grid strip (+-half m) along a track resolving the ruts."""
+        s = np.arange(0.0, track.length, res)
+        centre, tangent = track.at(s)
+        normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+        lat = np.arange(-half, half + 1e-6, res)
+        xy = (centre[:, None] + lat[None, :, None] * normal[:, None]).reshape(-1, 2)
+        rng = np.random.default_rng(self.rough_seed + 1)
+        z = self.height(xy) + rng.normal(0.0, self.spec.terrain_roughness_m * 0.5, len(xy))
+        m = len(lat)
+        ii, jj = np.meshgrid(np.arange(len(s) - 1), np.arange(m - 1), indexing='ij')
+        a = (ii * m + jj).ravel()
+        faces = np.concatenate([np.column_stack([a, a + m, a + m + 1]),
+                                np.column_stack([a, a + m + 1, a + 1])])
+        return np.column_stack([xy, z]), faces
