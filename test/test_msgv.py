@@ -48,6 +48,15 @@ def test_fixed_identity_ranks_consistent_candidate_first(soft):
         assert float(beta[1]) > 0.8 and float(beta[[0, 2, 3]].max()) < 0.6, beta
 
 
+@pytest.mark.parametrize('soft', [False, True])
+def test_untrained_msgv_starts_as_multiscale_sgv(soft):
+    # residual feature MLPs start at an orthogonal projection and the head at the score prior
+    for seed in range(2):
+        _, query, pos, negs = scene(10 + seed)
+        beta = small_msgv(soft, seed=seed)(query, negs[:2] + [pos] + negs[2:])
+        assert int(beta.argmax()) == 2, beta
+
+
 def test_fixed_identity_score_falls_with_clutter():
     msgv = MSGV.fixed_identity(LAMBDAS, SIGMAS)
     gen = torch.Generator().manual_seed(5)
