@@ -158,10 +158,13 @@ def main() -> int:
 
         times = {s: [] for s in STAGES + ('pipeline', 'total')}
         n_points = []
+        cpu_ms = []
         for q, pts in enumerate(queries):
+            c0 = time.process_time()
             res = loc.localise(Submap(pts, q))
             if q < args.warmup:
                 continue
+            cpu_ms.append((time.process_time() - c0) * 1e3)
             n_points.append(len(pts))
             for s in STAGES:
                 times[s].append(res.timings_ms[s])
@@ -191,11 +194,14 @@ def main() -> int:
                 }.get(s, s)
         print(f"| {name} | {r['mean']:.1f} | {r['std']:.1f} | {r['p50']:.1f} | {r['p90']:.1f} | "
               f'{share} |')
+    print(f'\nprocess CPU time per query (all threads): {np.mean(cpu_ms):.0f} ms mean; on an idle '
+          f'machine the wall time lies between CPU/{args.threads} and CPU')
     verdict = 'meets' if pipe <= TARGET_MS else 'misses'
     print(f'\npipeline mean {pipe:.0f} ms: {verdict} the {TARGET_MS:.0f} ms (10 Hz) target')
     if args.json:
         Path(args.json).write_text(json.dumps({'args': vars(args), 'stages_ms': rows,
                                                'points': float(np.mean(n_points)),
+                                               'cpu_ms_mean': float(np.mean(cpu_ms)),
                                                'weights': weights,
                                                'loadavg': os.getloadavg()}, indent=2))
     return 0
