@@ -1,4 +1,5 @@
 # Training recipe of weights/cpu-small.safetensors (two stages, 2 shared CPU cores).
+# Sized for a 2-core machine shared with ~8 other jobs (~0.15-0.5 core for training).
 # Data: .venv/bin/python bench/make_training_data.py data/train
 # Run:  .venv/bin/hotfloc train config/train_cpu_small.yaml --resume \
 #           --export weights/cpu-small.safetensors
@@ -12,27 +13,27 @@ train:
   out_dir: runs/cpu-small
   seed: 7
   num_threads: 2
-  max_points: 8192
+  max_points: 6144
   positive_radius_m: 5.0
   negative_radius_m: 20.0
   registration_radius_m: 4.0
   rerank_triplets: 3
   registration_pairs: 2
   checkpoint_every_s: 180.0
-  val_queries: 32
-  val_registrations: 16
+  val_queries: 20
+  val_registrations: 8
   val_top_k: 10
   val_radius_m: 3.0
   stage1:
-    epochs: 3
-    steps_per_epoch: 60
-    batch_pairs: 6
+    epochs: 2
+    steps_per_epoch: 30
+    batch_pairs: 4
     lr: 0.0008
     warmup_steps: 10
     lr_milestones: [0.75]
   stage2:
-    epochs: 3
-    steps_per_epoch: 40
+    epochs: 2
+    steps_per_epoch: 18
     batch_pairs: 4
     lr: 0.0004
     warmup_steps: 5
