@@ -232,3 +232,25 @@ def test_deciduous_trees_lose_leaves_in_winter():
         other = [t.foliage_keep for t in trees if t.species == 'eucalypt']
         assert other and min(other) == 1.0  # evergreen
     assert keep['winter'] < 0.1 < keep['autumn'] < keep['spring'] < keep['summer'] == 1.0
+
+
+def test_terrain_mesh_covers_the_ground_without_holes():
+    import open3d as o3d
+
+    from hotfloc_core.sim.generate import make_world
+    from hotfloc_core.sim.world import make_scene
+
+    world = make_world(get_preset('tiny'), 3, 8, 1)
+    v, f = world.terrain.mesh(world.bounds, 35.0)
+    scene = make_scene(v.astype(np.float32), f.astype(np.uint32))
+    rng = np.random.default_rng(0)
+    track = world.tracks[0]
+    s = rng.uniform(0, track.length, 400)
+    xy, t = track.at(s)
+    xy = xy + rng.uniform(-30, 30, (400, 1)) * np.column_stack([-t[:, 1], t[:, 0]])
+    rays = np.column_stack([xy, np.full(400, 500.0), np.tile([0.0, 0.0, -1.0], (400, 1))])
+    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))['t_hit'].numpy()
+    z = 500.0 - hit
+    assert np.isfinite(hit).all()
+    # The mesh follows the height field (ruts included) up to roughness and interpolation.
+    assert np.percentile(np.abs(z - world.terrain.height(xy)), 95) < 0.25

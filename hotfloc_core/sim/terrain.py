@@ -105,10 +105,12 @@ class Terrain:
         a = (ii * nx + jj).ravel()
         centres = xy[a] + res / 2
         dist = np.min(np.stack([tr.tree.query(centres)[0] for tr in self.tracks]), axis=0)
-        ribbon = self.spec.rut_depth_m > 0
+        ribbon = bool(self.spec.rut_depth_m > 0)
         half = RIBBON_HALF_WIDTH_M
-        # Where a fine ribbon carries the ruts, drop the coarse cells well inside it.
-        a = a[(dist < keep_within_m) & (~ribbon | (dist > half - res))]
+        keep = dist < keep_within_m
+        if ribbon:  # the fine ribbon carries the ruts: drop the coarse cells well inside it
+            keep &= dist > half - res
+        a = a[keep]
         faces = np.concatenate([np.column_stack([a, a + 1, a + nx + 1]),
                                 np.column_stack([a, a + nx + 1, a + nx])])
         if not ribbon:
