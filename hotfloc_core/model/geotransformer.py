@@ -36,18 +36,19 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(dim, dim)
         self.proj_a = nn.Linear(dim, dim)
 
-    def _lookup(self, index: torch.Tensor, proj: nn.Linear) -> torch.Tensor:
-        """proj(sinusoid(index)) for (...) float indices via a table of 1/BINS_PER_UNIT steps
-        (error < 1e-2 rad of phase; the table keeps the projection differentiable)."""
+    def _table(self, index: torch.Tensor, proj: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+        """(bins, table): proj(sinusoid(.)) tabulated every 1/BINS_PER_UNIT up to index.max()
+        (phase error < 1e-2 rad; the table keeps the projection differentiable)."""
         top = float(index.detach().max()) if index.numel() else 0.0
         grid = torch.arange(int(math.ceil(top * BINS_PER_UNIT)) + 2, device=index.device)
         table = proj(sinusoidal_embedding(grid.float() / BINS_PER_UNIT, self.dim))
-        return nn.functional.embedding((index * BINS_PER_UNIT).round().long(), table)
+        return (index * BINS_PER_UNIT).round().long(), table
 
     def forward(self, xyz: torch.Tensor) -> torch.Tensor:
         xyz = xyz.to(torch.float32)
         dist = torch.cdist(xyz, xyz, compute_mode=_EXACT)  # (N, N)
-        emb = self._lookup(dist / self.sigma_d, self.proj_d)
+        bins, table = self._table(dist / self.sigma_d, self.proj_d)
+        emb = nn.functional.embedding(bins, table)
         k = min(self.angle_k, len(xyz) - 1)
         if k > 0:
             knn = dist.topk(k + 1, dim=1, largest=False).indices[:, 1:]  # (N, k)
@@ -58,7 +59,11 @@ class GeometricStructureEmbedding(nn.Module):
                                      anc_b.expand(-1, -1, k, -1)).norm(dim=-1)
             cos = (ref_b * anc_b).sum(-1)
             angle_deg = torch.rad2deg(torch.atan2(sin, cos))  # (N, N, k)
-            emb = emb + self._lookup(angle_deg / self.sigma_a, self.proj_a).amax(dim=2)
+            bins, table = self._table(angle_deg / self.sigma_a, self.proj_a)
+            a_emb = nn.functional.embedding(bins[..., 0], table)
+            for j in range(1, k):  # running max over the k triplets: no (N, N, k, dim) tensor
+                a_emb = torch.maximum(a_emb, nn.functional.embedding(bins[..., j], table))
+            emb = emb + a_emb
         return emb
 
 
