@@ -254,3 +254,15 @@ def test_terrain_mesh_covers_the_ground_without_holes():
     assert np.isfinite(hit).all()
     # The mesh follows the height field (ruts included) up to roughness and interpolation.
     assert np.percentile(np.abs(z - world.terrain.height(xy)), 95) < 0.25
+
+
+@pytest.mark.parametrize('overlap', [0.3, 1.0])
+def test_overlap_is_configurable(overlap):
+    from hotfloc_core.sim.writers import positive_pairs
+
+    p = get_preset('tiny')
+    p.trajectory.overlap = overlap
+    res = simulate(p, seed=8, num_sessions=2, num_submaps=10, aerial=False)
+    db, q = (s.T_map_body[:, :3, 3] for s in res.sessions)
+    frac = np.mean([len(x) > 0 for x in positive_pairs(q, db, 3.0)])
+    assert abs(frac - overlap) <= 0.15, (frac, overlap)

@@ -1,8 +1,9 @@
 """Tracks (forest trails, street grids) and per-session trajectories along them.
 
-The database session (index 0) drives forward over arclength [0, L]. Query sessions cover
-[(1 - overlap) L, (2 - overlap) L] of the same track (odd sessions in the opposite direction), with
-a slowly varying lateral offset, so a fraction ``overlap`` of their travel revisits the database.
+The database session (index 0) drives forward over arclength [0, L]. Query sessions are shifted
+by (1 - overlap) D along the same track, D the span of submap centres (odd sessions in the
+opposite direction), with a slowly varying lateral offset, so a fraction ``overlap`` of their
+submaps revisits the database.
 """
 
 from __future__ import annotations
@@ -111,7 +112,9 @@ def session_span(spec: TrajectorySpec, num_submaps: int, session: int) -> tuple[
     length = session_length_m(spec, num_submaps)
     if session == 0:
         return 0.0, length
-    start = (1.0 - spec.overlap) * length
+    # Shift so the spans of submap centres overlap by ``overlap`` of their length.
+    centres_span = max(num_submaps - 1, 0) * spec.submap_spacing_m
+    start = (1.0 - spec.overlap) * centres_span
     return start, start + length
 
 
