@@ -166,3 +166,15 @@ def test_featureless_input_returns_zero_inliers_with_huge_covariance():
     assert res.inlier_count == 0 and res.inlier_ratio == 0.0 and res.fitness == 0.0
     np.testing.assert_array_equal(res.T_cand_query, np.eye(4))
     assert np.linalg.eigvalsh(res.covariance).min() >= 1e5
+
+
+def test_diagnose_reports_high_match_quality_for_oracle_features_only():
+    head = _head()
+    q, c, T = oracle_pair(2)
+    good = head.diagnose(q, c, T, ideal=True)
+    assert good['patch_inlier_ratio'] > 0.2 and good['inlier_ratio'] > 0.5
+    assert good['rte_m'] < 0.1 and good['correspondences'] > 100
+    noisy = [LevelFeatures(lv.xyz, torch.randn_like(lv.feats), lv.parent, lv.batch) for lv in q]
+    bad = head.diagnose(noisy, c, T, ideal=True)
+    assert bad['inlier_ratio'] < 0.2
+    assert bad['patch_inlier_ratio'] < 0.5 * good['patch_inlier_ratio']

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -29,7 +30,12 @@ from hotfloc_core.config import RegistrationConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.geotransformer import GeometricTransformer
-from hotfloc_core.model.lgr import local_to_global, transform_points, weighted_kabsch
+from hotfloc_core.model.lgr import (
+    LGRResult,
+    local_to_global,
+    transform_points,
+    weighted_kabsch,
+)
 from hotfloc_core.model.registration_matching import coarse_matches, fine_correspondence_weights
 from hotfloc_core.model.registration_patches import Patches, build_patches, gather_padded
 from hotfloc_core.model.sinkhorn import LearnableSinkhorn, log_sinkhorn
@@ -41,6 +47,19 @@ __all__ = ['RegistrationHead', 'weighted_kabsch', 'local_to_global', 'log_sinkho
 
 # Covariance reported when registration found fewer than 3 inliers (metres^2 / rad^2).
 FAILED_COVARIANCE = 1e6
+
+
+@dataclass
+class Matching:
+    """Intermediate result of ``RegistrationHead.match``: the N_c superpoint pairs
+    (idx_q, idx_p (n,) int64), both clouds' patches and the LGR output (fine correspondences,
+    inliers, T_cand_query as ``lgr.T_dst_src``)."""
+
+    idx_q: torch.Tensor
+    idx_p: torch.Tensor
+    patches_q: Patches
+    patches_p: Patches
+    lgr: LGRResult
 
 
 def _decoder(in_dim: int, out_dim: int) -> nn.Module:
@@ -146,13 +165,9 @@ class RegistrationHead(nn.Module):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def register(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
-                 ideal: bool = False) -> RegistrationResult:
-        """Estimate T_cand_query for one pair (single clouds, batch index 0, any device).
-
-        Raises RegistrationError on degenerate input (too few octants). If no correspondence
-        survives, returns inlier_count 0, the identity and a huge covariance.
-        """
+    def match(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
+              ideal: bool = False) -> Matching:
+        """Coarse matches, patches and LGR for one pair (steps 1-7; see ``Matching``)."""
         self._check_levels(query_levels, 'query')
         self._check_levels(cand_levels, 'candidate')
         was_training = self.training
@@ -167,7 +182,11 @@ class RegistrationHead(nn.Module):
         fine_xyz_q = query_levels[self.fine_level].xyz
         fine_xyz_p = cand_levels[self.fine_level].xyz
         if idx_q.numel() == 0:
-            return self._failed(0)
+            empty = torch.zeros(0, pq.index.shape[1], pp.index.shape[1], device=fine_q.device)
+            lgr = local_to_global(torch.zeros(0, pq.index.shape[1], 3, device=fine_q.device),
+                                  torch.zeros(0, pp.index.shape[1], 3, device=fine_q.device),
+                                  empty, self.acceptance_radius_m)
+            return Matching(idx_q, idx_p, pq, pp, lgr)
         log_assign = self.patch_assignment(fine_q, fine_p, pq.index[idx_q], pq.mask[idx_q],
                                            pp.index[idx_p], pp.mask[idx_p])
         weights = fine_correspondence_weights(log_assign, pq.mask[idx_q], pp.mask[idx_p],
@@ -176,6 +195,18 @@ class RegistrationHead(nn.Module):
                               gather_padded(fine_xyz_p, pp.index[idx_p]), weights,
                               self.acceptance_radius_m, self.correspondence_threshold,
                               self.refinement_steps)
+        return Matching(idx_q, idx_p, pq, pp, lgr)
+
+    @torch.no_grad()
+    def register(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
+                 ideal: bool = False) -> RegistrationResult:
+        """Estimate T_cand_query for one pair (single clouds, batch index 0, any device).
+
+        Raises RegistrationError on degenerate input (too few octants), InputError on a wrong
+        level count or batched levels. If fewer than 3 inliers survive, returns inlier_count 0,
+        the identity and a 1e6 x I covariance.
+        """
+        lgr = self.match(query_levels, cand_levels, ideal).lgr
         n_corr, n_in = int(lgr.weights.numel()), int(lgr.inliers.sum())
         if n_in < 3:
             return self._failed(n_corr)
@@ -184,8 +215,40 @@ class RegistrationHead(nn.Module):
         cov = registration_covariance(lgr.src.cpu().numpy()[inl], lgr.dst.cpu().numpy()[inl], T)
         return RegistrationResult(T_cand_query=T, inlier_count=n_in, inlier_ratio=n_in / n_corr,
                                   correspondences=n_corr,
-                                  fitness=self._fitness(fine_xyz_q, fine_xyz_p, lgr.T_dst_src),
+                                  fitness=self._fitness(query_levels[self.fine_level].xyz,
+                                                        cand_levels[self.fine_level].xyz,
+                                                        lgr.T_dst_src),
                                   covariance=cov)
+
+    @torch.no_grad()
+    def diagnose(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
+                 T_cand_query_gt: np.ndarray, ideal: bool = False) -> dict[str, float]:
+        """Match quality against ground truth (the reference's PIR / IR metrics).
+
+        Returns {'patch_inlier_ratio': share of the N_c superpoint pairs whose patches overlap
+        (GT overlap > 0 at ``matching_radius_m``), 'inlier_ratio': share of fine correspondences
+        within ``acceptance_radius_m`` under the GT transform, 'correspondences': count,
+        'rte_m', 'rre_deg': errors of the estimate}.
+        """
+        from hotfloc_core.geometry import rre_deg, rte_m
+        from hotfloc_core.model.registration_losses import node_overlaps
+
+        m = self.match(query_levels, cand_levels, ideal)
+        T = torch.as_tensor(np.asarray(T_cand_query_gt), dtype=torch.float64,
+                            device=m.lgr.src.device)
+        fine_q = transform_points(T, query_levels[self.fine_level].xyz).float()
+        overlap = node_overlaps(fine_q, m.patches_q,
+                                transform_points(T, query_levels[-1].xyz).float(),
+                                cand_levels[self.fine_level].xyz, m.patches_p,
+                                cand_levels[-1].xyz, self.matching_radius_m)
+        pir = float((overlap[m.idx_q, m.idx_p] > 0).float().mean()) if m.idx_q.numel() else 0.0
+        res = ((transform_points(T, m.lgr.src) - m.lgr.dst) ** 2).sum(-1)
+        ir = float((res < self.acceptance_radius_m ** 2).double().mean()) if res.numel() else 0.0
+        T_est = m.lgr.T_dst_src.cpu().numpy()
+        T_gt = np.asarray(T_cand_query_gt, dtype=np.float64)
+        return {'patch_inlier_ratio': pir, 'inlier_ratio': ir,
+                'correspondences': float(res.numel()), 'rte_m': rte_m(T_est, T_gt),
+                'rre_deg': rre_deg(T_est, T_gt)}
 
     def _fitness(self, xyz_q: torch.Tensor, xyz_p: torch.Tensor, T: torch.Tensor) -> float:
         """Fraction of query fine octants with a candidate octant within tau_a after T."""
