@@ -13,6 +13,8 @@ Sinkhorn, LGR) on real level structure, not learned matching. With trained weigh
 (``weights/cpu-small.safetensors`` or ``--weights``) the learned path is reported too.
 Head ms = ``register`` alone (features precomputed, as in the paper's t_metloc); peers' ms
 include their FPFH / voxel features. CPU ms = process CPU time (robust on a shared machine).
+PIR = share of superpoint matches whose patches overlap, IR = share of fine correspondences
+within acceptance_radius_m under the ground truth (head rows only).
 
     pip download --no-deps --no-binary=:all: laspy==2.7.0 -d /tmp/laspy_sdist
     OMP_NUM_THREADS=1 .venv/bin/python bench/register.py --laspy /tmp/laspy_sdist --pairs 20
@@ -81,6 +83,8 @@ class Outcome:
     rre: list[float] = field(default_factory=list)
     ms: list[float] = field(default_factory=list)
     cpu_ms: list[float] = field(default_factory=list)
+    pir: list[float] = field(default_factory=list)
+    ir: list[float] = field(default_factory=list)
 
     def add(self, T_est: np.ndarray, T_gt: np.ndarray, clock: tuple[float, float]) -> None:
         """clock: (wall s, process CPU s) at the start of the call."""
@@ -94,7 +98,9 @@ class Outcome:
         return {'pairs': len(rte), 'success': float(np.mean((rte < rte_ok) & (rre < rre_ok))),
                 'rte_mean_m': float(rte.mean()), 'rte_median_m': float(np.median(rte)),
                 'rre_mean_deg': float(rre.mean()), 'rre_median_deg': float(np.median(rre)),
-                'ms_mean': float(np.mean(self.ms)), 'cpu_ms_mean': float(np.mean(self.cpu_ms))}
+                'ms_mean': float(np.mean(self.ms)), 'cpu_ms_mean': float(np.mean(self.cpu_ms)),
+                'pir': float(np.mean(self.pir)) if self.pir else None,
+                'ir': float(np.mean(self.ir)) if self.ir else None}
 
 
 # ---------------------------------------------------------------------------------- data
@@ -183,6 +189,12 @@ def _clock() -> tuple[float, float]:
     return time.perf_counter(), time.process_time()
 
 
+def _diagnose(row: Outcome, head, q, c, T_gt: np.ndarray, ideal: bool) -> None:
+    d = head.diagnose(q, c, T_gt, ideal=ideal)
+    row.pir.append(d['patch_inlier_ratio'])
+    row.ir.append(d['inlier_ratio'])
+
+
 def oracle_levels(levels: list[LevelFeatures], T_world_body: np.ndarray, lengths_m: list[float],
                   scale: float, dim: int = 64) -> list[LevelFeatures]:
     """Replace features by RFF of the octants' world positions (same seed in both clouds)."""
@@ -229,13 +241,16 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
             head.patch_mode = mode
             t = _clock()
             r = head.register(q_or, c_or, ideal=True)
-            results.setdefault(f'head oracle ({mode})', Outcome()).add(
-                r.T_cand_query, p.T_cand_query, t)
+            row = results.setdefault(f'head oracle ({mode})', Outcome())
+            row.add(r.T_cand_query, p.T_cand_query, t)
+            _diagnose(row, head, q_or, c_or, p.T_cand_query, ideal=True)
         head.patch_mode = patch_modes[0]
         if learned:
             t = _clock()
             r = head.register(q_lv, c_lv)
-            results.setdefault('head learned', Outcome()).add(r.T_cand_query, p.T_cand_query, t)
+            row = results.setdefault('head learned', Outcome())
+            row.add(r.T_cand_query, p.T_cand_query, t)
+            _diagnose(row, head, q_lv, c_lv, p.T_cand_query, ideal=False)
         if peers:
             t = _clock()
             T, _ = fpfh_ransac(q_pts, c_pts, voxel_m=fpfh_voxel)
@@ -248,17 +263,22 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
     return out
 
 
+def _fmt(x: float | None) -> str:
+    return '-' if x is None else f'{x:.2f}'
+
+
 def print_table(title: str, res: dict) -> None:
     print(f'\n### {title}\n')
     print('| method | pairs | success (2 m / 5 deg) | RTE mean / median m | '
-          'RRE mean / median deg | CPU ms | wall ms |')
-    print('|---|---|---|---|---|---|---|')
+          'RRE mean / median deg | CPU ms | wall ms | PIR | IR |')
+    print('|---|---|---|---|---|---|---|---|---|')
     for k, v in res.items():
         if k.startswith('_'):
             continue
         print(f"| {k} | {v['pairs']} | {v['success']:.2f} | {v['rte_mean_m']:.3f} / "
               f"{v['rte_median_m']:.3f} | {v['rre_mean_deg']:.2f} / {v['rre_median_deg']:.2f} | "
-              f"{v['cpu_ms_mean']:.0f} | {v['ms_mean']:.0f} |")
+              f"{v['cpu_ms_mean']:.0f} | {v['ms_mean']:.0f} | {_fmt(v['pir'])} | "
+              f"{_fmt(v['ir'])} |")
     if 'FPFH+RANSAC' in res:
         head_keys = [k for k in res if k.startswith('head')]
         for k in head_keys:
