@@ -226,6 +226,7 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
     from hotfloc_core.eval.peers.kiss_matcher import kiss_matcher
 
     head = net.registration
+    default_mode = head.patch_mode  # the learned path runs with the configured patch mode
     results: dict[str, Outcome] = {}
     encode_ms = []
     for p in tqdm(pairs, desc='pairs', leave=False):
@@ -244,11 +245,11 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
             row = results.setdefault(f'head oracle ({mode})', Outcome())
             row.add(r.T_cand_query, p.T_cand_query, t)
             _diagnose(row, head, q_or, c_or, p.T_cand_query, ideal=True)
-        head.patch_mode = patch_modes[0]
+        head.patch_mode = default_mode
         if learned:
             t = _clock()
             r = head.register(q_lv, c_lv)
-            row = results.setdefault('head learned', Outcome())
+            row = results.setdefault(f'head learned ({default_mode})', Outcome())
             row.add(r.T_cand_query, p.T_cand_query, t)
             _diagnose(row, head, q_lv, c_lv, p.T_cand_query, ideal=False)
         if peers:
