@@ -39,6 +39,7 @@ class LoadReport:
     duration_s: float
     rate_hz: float
     published: int
+    received: int  # submaps the node's subscription got (published - received = lost by DDS)
     processed: int  # submaps the node finished (diagnostics with their stamp)
     poses: int  # accepted poses received
     output_rate_hz: float  # processed per second
@@ -68,7 +69,8 @@ class LoadReport:
             f'latency publish->diagnostics ms: p50 {lr.get("p50", float("nan")):.0f}  '
             f'p95 {lr.get("p95", float("nan")):.0f}',
             f'dropped: {self.dropped_stale} stale (latest-only), {self.dropped_rate_limit} '
-            f'rate-limited; errors {self.errors}',
+            f'rate-limited, {self.published - self.received} lost in transport '
+            f'(best effort); errors {self.errors}',
             f'node RSS MB: start {self.rss_start_mb:.0f}  end {self.rss_end_mb:.0f}  max '
             f'{self.rss_max_mb:.0f}  growth {self.rss_growth_mb:+.1f}  slope '
             f'{self.rss_slope_mb_per_min:+.2f} MB/min; alive {self.node_alive}',
@@ -146,6 +148,7 @@ class Listener:
         self.report_at: dict[int, int] = {}
         self.counters: dict[str, str] = {}
         self.node_ok = False
+        self.node_error = ''  # heartbeat ERROR other than 'loading' (map / weights failed)
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.node.create_subscription(PoseWithCovarianceStamped, '/localiser/pose',
@@ -178,6 +181,8 @@ class Listener:
                 values = {kv.key: kv.value for kv in s.values}
                 if s.name.endswith('node'):
                     self.node_ok = self.node_ok or s.level == DiagnosticStatus.OK
+                    if s.level == DiagnosticStatus.ERROR and 'loading' not in s.message:
+                        self.node_error = s.message
                 elif values.get('stamp_ns'):
                     self.report_at.setdefault(int(values['stamp_ns']), now)
                 self.counters = values
@@ -220,9 +225,11 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
     listener = Listener(domain)
     ps = psutil.Process(proc.pid)
     try:
-        _wait(lambda: listener.node_ok or proc.poll() is not None, 300, 'map load')
-        if proc.poll() is not None:
-            raise SystemExit(f'node exited: {(tmp / "node.log").read_text()[-2000:]}')
+        _wait(lambda: listener.node_ok or listener.node_error or proc.poll() is not None, 300,
+              'map load')
+        if proc.poll() is not None or not listener.node_ok:
+            raise SystemExit(f'node did not load the map: {listener.node_error}\n'
+                             f'{(tmp / "node.log").read_text()[-2000:]}')
         _wait(lambda: listener.pub.get_subscription_count() > 0, 60, 'subscription')
         # Warm-up: one submap end to end (first inference allocates), then the baseline RSS.
         warm = time.time_ns()
@@ -272,7 +279,8 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
 
     return LoadReport(
         duration_s=elapsed, rate_hz=args.rate, published=len(published),
-        processed=len(rep_lat), poses=len(pose_lat), output_rate_hz=len(rep_lat) / elapsed,
+        received=delta('received'), processed=len(rep_lat), poses=len(pose_lat),
+        output_rate_hz=len(rep_lat) / elapsed,
         pose_rate_hz=len(pose_lat) / elapsed, latency_pose_ms=percentiles(pose_lat),
         latency_report_ms=percentiles(rep_lat), dropped_stale=delta('dropped_stale'),
         dropped_rate_limit=delta('dropped_rate_limit'), errors=delta('errors'),

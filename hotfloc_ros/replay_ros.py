@@ -65,6 +65,7 @@ class _Collector:
         self.poses: dict[int, np.ndarray] = {}
         self.reports: dict[int, dict[str, str]] = {}
         self.node_ok = False
+        self.node_error = ''  # heartbeat ERROR other than 'loading' (map / weights failed)
         pose_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
         node.create_subscription(PoseWithCovarianceStamped, f'/{node_name}/pose', self._on_pose,
@@ -87,6 +88,8 @@ class _Collector:
                 values = {kv.key: kv.value for kv in s.values}
                 if s.name.endswith('node'):
                     self.node_ok = self.node_ok or s.level == DiagnosticStatus.OK
+                    if s.level == DiagnosticStatus.ERROR and 'loading' not in s.message:
+                        self.node_error = s.message
                 elif values.get('stamp_ns'):
                     values['_level'] = str(int.from_bytes(s.level, 'little'))
                     self.reports[int(values['stamp_ns'])] = values
@@ -152,9 +155,12 @@ def replay_via_ros(queries: str | Path, map_path: str | Path, weights: str | Pat
             topic = cfg.node.cloud_topic
             cloud_pub = node.create_publisher(PointCloud2, '/' + topic.lstrip('/'), reliable)
             clock_pub = node.create_publisher(Clock, '/clock', 10)
-            if not col.wait(lambda: col.node_ok or proc.poll() is not None, timeout_s):
+            if not col.wait(lambda: col.node_ok or col.node_error or proc.poll() is not None,
+                            timeout_s):
                 raise HotflocError(f'localiser node did not load the map in {timeout_s} s; '
                                    f'log: {_tail(Path(tmp) / "node.log")}')
+            if col.node_error and not col.node_ok:
+                raise HotflocError(f'localiser node: {col.node_error}')
             if proc.poll() is not None:
                 raise HotflocError(f'localiser node exited ({proc.returncode}): '
                                    f'{_tail(Path(tmp) / "node.log")}')
