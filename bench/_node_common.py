@@ -55,6 +55,8 @@ class LoadReport:
     rss_growth_mb: float
     rss_slope_mb_per_min: float
     node_alive: bool
+    stage_ms_p50: dict[str, float] = field(default_factory=dict)  # from the diagnostics
+    load_avg_1min: float = field(default_factory=lambda: os.getloadavg()[0])
     cpu_count: int = field(default_factory=lambda: os.cpu_count() or 0)
 
     def text(self) -> str:
@@ -71,6 +73,9 @@ class LoadReport:
             f'dropped: {self.dropped_stale} stale (latest-only), {self.dropped_rate_limit} '
             f'rate-limited, {self.published - self.received} lost in transport '
             f'(best effort); errors {self.errors}',
+            'node stage ms p50: ' + '  '.join(f'{k} {v:.0f}' for k, v in
+                                             self.stage_ms_p50.items()),
+            f'1-min load average at the end: {self.load_avg_1min:.1f}',
             f'node RSS MB: start {self.rss_start_mb:.0f}  end {self.rss_end_mb:.0f}  max '
             f'{self.rss_max_mb:.0f}  growth {self.rss_growth_mb:+.1f}  slope '
             f'{self.rss_slope_mb_per_min:+.2f} MB/min; alive {self.node_alive}',
@@ -147,6 +152,7 @@ class Listener:
         self.pose_at: dict[int, int] = {}
         self.report_at: dict[int, int] = {}
         self.counters: dict[str, str] = {}
+        self.stage_ms: dict[str, list[float]] = {}
         self.node_ok = False
         self.node_error = ''  # heartbeat ERROR other than 'loading' (map / weights failed)
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -185,6 +191,9 @@ class Listener:
                         self.node_error = s.message
                 elif values.get('stamp_ns'):
                     self.report_at.setdefault(int(values['stamp_ns']), now)
+                    for key, value in values.items():
+                        if key.endswith('_ms'):
+                            self.stage_ms.setdefault(key[:-3], []).append(float(value))
                 self.counters = values
 
     def close(self) -> None:
@@ -266,6 +275,7 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
                         if s in listener.pose_at]
             rep_lat = [(listener.report_at[s] - s) / 1e6 for s in published
                        if s in listener.report_at]
+            stages = {k: float(np.median(v)) for k, v in listener.stage_ms.items()}
     finally:
         listener.close()
         _stop(proc)
@@ -285,7 +295,8 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
         latency_report_ms=percentiles(rep_lat), dropped_stale=delta('dropped_stale'),
         dropped_rate_limit=delta('dropped_rate_limit'), errors=delta('errors'),
         rss_start_mb=float(m[0]), rss_end_mb=float(m[-1]), rss_max_mb=float(m.max()),
-        rss_growth_mb=float(m[-1] - m[0]), rss_slope_mb_per_min=slope, node_alive=alive)
+        rss_growth_mb=float(m[-1] - m[0]), rss_slope_mb_per_min=slope, node_alive=alive,
+        stage_ms_p50=stages)
 
 
 def _p50_report(listener: Listener, published: list[int]) -> float:
