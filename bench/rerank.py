@@ -103,7 +103,7 @@ def ablation(steps: int, seeds: int, nuisance: float, lr: float) -> None:
         for seed in range(seeds):
             torch.manual_seed(seed)
             msgv = MSGV([16, 16, 16], lam, [2.0, 2.0, 2.0], feat_dim=16,
-                        soft_matching=soft, temperature=0.1)
+                        soft_matching=soft)
             opt = torch.optim.Adam(msgv.parameters(), lr=lr)
             gen = torch.Generator().manual_seed(100 + seed)
             target = torch.tensor([1.0, 0.0])
@@ -172,8 +172,8 @@ def main() -> None:
     for kind, cap, lam, soft in tqdm(runs, desc='configs', leave=False):
         if kind == 'msgv':
             msgv = MSGV(dims, lam, cfg.model.msgv.sigma_d_m[:len(lam)] or [5.0] * len(lam),
-                        cfg.model.msgv.feat_dim, cfg.model.msgv.power_iterations, cap, soft,
-                        cfg.model.msgv.temperature).eval()
+                        cfg.model.msgv.feat_dim, cfg.model.msgv.power_iterations, cap,
+                        soft).eval()
             med, best, cpu = time_reranker(MSGVReranker(msgv), query, cands, args.repeats)
             label = f'msgv cap={cap} lambda={lam} {"soft" if soft else "hard"}'
         else:

@@ -33,7 +33,6 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     power_iterations: 5  # range [1, 100]
     max_points_per_level: 512  # points, range [16, 100000]
     soft_matching: true
-    temperature: 0.1  # range [0.0001, 10.0]
     use_spectral_score: true
     output_mlp_ratio: 0.5  # range [0.05, 4.0]
     candidate_chunk: 4  # candidates, range [1, 1000]

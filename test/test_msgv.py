@@ -26,7 +26,7 @@ SIGMAS = [2.0, 2.0, 2.0]
 def small_msgv(soft: bool, seed: int = 0, cap: int = 1024, chunk: int = 4) -> MSGV:
     torch.manual_seed(seed)
     return MSGV(list(FEAT_DIMS), LAMBDAS, SIGMAS, feat_dim=16, max_points_per_level=cap,
-                soft_matching=soft, temperature=0.1, candidate_chunk=chunk)
+                soft_matching=soft, candidate_chunk=chunk)
 
 
 def scene(seed: int, n_neg: int = 3):
@@ -39,7 +39,7 @@ def scene(seed: int, n_neg: int = 3):
 
 @pytest.mark.parametrize('soft', [False, True])
 def test_fixed_identity_ranks_consistent_candidate_first(soft):
-    msgv = MSGV.fixed_identity(LAMBDAS, SIGMAS, soft_matching=soft, temperature=0.05)
+    msgv = MSGV.fixed_identity(LAMBDAS, SIGMAS, soft_matching=soft)
     for seed in range(3):
         _, query, pos, negs = scene(seed)
         beta = msgv(query, negs[:1] + [pos] + negs[1:])

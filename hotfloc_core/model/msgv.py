@@ -6,14 +6,14 @@ matches form correspondences whose pairwise length consistency (sigma_d) gives a
 leading eigenvector (power iteration), sorted and min-max normalised, plus the spectral score
 v^T M v / n of every level feed an MLP that outputs the fitness beta in [0, 1].
 
-Beyond the reference (where only the output MLP learns), ``soft_matching`` makes the matching
-differentiable: (1) each correspondence carries a feature-similarity confidence
-c_i = (1 + cos_i) / 2 in [0, 1] that scales M (m_ij * c_i * c_j), and (2) the candidate side of a
-correspondence is the hard best match in the forward pass with the gradient of the
-softmax(similarity / T)-weighted mean of the candidate centroids (straight-through; a fully soft
-position blurs towards the cloud centre while features are still ambiguous, which destroyed the
-consistency signal in our tests). BCE on beta then trains the feature MLPs (and the backbone).
-With ``soft_matching=False`` matching is argmax / top-k with c_i = 1, as in the reference.
+Beyond the reference (where only the output MLP learns), ``soft_matching`` makes the score
+differentiable in the features: each correspondence carries its feature similarity
+c_i = (1 + cos_i) / 2 in [0, 1], which scales the consistency matrix (m_ij * c_i * c_j), so BCE
+on beta trains the per-level feature MLPs (and the backbone) to make geometrically consistent
+matches similar and inconsistent ones dissimilar. Positions stay those of the hard best match:
+a straight-through softmax-weighted position was tried and made training worse
+(docs/performance.md, re-ranking ablation). With ``soft_matching=False`` c_i = 1, as in the
+reference.
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ class MSGV(nn.Module):
     def __init__(self, level_dims: list[int], num_correspondences: list[int],
                  sigma_d_m: list[float], feat_dim: int = 64, power_iterations: int = 5,
                  max_points_per_level: int = 1024, soft_matching: bool = True,
-                 temperature: float = 0.1, use_spectral_score: bool = True,
+                 use_spectral_score: bool = True,
                  output_mlp_ratio: float = 0.5, candidate_chunk: int = 4):
         super().__init__()
         if len(sigma_d_m) != len(num_correspondences):
@@ -119,7 +119,6 @@ class MSGV(nn.Module):
         self.power_iterations = int(power_iterations)
         self.max_points_per_level = int(max_points_per_level)
         self.soft_matching = bool(soft_matching)
-        self.temperature = float(temperature)
         self.use_spectral_score = bool(use_spectral_score)
         self.candidate_chunk = max(1, int(candidate_chunk))
         self.feature_mlps = nn.ModuleList(
@@ -133,13 +132,13 @@ class MSGV(nn.Module):
     def from_config(cls, cfg: MSGVConfig, level_dims: list[int]) -> MSGV:
         return cls(level_dims, cfg.num_correspondences, cfg.sigma_d_m, cfg.feat_dim,
                    cfg.power_iterations, cfg.max_points_per_level, cfg.soft_matching,
-                   cfg.temperature, cfg.use_spectral_score, cfg.output_mlp_ratio,
+                   cfg.use_spectral_score, cfg.output_mlp_ratio,
                    cfg.candidate_chunk)
 
     @classmethod
     def fixed_identity(cls, num_correspondences: list[int], sigma_d_m: list[float],
                        power_iterations: int = 5, max_points_per_level: int = 1024,
-                       soft_matching: bool = False, temperature: float = 0.1) -> MSGV:
+                       soft_matching: bool = False) -> MSGV:
         """MSGV with identity feature projections and the monotone mean-spectral-score head.
 
         No learned parameters: beta = mean over levels of v^T M v / n (multi-scale SGV). Any
@@ -147,7 +146,7 @@ class MSGV(nn.Module):
         """
         levels = len(num_correspondences)
         msgv = cls([1] * levels, num_correspondences, sigma_d_m, 1, power_iterations,
-                   max_points_per_level, soft_matching, temperature, True, 0.5)
+                   max_points_per_level, soft_matching, True, 0.5)
         msgv.feature_mlps = nn.ModuleList(nn.Identity() for _ in range(levels))
         msgv.head = MeanSpectralScoreHead(levels)
         return msgv
@@ -211,9 +210,8 @@ class MSGV(nn.Module):
         """Top-lam correspondences of one candidate, padded to lam.
 
         Returns corr_q (lam, 3) query-frame metres, corr_p (lam, 3) candidate-frame metres of
-        the best match (soft: its gradient is that of the similarity-weighted mean of the
-        candidate centroids), conf (lam,) feature confidence (1 + cos) / 2 in [0, 1] (ones when
-        hard) and valid (lam,) bool.
+        the best match, conf (lam,) feature confidence (1 + cos) / 2 in [0, 1] (ones when hard)
+        and valid (lam,) bool.
         """
         n_corr = min(lam, len(q_xyz)) if len(p_xyz) else 0
         valid = torch.arange(lam, device=q_xyz.device) < n_corr
@@ -225,16 +223,10 @@ class MSGV(nn.Module):
         best_sim, best_j = sim.max(dim=1)                                    # (Nq,)
         sel = best_sim.topk(n_corr).indices                                  # (n,)
         corr_q = q_xyz[sel]
-        corr_p = p_xyz[best_j[sel]]                                          # (n, 3) hard
-        if not self.soft_matching:
-            return self._pad(corr_q, corr_p, q_xyz.new_ones(n_corr), valid, lam)
-        conf = 0.5 * (best_sim[sel] + 1.0)                                   # (n,) in [0, 1]
-        if torch.is_grad_enabled() and sim.requires_grad:
-            # Straight-through: the forward keeps the hard match, the backward follows the
-            # softmax(sim / T)-weighted mean of the candidate centroids.
-            w = torch.softmax(sim[sel] / self.temperature, dim=1)            # (n, Np)
-            soft_p = w @ p_xyz
-            corr_p = corr_p + (soft_p - soft_p.detach())
+        corr_p = p_xyz[best_j[sel]]                                          # (n, 3)
+        # Soft matching: the match's similarity (1 + cos) / 2 in [0, 1] weights M; it carries
+        # the gradient to the feature MLPs (positions stay hard, see the module docstring).
+        conf = 0.5 * (best_sim[sel] + 1.0) if self.soft_matching else q_xyz.new_ones(n_corr)
         return self._pad(corr_q, corr_p, conf, valid, lam)
 
     @staticmethod
