@@ -48,6 +48,11 @@ def _session(sim: Path, k: int) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
+
+    # Spinning OpenMP threads slow 2-thread torch ~10x on a shared machine (docs/performance.md);
+    # must be set before torch loads libgomp.
+    os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
     import json
 
     from hotfloc_core.model.network import default_weights_path, read_metadata

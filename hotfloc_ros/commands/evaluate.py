@@ -76,6 +76,11 @@ def manifest_sources(database) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
+
+    # Spinning OpenMP threads slow 2-thread torch ~10x on a shared machine (docs/performance.md);
+    # must be set before torch loads libgomp.
+    os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
     from hotfloc_core import __version__
     from hotfloc_core.config import load_config
     from hotfloc_core.config_base import to_dict
