@@ -8,7 +8,8 @@ and 60k-point submaps, the parameter count and the peak resident memory, plus th
         [--config config/model_paper.yaml] [--weights W] [--train-batch 4] [--sim]
         [--omp-wait passive|active]
 
-``--omp-wait`` sets OMP_WAIT_POLICY before torch starts: on a machine shared with other busy
+``--omp-wait`` sets OMP_WAIT_POLICY before torch starts (run the script directly, not through
+``hotfloc bench``, where torch is already loaded): on a machine shared with other busy
 processes, ``passive`` stops idle OpenMP threads from spinning (2 threads are otherwise many
 times slower than 1 under load).
 """
@@ -31,7 +32,7 @@ if __name__ == '__main__' and '--omp-wait' in sys.argv:  # must precede the firs
     os.environ['OMP_WAIT_POLICY'] = sys.argv[sys.argv.index('--omp-wait') + 1].upper()
 
 import torch  # noqa: E402
-from forest_cloud import forest_submap  # noqa: E402
+from _forest_cloud import forest_submap  # noqa: E402
 
 from hotfloc_core.config import load_config  # noqa: E402
 from hotfloc_core.model.network import HOTFLoc, load_network  # noqa: E402
