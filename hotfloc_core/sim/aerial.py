@@ -39,8 +39,8 @@ def tile_centres(world: World, spacing: float, max_track_distance: float) -> np.
     return c[d <= max_track_distance]
 
 
-def simulate_aerial(world: World, session: int = 0, stamp_ns: int = 0, scene=None
-                    ) -> AerialData:
+def simulate_aerial(world: World, session: int = 0, stamp_ns: int = 0, scene=None,
+                    progress: bool = False) -> AerialData:
     """ALS tiles of the world as it is in ``session`` (default: the database session);
     ``scene``: that session's prebuilt RaycastingScene to reuse."""
     spec = world.preset.aerial
@@ -49,7 +49,11 @@ def simulate_aerial(world: World, session: int = 0, stamp_ns: int = 0, scene=Non
     centres = tile_centres(world, spec.tile_spacing_m, spec.tile_spacing_m * 0.75)
     z = world.terrain.height(centres) if len(centres) else np.zeros(0)
     tiles, poses = [], []
-    for k, (c, zz) in enumerate(zip(centres, z)):
+    items = enumerate(zip(centres, z))
+    if progress:
+        from tqdm import tqdm
+        items = tqdm(items, total=len(centres), desc='aerial', unit='tile', leave=False)
+    for k, (c, zz) in items:
         rng = np.random.default_rng([world.seed, 5000, k])
         pts = aerial_tile(scene, spec, c, float(zz), rng)
         T = make_transform(np.eye(3), [c[0], c[1], zz])

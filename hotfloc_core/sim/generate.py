@@ -67,6 +67,7 @@ def simulate(preset: str | SimPreset = 'tiny', seed: int = 0, num_sessions: int 
     air = None
     for k in range(num_sessions):
         t1 = time.perf_counter()
+        log.info('%s seed %d: meshing session %02d (%d trees)', p.name, seed, k, len(world.trees))
         scene = session_scene(world, k)
         timings[f'mesh_{k:02d}'] = time.perf_counter() - t1
         sessions.append(simulate_session(world, k, n, progress=progress, scene=scene))
@@ -74,7 +75,8 @@ def simulate(preset: str | SimPreset = 'tiny', seed: int = 0, num_sessions: int 
         if k == 0 and aerial:
             # ALS of the database-session world (flown a month before it), same scene.
             t1 = time.perf_counter()
-            air = simulate_aerial(world, 0, EPOCH_NS - 30 * 86_400 * 10 ** 9, scene=scene[0])
+            air = simulate_aerial(world, 0, EPOCH_NS - 30 * 86_400 * 10 ** 9, scene=scene[0],
+                                  progress=progress)
             timings['aerial'] = time.perf_counter() - t1
         del scene
     timings['total'] = time.perf_counter() - t0

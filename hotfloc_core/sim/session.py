@@ -120,7 +120,7 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
         pts = pts[np.linalg.norm(pts, axis=1) <= spec.crop_radius_m]
         submaps.append(voxelise(pts, spec.voxel_m))
     seconds = time.perf_counter() - t0
-    log.info('session %02d: %d submaps, %d triangles, mesh %.1f s, total %.1f s', session,
-             num_submaps, num_triangles, t_mesh, seconds)
+    log.info('session %02d: %d submaps, %d triangles, %.1f s (meshing %.1f s of it)', session,
+             num_submaps, num_triangles, seconds, t_mesh)
     return SessionData(f'session_{session:02d}', session, submaps, traj.T_map_body[centre_idx],
                        traj.stamps_ns[centre_idx], traj, odom, num_triangles, seconds)
