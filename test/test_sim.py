@@ -192,6 +192,20 @@ def test_sessions_change_the_world():
     assert 0.15 < changed < 0.45
     assert len(s1.trees) >= len(s0.trees)  # saplings
     assert not np.array_equal(s0.shrubs, s1.shrubs)  # undergrowth replaced
+    growth = [b.crown_scale / a.crown_scale for a, b in zip(s0.trees, s1.trees)]
+    assert np.std(growth) > 0.02  # crowns grew or shrank
+
+
+def test_parked_cars_move_between_sessions():
+    from hotfloc_core.sim.generate import make_world
+    from hotfloc_core.sim.world import session_layout
+
+    world = make_world(get_preset('urban'), 1, 20, 2)
+    assert len(world.buildings) > 3 and len(world.poles) > 3 and len(world.car_slots) > 6
+    c0, c1 = session_layout(world, 0).cars, session_layout(world, 1).cars
+    assert len(c0) > 2 and len(c1) > 2
+    same = {tuple(np.round(r[:2], 3)) for r in c0} & {tuple(np.round(r[:2], 3)) for r in c1}
+    assert len(same) < 0.8 * min(len(c0), len(c1))
 
 
 def test_mixed_presets_vary_by_seed():
