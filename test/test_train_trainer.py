@@ -100,3 +100,27 @@ def test_tiny_two_stage_run_writes_everything(runs, tmp_path):
     net = load_network(tr.best_export())          # checks the stored fingerprint
     desc = net.encode([torch.from_numpy(tr.train_data.points[0])]).global_desc
     assert torch.allclose(desc.norm(dim=1), torch.ones(1), atol=1e-4)
+
+
+def test_partial_checkpoint_load_keeps_matching_tensors(tmp_path):
+    from hotfloc_core.config import ModelConfig
+    from hotfloc_core.errors import ModelError
+    from hotfloc_core.model.network import HOTFLoc
+    from hotfloc_core.train.checkpoint import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    a = HOTFLoc.from_config(ModelConfig())
+    opt = torch.optim.Adam(a.parameters())
+    save_checkpoint(tmp_path / 'a.safetensors', a, opt, {'stage': 1}, np.random.default_rng(0))
+    other = ModelConfig()
+    other.msgv.feat_dim = other.msgv.feat_dim * 2          # the MSGV head changed shape
+    torch.manual_seed(1)
+    b = HOTFLoc.from_config(other)
+    with pytest.raises(ModelError):
+        load_checkpoint(tmp_path / 'a.safetensors', b)
+    before = {k: v.clone() for k, v in b.state_dict().items()}
+    load_checkpoint(tmp_path / 'a.safetensors', b, strict=False)
+    sa, sb = a.state_dict(), b.state_dict()
+    changed = [k for k in sb if sa[k].shape != sb[k].shape]
+    assert changed and all(torch.equal(sb[k], before[k]) for k in changed)
+    assert all(torch.equal(sa[k], sb[k]) for k in sb if k.startswith('backbone.'))

@@ -9,6 +9,7 @@ Writes are atomic (temporary file + rename).
 from __future__ import annotations
 
 import json
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,8 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from hotfloc_core.errors import ModelError
+
+log = logging.getLogger(__name__)
 
 FORMAT = 'hotfloc-train-checkpoint-v1'
 
@@ -67,8 +70,12 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, optimizer: torch.o
 
 
 def load_checkpoint(path: str | Path, model: torch.nn.Module,
-                    device: str | torch.device = 'cpu') -> Checkpoint:
-    """Load model weights in place (strict) and return the rest of the checkpoint."""
+                    device: str | torch.device = 'cpu', strict: bool = True) -> Checkpoint:
+    """Load model weights in place and return the rest of the checkpoint.
+
+    ``strict=False`` loads only the tensors whose name and shape match (e.g. after a head's
+    architecture changed) and keeps the model's own values for the rest.
+    """
     path = Path(path)
     if not path.is_file():
         raise ModelError(f'{path}: checkpoint not found')
@@ -84,7 +91,16 @@ def load_checkpoint(path: str | Path, model: torch.nn.Module,
     if meta.get('format') != FORMAT:
         raise ModelError(f'{path}: unknown checkpoint format {meta.get("format")!r}')
     model_state = {k[len('model.'):]: v for k, v in tensors.items() if k.startswith('model.')}
-    missing = set(model.state_dict()) ^ set(model_state)
+    if not strict:
+        own = model.state_dict()
+        usable = {k: v for k, v in model_state.items() if k in own and own[k].shape == v.shape}
+        log.warning('%s: partial load, %d of %d model tensors taken', path, len(usable),
+                    len(own))
+        own.update(usable)
+        model_state = own
+    own = model.state_dict()
+    missing = (set(own) ^ set(model_state)) | {
+        k for k, v in model_state.items() if k in own and own[k].shape != v.shape}
     if missing:
         raise ModelError(f'{path}: checkpoint does not match the model ({len(missing)} tensors '
                          f'differ, e.g. {sorted(missing)[:3]})')

@@ -133,8 +133,9 @@ class Trainer:
 
     def start_from(self, path: str | Path, stage: int = 2) -> None:
         """Fine-tune: take the model weights of a training checkpoint (RNG, optimiser and
-        progress start fresh) and begin at ``stage`` (the paper's stage 2 from stage 1)."""
-        load_checkpoint(path, self.net, self.device)
+        progress start fresh) and begin at ``stage`` (the paper's stage 2 from stage 1).
+        Tensors whose name or shape no longer match the model keep their initialisation."""
+        load_checkpoint(path, self.net, self.device, strict=False)
         self.progress = Progress(stage=stage)
         self.optimizer = self._make_optimizer()
         self.sampler = self._make_sampler()
