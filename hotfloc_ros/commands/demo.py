@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
     import json
 
-    from hotfloc_core.model.network import default_weights_path, read_metadata
+    from hotfloc_core.model.network import default_weights_path, load_network
 
     out = Path(args.out)
     weights = Path(args.weights) if args.weights else default_weights_path()
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise ModelError(f'no trained weights at {weights}: the demo needs the shipped weights '
                          '(weights/cpu-small.safetensors, see weights/MODEL_CARD.md) or '
                          '--weights FILE; it will not run with untrained ones')
-    read_metadata(weights)  # corrupt files fail here, before minutes of simulation
+    load_network(weights)  # corrupt or mismatched weights fail here, before any simulation
     t0 = time.perf_counter()
     sim = out / 'sim'
     stamp = {'preset': args.preset, 'seed': args.seed, 'submaps': args.submaps,
