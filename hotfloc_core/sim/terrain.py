@@ -51,6 +51,11 @@ class Track:
 RIBBON_HALF_WIDTH_M = 3.0
 
 
+def track_distance(tracks: list[Track], xy: np.ndarray) -> np.ndarray:
+    """Distance (N,) from each xy (N, 2) to the nearest sample of any track, metres."""
+    return np.min(np.stack([tr.tree.query(xy)[0] for tr in tracks]), axis=0)
+
+
 class Terrain:
     def __init__(self, spec: WorldSpec, tracks: list[Track], rng: np.random.Generator) -> None:
         self.spec = spec
@@ -104,7 +109,7 @@ class Terrain:
         ii, jj = np.meshgrid(np.arange(len(ys) - 1), np.arange(nx - 1), indexing='ij')
         a = (ii * nx + jj).ravel()
         centres = xy[a] + res / 2
-        dist = np.min(np.stack([tr.tree.query(centres)[0] for tr in self.tracks]), axis=0)
+        dist = track_distance(self.tracks, centres)
         ribbon = bool(self.spec.rut_depth_m > 0)
         half = RIBBON_HALF_WIDTH_M
         keep = dist < keep_within_m

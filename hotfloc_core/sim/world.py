@@ -17,7 +17,7 @@ import numpy as np
 
 from hotfloc_core.sim.meshes import Primitives, merge
 from hotfloc_core.sim.presets import SimPreset
-from hotfloc_core.sim.terrain import Terrain, Track
+from hotfloc_core.sim.terrain import Terrain, Track, track_distance
 from hotfloc_core.sim.trees import (
     TreeSpec,
     add_log,
@@ -26,6 +26,7 @@ from hotfloc_core.sim.trees import (
     add_tree,
     mtree_library,
 )
+from hotfloc_core.sim.urban import urban_layout, urban_meshes
 
 log = logging.getLogger(__name__)
 
@@ -58,10 +59,6 @@ class Layout:
     shrubs: np.ndarray          # (M, 3) x, y, height
     cars: np.ndarray            # (M, 4) x, y, yaw, seed
     seed: int
-
-
-def _track_distance(tracks: list[Track], xy: np.ndarray) -> np.ndarray:
-    return np.min(np.stack([tr.tree.query(xy)[0] for tr in tracks]), axis=0)
 
 
 def world_bounds(tracks: list[Track], margin: float) -> np.ndarray:
@@ -133,90 +130,24 @@ def build_world(preset: SimPreset, seed: int, tracks: list[Track], terrain: Terr
     bounds = world_bounds(tracks, w.margin_m)
     world = World(preset, seed, tracks, terrain, bounds)
     if w.kind == 'urban':
-        _urban_layout(world, rng)
+        trees_xy = urban_layout(world, rng)
+        if len(trees_xy):
+            world.trees += _make_trees(rng, preset, trees_xy, terrain)
     xy = _tree_positions(rng, preset, bounds) if w.tree_density_per_ha > 0 or \
         w.layout == 'rows' else np.zeros((0, 2))
     if len(xy):
-        d = _track_distance(tracks, xy)
+        d = track_distance(tracks, xy)
         xy = xy[(d > w.corridor_clearance_m) & (d < w.margin_m)]
         world.trees += _make_trees(rng, preset, xy, terrain)
     area = _area_ha(bounds)
     for name, density in (('logs', w.logs_per_ha), ('rocks', w.rocks_per_ha)):
         pts = _uniform(rng, rng.poisson(density * area), bounds)
-        d = _track_distance(tracks, pts) if len(pts) else np.zeros(0)
+        d = track_distance(tracks, pts) if len(pts) else np.zeros(0)
         pts = pts[(d > 1.6) & (d < w.margin_m)]
         setattr(world, name, np.column_stack([pts, rng.integers(1 << 31, size=len(pts))]))
     log.debug('world: %d trees, %d logs, %d rocks, %d buildings', len(world.trees),
               len(world.logs), len(world.rocks), len(world.buildings))
     return world
-
-
-def _urban_layout(world: World, rng: np.random.Generator) -> None:
-    """Buildings, poles, parking slots and street trees along the street tracks."""
-    w = world.preset.world
-    clear = w.corridor_clearance_m
-    buildings, poles, slots, trees_xy = [], [], [], []
-    for ti, tr in enumerate(world.tracks):
-        L = tr.length
-        main = ti == 0
-
-        def along(per_km, offset, jitter=0.0, tr=tr, L=L):
-            if per_km <= 0:
-                return np.zeros((0, 2)), np.zeros(0)
-            s = np.arange(rng.uniform(0, 1000 / per_km), L, 1000 / per_km)
-            s = s + rng.uniform(-jitter, jitter, size=len(s))
-            side = np.where(np.arange(len(s)) % 2 == 0, 1.0, -1.0)
-            xy, t = tr.at(s)
-            n = np.column_stack([-t[:, 1], t[:, 0]])
-            return xy + (side * offset)[:, None] * n, np.arctan2(t[:, 1], t[:, 0])
-
-        for side in (1.0, -1.0):
-            s = 0.0
-            while s < L and w.buildings_per_km > 0:
-                width = rng.uniform(8.0, 25.0)
-                depth = rng.uniform(8.0, 20.0)
-                setback = clear + rng.uniform(2.0, 6.0)
-                xy, t = tr.at(np.array([s + width / 2]))
-                n = np.array([-t[0, 1], t[0, 0]])
-                c = xy[0] + side * (setback + depth / 2) * n
-                yaw = np.arctan2(t[0, 1], t[0, 0])
-                if rng.uniform() < min(1.0, w.buildings_per_km / 50):
-                    buildings.append([c[0], c[1], width, depth, rng.uniform(4.0, 24.0), yaw,
-                                      rng.integers(1 << 31)])
-                s += width + rng.uniform(1.0, 8.0)
-        if not main:
-            continue
-        pxy, pyaw = along(w.poles_per_km, clear - 0.5, 3.0)
-        poles += [[x, y, a] for (x, y), a in zip(pxy, pyaw)]
-        cxy, cyaw = along(w.cars_per_km * 2, clear - 1.8, 1.0)
-        slots += [[x, y, a] for (x, y), a in zip(cxy, cyaw)]
-        txy, _ = along(w.street_trees_per_km, clear - 0.2, 4.0)
-        trees_xy += list(txy)
-    b = np.array(buildings).reshape(-1, 7)
-    if len(b):
-        # Drop buildings that reach into any street (corners and centre checked).
-        keep = []
-        for row in b:
-            c, s = np.cos(row[5]), np.sin(row[5])
-            R = np.array([[c, -s], [s, c]])
-            corners = np.array([[sx, sy] for sx in (-0.5, 0, 0.5) for sy in (-0.5, 0, 0.5)])
-            pts = (corners * row[2:4]) @ R.T + row[:2]
-            keep.append(_track_distance(world.tracks, pts).min() > clear + 1.0)
-        b = b[np.array(keep)]
-        # Drop overlapping buildings (greedy, by centre distance).
-        kept = []
-        for row in b:
-            if all(np.hypot(*(row[:2] - k[:2])) > 0.5 * (max(row[2:4]) + max(k[2:4]))
-                   for k in kept):
-                kept.append(row)
-        b = np.array(kept).reshape(-1, 7)
-    world.buildings = b
-    world.poles = np.array(poles).reshape(-1, 3)
-    world.car_slots = np.array(slots).reshape(-1, 3)
-    if trees_xy:
-        xy = np.array(trees_xy)
-        xy = xy[_track_distance(world.tracks, xy) > clear - 1.0]
-        world.trees += _make_trees(rng, world.preset, xy, world.terrain)
 
 
 SEASONS = ('summer', 'autumn', 'winter', 'spring')
@@ -251,7 +182,7 @@ def session_layout(world: World, session: int) -> Layout:
                 t.foliage_keep = c.shed_keep
         xy = _uniform(rng, rng.poisson(c.saplings_per_ha * area), world.bounds)
         if len(xy):
-            d = _track_distance(world.tracks, xy)
+            d = track_distance(world.tracks, xy)
             xy = xy[(d > w.corridor_clearance_m) & (d < w.margin_m)]
             trees += _make_trees(rng, world.preset, xy, world.terrain, height_range=(1.2, 4.5))
     season = session_season(world, session)
@@ -263,7 +194,7 @@ def session_layout(world: World, session: int) -> Layout:
     shrub_density = w.undergrowth_per_ha * (0.6 if season == 'winter' else 1.0)
     shrubs = _uniform(rng, rng.poisson(shrub_density * area), world.bounds)
     if len(shrubs):
-        d = _track_distance(world.tracks, shrubs)
+        d = track_distance(world.tracks, shrubs)
         shrubs = shrubs[(d > 1.2) & (d < w.margin_m)]
     lo, hi = w.shrub_height_m
     shrubs = np.column_stack([shrubs, lo + (hi - lo) * rng.uniform(0, 1, len(shrubs)) ** 1.5])
@@ -305,7 +236,7 @@ def session_mesh(world: World, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
         n = rng.poisson(w.grass_per_m2 * (0.5 if season == 'winter' else 1.0)
                         * (b[2] - b[0]) * (b[3] - b[1]))
         xy = _uniform(rng, n, b)
-        d = _track_distance(world.tracks, xy) if len(xy) else np.zeros(0)
+        d = track_distance(world.tracks, xy) if len(xy) else np.zeros(0)
         xy = xy[(d > 0.4) & (d < w.margin_m)]
         z = terrain.height(xy) + rng.uniform(0.0, 0.3, size=len(xy))
         p.add_cards(np.column_stack([xy, z]), rng.uniform(0.1, 0.25, size=len(xy)), rng)
@@ -317,59 +248,10 @@ def session_mesh(world: World, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
         z = terrain.height(world.rocks[:, :2])
         for (x, y, sd), zz in zip(world.rocks, z):
             add_rock(p, np.random.default_rng(int(sd)), x, y, zz)
-    _urban_meshes(p, world, layout)
+    urban_meshes(p, world, layout)
     verts, faces = terrain.mesh(world.bounds, w.margin_m + 5.0)
     library = mtree_library() if p.inst else None
     return merge([(verts, faces), p.to_mesh(library)])
-
-
-def _urban_meshes(p: Primitives, world: World, layout: Layout) -> None:
-    terrain = world.terrain
-    if len(world.buildings):
-        b = world.buildings
-        z = terrain.height(b[:, :2])
-        # Buildings sit on the lowest ground under their footprint: sink them 1 m.
-        p.add_boxes(np.column_stack([b[:, :2], z + b[:, 4] / 2 - 1.0]),
-                    np.column_stack([b[:, 2], b[:, 3], b[:, 4] + 2.0]), b[:, 5])
-        for row, zz in zip(b, z):
-            r = np.random.default_rng(int(row[6]))
-            k = int(r.integers(0, 4))  # roof structures
-            if k:
-                off = r.uniform(-0.35, 0.35, size=(k, 2)) * row[2:4]
-                c, s = np.cos(row[5]), np.sin(row[5])
-                off = off @ np.array([[c, s], [-s, c]])
-                sz = r.uniform(1.0, 4.0, size=(k, 3))
-                p.add_boxes(np.column_stack([row[:2] + off, zz + row[4] + sz[:, 2] / 2]), sz,
-                            np.full(k, row[5]))
-    if len(world.poles):
-        q = world.poles
-        z = terrain.height(q[:, :2])
-        h = 7.0
-        base = np.column_stack([q[:, :2], z - 0.2])
-        top = np.column_stack([q[:, :2], z + h])
-        p.add_segments(base, top, 0.14, 0.09)
-        # Arm towards the street (poles alternate sides, so towards the nearest track point).
-        tr = world.tracks[0]
-        _, idx = tr.tree.query(q[:, :2])
-        towards = tr.points[idx] - q[:, :2]
-        towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-6)
-        arm_end = top + np.column_stack([towards * 1.8, np.full(len(q), 0.3)])
-        p.add_segments(top - np.array([0, 0, 0.3]), arm_end, 0.05, 0.05)
-        p.add_boxes(arm_end - np.array([0, 0, 0.15]), np.array([0.7, 0.35, 0.2]),
-                    np.arctan2(towards[:, 1], towards[:, 0]))
-    if len(layout.cars):
-        cars = layout.cars
-        z = terrain.height(cars[:, :2])
-        n = len(cars)
-        r = np.random.default_rng([layout.seed, 500 + layout.session])
-        length = r.uniform(3.8, 5.2, n)
-        width = r.uniform(1.7, 2.0, n)
-        body_h = r.uniform(0.6, 0.9, n)
-        p.add_boxes(np.column_stack([cars[:, :2], z + 0.3 + body_h / 2]),
-                    np.column_stack([length, width, body_h]), cars[:, 2])
-        cab_h = r.uniform(0.5, 0.9, n)
-        p.add_boxes(np.column_stack([cars[:, :2], z + 0.3 + body_h + cab_h / 2]),
-                    np.column_stack([length * 0.55, width * 0.9, cab_h]), cars[:, 2])
 
 
 def make_scene(vertices: np.ndarray, faces: np.ndarray):
