@@ -107,6 +107,9 @@ def blobs(centres: np.ndarray, radii: np.ndarray, jitter: np.ndarray,
     return verts.reshape(-1, 3), faces
 
 
+THIN_RADIUS_M = 0.05
+
+
 class Primitives:
     """Accumulates primitive parameters of many objects; ``to_mesh`` merges everything."""
 
@@ -176,7 +179,9 @@ class Primitives:
                 parts.append((xy + row[5:8], f))
         if self.seg:
             s = np.concatenate(self.seg)
-            parts.append(cylinders(s[:, 0:3], s[:, 3:6], s[:, 6], s[:, 7]))
+            thin = s[:, 6] < THIN_RADIUS_M  # twigs and branches: triangular prisms
+            parts.append(cylinders(s[~thin, 0:3], s[~thin, 3:6], s[~thin, 6], s[~thin, 7]))
+            parts.append(cylinders(s[thin, 0:3], s[thin, 3:6], s[thin, 6], s[thin, 7], sides=3))
         if self.card:
             c = np.concatenate(self.card)
             parts.append(cards(c[:, 0:3], c[:, 3], c[:, 4:7], c[:, 7]))
