@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--out', default='demo_out', help='output directory (default: demo_out)')
     p.add_argument('--preset', default='eucalypt_dense', help='simulator preset')
     p.add_argument('--seed', type=int, default=7, help='simulator seed')
-    p.add_argument('--submaps', type=int, default=40, help='submaps per session')
+    p.add_argument('--submaps', type=int, default=30, help='submaps per session')
     p.add_argument('--weights', default=None, help='weights file (default: shipped weights)')
     p.add_argument('--config', default=None, help='YAML config (default: config/default.yaml)')
     p.add_argument('--reranker', default='all', choices=('msgv', 'sgv', 'none', 'all'))
