@@ -30,6 +30,7 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     num_correspondences: [256, 128, 64]  # range [4, 4096]
     sigma_d_m: [5.0, 5.0, 5.0]  # m, range [0.01, 100.0]
     feat_dim: 32  # range [8, 1024]
+    feat_mlp_ratio: 1.0  # range [0.25, 8.0]
     power_iterations: 5  # range [1, 100]
     max_points_per_level: 512  # points, range [16, 100000]
     soft_matching: true

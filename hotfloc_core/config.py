@@ -68,13 +68,14 @@ class PoolingConfig:
 class MSGVConfig:
     """Learnable multi-scale geometric verification (levels ordered fine -> coarse).
 
-    CPU-sized defaults (k = 20 in ~30 ms on 2 cores); the paper uses num_correspondences
-    [512, 256, 128], feat_dim 128 and all octants (no max_points_per_level cap).
+    CPU-sized defaults; the paper uses num_correspondences [512, 256, 128], feat_dim 128,
+    feat_mlp_ratio 2 and all octants (no max_points_per_level cap).
     """
 
     num_correspondences: list[int] = spec([256, 128, 64], lo=4, hi=4096)
     sigma_d_m: list[float] = spec([5.0, 5.0, 5.0], lo=0.01, hi=100.0, unit='m')
     feat_dim: int = spec(32, lo=8, hi=1024)
+    feat_mlp_ratio: float = spec(1.0, lo=0.25, hi=8.0, doc='hidden width / input width')
     power_iterations: int = spec(5, lo=1, hi=100)
     max_points_per_level: int = spec(512, lo=16, hi=100_000, unit='points')
     soft_matching: bool = spec(True, doc='feature-similarity factor in M (trains the MLPs)')

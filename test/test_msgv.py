@@ -122,6 +122,21 @@ def test_soft_matching_trains_feature_mlps():
     assert sum(float(g.abs().sum()) for g in head) > 0
 
 
+def test_soft_matching_gradient_reaches_backbone_features():
+    _, query, pos, negs = scene(8, n_neg=1)
+    # backbone outputs require grad; levels above the cap exercise the capped gather path
+    leaves = []
+    for cloud in (query, pos, negs[0]):
+        for lv in cloud:
+            lv.feats = lv.feats.clone().requires_grad_(True)
+            leaves.append(lv.feats)
+    msgv = small_msgv(True, cap=100)
+    logits = msgv.logits(query, [pos, negs[0]])
+    F.binary_cross_entropy_with_logits(logits, torch.tensor([1.0, 0.0])).backward()
+    assert all(t.grad is not None and bool(torch.isfinite(t.grad).all()) for t in leaves)
+    assert float(leaves[0].grad.abs().sum()) > 0 and float(leaves[3].grad.abs().sum()) > 0
+
+
 def test_hard_matching_trains_only_the_head():
     feat, head = _bce_grads(small_msgv(False))
     assert all(g is None or float(g.abs().sum()) == 0 for g in feat)

@@ -27,6 +27,7 @@ from torch import nn
 from hotfloc_core.config import MSGVConfig
 from hotfloc_core.errors import ModelError
 from hotfloc_core.rerank.spectral import (
+    capped_concat,
     consistency_matrix,
     coordinate_subset,
     leading_eigenvector,
@@ -39,17 +40,18 @@ log = logging.getLogger(__name__)
 
 
 class FeatureMLP(nn.Module):
-    """Per-level feature projection (N, C) -> (N, D): MLP(C -> 2C -> D, GELU) + linear skip.
+    """Per-level feature projection (N, C) -> (N, D): MLP(C -> rC -> D, GELU) + linear skip.
 
     The MLP's output layer starts at zero and the skip at a (semi-)orthogonal projection, so an
     untrained MSGV matches on (a norm- and angle-preserving projection of) the raw backbone
     features instead of on randomly mixed ones; training then learns the residual.
     """
 
-    def __init__(self, in_dim: int, out_dim: int):
+    def __init__(self, in_dim: int, out_dim: int, ratio: float = 1.0):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(in_dim, 2 * in_dim), nn.GELU(),
-                                 nn.Linear(2 * in_dim, out_dim))
+        hidden = max(1, int(round(ratio * in_dim)))
+        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(),
+                                 nn.Linear(hidden, out_dim))
         nn.init.zeros_(self.mlp[2].weight)
         nn.init.zeros_(self.mlp[2].bias)
         self.skip = nn.Linear(in_dim, out_dim, bias=False)
@@ -102,10 +104,10 @@ class MSGV(nn.Module):
     """Multi-scale geometric verification: fitness (k,) of k candidates against one query."""
 
     def __init__(self, level_dims: list[int], num_correspondences: list[int],
-                 sigma_d_m: list[float], feat_dim: int = 64, power_iterations: int = 5,
-                 max_points_per_level: int = 1024, soft_matching: bool = True,
-                 use_spectral_score: bool = True,
-                 output_mlp_ratio: float = 0.5, candidate_chunk: int = 4):
+                 sigma_d_m: list[float], feat_dim: int = 32, power_iterations: int = 5,
+                 max_points_per_level: int = 512, soft_matching: bool = True,
+                 use_spectral_score: bool = True, output_mlp_ratio: float = 0.5,
+                 candidate_chunk: int = 4, feat_mlp_ratio: float = 1.0):
         super().__init__()
         if len(sigma_d_m) != len(num_correspondences):
             raise ModelError(f'MSGV: {len(sigma_d_m)} sigma_d_m for '
@@ -122,7 +124,7 @@ class MSGV(nn.Module):
         self.use_spectral_score = bool(use_spectral_score)
         self.candidate_chunk = max(1, int(candidate_chunk))
         self.feature_mlps = nn.ModuleList(
-            FeatureMLP(level_dims[s], feat_dim) for s in range(self.num_levels))
+            FeatureMLP(level_dims[s], feat_dim, feat_mlp_ratio) for s in range(self.num_levels))
         in_dim = sum(self.num_correspondences) + (self.num_levels if use_spectral_score else 0)
         hidden = max(1, int(round(in_dim * output_mlp_ratio)))
         self.head: nn.Module = FitnessMLP(in_dim, hidden,
@@ -132,12 +134,12 @@ class MSGV(nn.Module):
     def from_config(cls, cfg: MSGVConfig, level_dims: list[int]) -> MSGV:
         return cls(level_dims, cfg.num_correspondences, cfg.sigma_d_m, cfg.feat_dim,
                    cfg.power_iterations, cfg.max_points_per_level, cfg.soft_matching,
-                   cfg.use_spectral_score, cfg.output_mlp_ratio,
-                   cfg.candidate_chunk)
+                   cfg.use_spectral_score, cfg.output_mlp_ratio, cfg.candidate_chunk,
+                   cfg.feat_mlp_ratio)
 
     @classmethod
     def fixed_identity(cls, num_correspondences: list[int], sigma_d_m: list[float],
-                       power_iterations: int = 5, max_points_per_level: int = 1024,
+                       power_iterations: int = 5, max_points_per_level: int = 512,
                        soft_matching: bool = False) -> MSGV:
         """MSGV with identity feature projections and the monotone mean-spectral-score head.
 
@@ -186,8 +188,15 @@ class MSGV(nn.Module):
         mlp = self.feature_mlps[s]
         q_xyz, q_feat = self._capped(query)                                  # (Nq, 3), (Nq, C)
         fq = F.normalize(mlp(q_feat), dim=-1) if len(q_xyz) else None        # (Nq, D)
-        # Matching runs per candidate (no padding, results independent of the batch).
-        matches = [self._match(q_xyz, fq, *self._capped(c), mlp, lam) for c in cands]
+        # All candidates' capped points go through the MLP in one call; matching then runs per
+        # candidate (no padding; row-wise GEMMs give the same values as one-by-one calls).
+        p_xyz, p_feat, counts = capped_concat(cands, self.max_points_per_level)
+        fp = F.normalize(mlp(p_feat), dim=-1) if len(p_xyz) else p_feat      # (M, D)
+        # Without autograd one similarity buffer serves every candidate (fewer page faults).
+        track = torch.is_grad_enabled() and fp.requires_grad
+        buf = None if track or not len(q_xyz) else q_xyz.new_empty(len(q_xyz) * max(counts))
+        matches = [self._match(q_xyz, fq, xyz_b, fp_b, lam, buf) for xyz_b, fp_b in
+                   zip(torch.split(p_xyz, counts), torch.split(fp, counts))]
         corr_q = torch.stack([m[0] for m in matches])                       # (k, lam, 3)
         corr_p = torch.stack([m[1] for m in matches])                       # (k, lam, 3)
         conf = torch.stack([m[2] for m in matches]) if self.soft_matching else None
@@ -205,9 +214,12 @@ class MSGV(nn.Module):
         return torch.cat(out_v), torch.cat(out_sc)
 
     def _match(self, q_xyz: torch.Tensor, fq: torch.Tensor | None, p_xyz: torch.Tensor,
-               p_feat: torch.Tensor, mlp: nn.Module, lam: int
+               fp: torch.Tensor, lam: int, buf: torch.Tensor | None = None
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Top-lam correspondences of one candidate, padded to lam.
+
+        q_xyz (Nq, 3) / p_xyz (Np, 3) metres; fq (Nq, D) / fp (Np, D) unit projected features;
+        buf: optional flat float32 scratch of >= Nq * Np elements for the similarity (no grad).
 
         Returns corr_q (lam, 3) query-frame metres, corr_p (lam, 3) candidate-frame metres of
         the best match, conf (lam,) feature confidence (1 + cos) / 2 in [0, 1] (ones when hard)
@@ -218,8 +230,10 @@ class MSGV(nn.Module):
         if n_corr == 0:
             zeros = q_xyz.new_zeros((lam, 3))
             return zeros, zeros, q_xyz.new_zeros(lam), valid
-        fp = F.normalize(mlp(p_feat), dim=-1)                                # (Np, D)
-        sim = fq @ fp.t()                                                    # (Nq, Np)
+        if buf is None:
+            sim = fq @ fp.t()                                                # (Nq, Np)
+        else:
+            sim = torch.mm(fq, fp.t(), out=buf[:len(fq) * len(fp)].view(len(fq), len(fp)))
         best_sim, best_j = sim.max(dim=1)                                    # (Nq,)
         sel = best_sim.topk(n_corr).indices                                  # (n,)
         corr_q = q_xyz[sel]

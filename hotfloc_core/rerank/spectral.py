@@ -9,6 +9,21 @@ from __future__ import annotations
 import torch
 
 
+def point_hash(xyz: torch.Tensor) -> torch.Tensor:
+    """(N,) int32 pseudo-random hash of each point's float32 coordinate bits (order-free)."""
+    bits = xyz.detach().float().contiguous().view(torch.int32)
+    h = (bits[:, 0] * -1640531535) ^ (bits[:, 1] * 805459861) ^ (bits[:, 2] * 1234567891)
+    h = (h ^ (h >> 15)) * 739986093
+    return h ^ (h >> 13)
+
+
+def subset_by_hash(h: torch.Tensor, cap: int) -> torch.Tensor:
+    """Indices (min(N, cap),) int64 of the ``cap`` smallest hashes h (N,) (all if N <= cap)."""
+    if int(h.shape[0]) <= cap:
+        return torch.arange(int(h.shape[0]), device=h.device)
+    return torch.topk(h, cap, largest=False, sorted=False).indices
+
+
 def coordinate_subset(xyz: torch.Tensor, cap: int) -> torch.Tensor:
     """Indices (min(N, cap),) int64 of a deterministic, order-independent subset of points.
 
@@ -16,13 +31,35 @@ def coordinate_subset(xyz: torch.Tensor, cap: int) -> torch.Tensor:
     uniform pseudo-random choice that does not depend on the order of the points (permuting a
     cloud keeps the same subset) and is the same on every run. xyz: (N, 3) metres.
     """
-    n = int(xyz.shape[0])
-    if n <= cap:
-        return torch.arange(n, device=xyz.device)
-    bits = xyz.detach().float().contiguous().view(torch.int32)
-    h = (bits[:, 0] * -1640531535) ^ (bits[:, 1] * 805459861) ^ (bits[:, 2] * 1234567891)
-    h = (h ^ (h >> 15)) * 739986093
-    return torch.topk(h ^ (h >> 13), cap, largest=False, sorted=False).indices
+    if int(xyz.shape[0]) <= cap:
+        return torch.arange(int(xyz.shape[0]), device=xyz.device)
+    return subset_by_hash(point_hash(xyz), cap)
+
+
+def capped_concat(levels: list, cap: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """Concatenate the capped subsets (``coordinate_subset``) of several clouds' LevelFeatures.
+
+    Without autograd, rows are gathered straight into one preallocated buffer: many
+    medium-sized temporaries (gather results, then a cat) cost more in page faults than the
+    copies themselves on CPU.
+    Returns xyz (M, 3) float32 metres, feats (M, C) float32 and the per-cloud kept counts.
+    """
+    keep = [coordinate_subset(lv.xyz, cap) for lv in levels]
+    counts = [int(idx.shape[0]) for idx in keep]
+    first = levels[0]
+    xyz = first.xyz.new_empty((sum(counts), 3), dtype=torch.float32)
+    feats = first.feats.new_empty((sum(counts), first.feats.shape[1]), dtype=torch.float32)
+    start = 0
+    track = torch.is_grad_enabled() and any(lv.feats.requires_grad for lv in levels)
+    for lv, idx, n in zip(levels, keep, counts):
+        if not track and lv.xyz.dtype == torch.float32 and lv.feats.dtype == torch.float32:
+            torch.index_select(lv.xyz, 0, idx, out=xyz[start:start + n])
+            torch.index_select(lv.feats, 0, idx, out=feats[start:start + n])
+        else:
+            xyz[start:start + n] = lv.xyz[idx]
+            feats[start:start + n] = lv.feats[idx]
+        start += n
+    return xyz, feats, counts
 
 
 def pairwise_distance(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
