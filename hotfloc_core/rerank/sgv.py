@@ -20,8 +20,8 @@ from hotfloc_core.config import SGVConfig
 from hotfloc_core.errors import ConfigError
 from hotfloc_core.rerank.base import _check_lengths, order_by_score
 from hotfloc_core.rerank.spectral import (
+    capped_concat,
     consistency_matrix,
-    coordinate_subset,
     leading_eigenvector,
     spectral_score,
 )
@@ -30,13 +30,16 @@ from hotfloc_core.types import LevelFeatures
 log = logging.getLogger(__name__)
 
 
-def nearest_feature_matches(q_feat: torch.Tensor, p_feat: torch.Tensor) -> torch.Tensor:
+def nearest_feature_matches(fq: torch.Tensor, fp: torch.Tensor,
+                            buf: torch.Tensor | None = None) -> torch.Tensor:
     """Index (n,) int64 of each query octant's nearest candidate octant by cosine similarity.
 
-    q_feat (n, C), p_feat (N, C) with N >= 1; features are L2-normalised per point.
+    fq (n, C), fp (N, C) with N >= 1, both L2-normalised per point; buf: optional flat float32
+    scratch of >= n * N elements for the similarity matrix.
     """
-    sim = F.normalize(q_feat, dim=-1) @ F.normalize(p_feat, dim=-1).t()      # (n, N)
-    return sim.argmax(dim=1)
+    if buf is None:
+        return (fq @ fp.t()).argmax(dim=1)
+    return torch.mm(fq, fp.t(), out=buf[:len(fq) * len(fp)].view(len(fq), len(fp))).argmax(1)
 
 
 def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
@@ -50,11 +53,13 @@ def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
     n = int(q_xyz.shape[0])
     if n == 0 or not candidates:
         return q_xyz.new_zeros(len(candidates))
+    fq = F.normalize(q_feat, dim=-1)
+    buf = q_xyz.new_empty(n * max(len(c[0]) for c in candidates))
     corr_p = q_xyz.new_zeros((len(candidates), n, 3))                         # (B, n, 3)
     valid = torch.zeros((len(candidates), n), dtype=torch.bool, device=q_xyz.device)
     for b, (p_xyz, p_feat) in enumerate(candidates):
         if len(p_xyz):
-            corr_p[b] = p_xyz[nearest_feature_matches(q_feat, p_feat)]
+            corr_p[b] = p_xyz[nearest_feature_matches(fq, F.normalize(p_feat, dim=-1), buf)]
             valid[b] = True
     corr_q = q_xyz[None].expand(len(candidates), -1, -1)
     m = consistency_matrix(corr_q, corr_p, d_thresh_m, valid)                # (B, n, n)
@@ -81,25 +86,26 @@ class SGVReranker:
     def from_config(cls, cfg: SGVConfig, device: str | torch.device = 'cpu') -> SGVReranker:
         return cls(cfg.level, cfg.d_thresh_m, cfg.max_points, cfg.power_iterations, device)
 
-    def _capped(self, levels: list[LevelFeatures]) -> tuple[torch.Tensor, torch.Tensor]:
+    def _level(self, levels: list[LevelFeatures]) -> LevelFeatures:
         if self.level >= len(levels):
             raise ConfigError(f'sgv.level: {self.level} but the clouds have '
                               f'{len(levels)} levels')
-        lv = levels[self.level]
-        keep = coordinate_subset(lv.xyz, self.max_points)
-        return (lv.xyz[keep].float().to(self.device), lv.feats[keep].float().to(self.device))
+        return levels[self.level].to(self.device)
 
     def scores(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]]) -> torch.Tensor:
         """Fitness (k,) float32 in [0, 1] of every candidate, in input order."""
-        q_xyz, q_feat = self._capped(query_levels)
-        capped = [self._capped(c) for c in candidate_levels_list]
-        out = []
+        if not candidate_levels_list:
+            return torch.zeros(0)
         with torch.no_grad():
-            for i in range(0, len(capped), self.candidate_chunk):
-                out.append(sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
-                                       self.d_thresh_m, self.power_iterations))
-        return torch.cat(out) if out else torch.zeros(0)
+            q_xyz, q_feat, _ = capped_concat([self._level(query_levels)], self.max_points)
+            p_xyz, p_feat, counts = capped_concat(
+                [self._level(c) for c in candidate_levels_list], self.max_points)
+            capped = list(zip(torch.split(p_xyz, counts), torch.split(p_feat, counts)))
+            out = [sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
+                               self.d_thresh_m, self.power_iterations)
+                   for i in range(0, len(capped), self.candidate_chunk)]
+        return torch.cat(out)
 
     def rerank(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]],
