@@ -171,6 +171,8 @@ class LocaliserNode(Node):
             kept = 'keeping the previous map' if loc is not None else 'no map loaded'
             response.success = False
             response.message = f'reload_map {path!r} failed: {exc}; {kept}'
+            with self._lock:
+                self._map_error = response.message if loc is not None else str(exc)
             self.get_logger().error(response.message)
             self._report_error(response.message, 0)
             return response

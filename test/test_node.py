@@ -119,6 +119,10 @@ def test_reload_to_a_bad_path_keeps_the_old_map(live, tmp_path):
         assert not res.success and repr(bad) in res.message
         assert 'keeping the previous map' in res.message
     assert not marker.exists()  # parameters are paths, never shell text
+    n = len(probe.statuses('node'))
+    assert probe.wait_for(lambda: len(probe.statuses('node')) > n, 10)
+    beat = probe.statuses('node')[-1]
+    assert beat.level == DiagnosticStatus.WARN and 'keeping the previous map' in beat.message
     stamp = int(tm.stamps_ns[3]) + 21
     probe.cloud_pub.publish(_cloud(tm, 3, stamp))
     assert probe.wait_for(lambda: _pose_for(probe, stamp), TIMEOUT_S), proc.log_text()
