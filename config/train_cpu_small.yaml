@@ -32,9 +32,9 @@ train:
     warmup_steps: 10
     lr_milestones: [0.75]
   stage2:
-    epochs: 2
-    steps_per_epoch: 18
+    epochs: 4
+    steps_per_epoch: 25
     batch_pairs: 4
-    lr: 0.0004
+    lr: 0.0008
     warmup_steps: 5
     lr_milestones: [0.75]
