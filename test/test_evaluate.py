@@ -59,7 +59,7 @@ def setup(tmp_path_factory):
     write_folder_dataset(root / 'queries', [view(world, T) for T in query_poses], query_poses,
                          [5000 + i for i in range(3)])
     cfg_path = root / 'cfg.yaml'
-    cfg_path.write_text(yaml.safe_dump({'preprocess': {'max_points': 1200},
+    cfg_path.write_text(yaml.safe_dump({'preprocess': {'max_points': 600},
                                         'retrieval': {'top_k': 4},
                                         'accept': {'max_registrations': 1}}))
     cfg = load_config(cfg_path)
@@ -76,7 +76,7 @@ def setup(tmp_path_factory):
     return root, cfg, cfg_path, weights
 
 
-def test_evaluate_all_rerankers_json_contract_and_report(setup, capsys):
+def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
     root, cfg, cfg_path, weights = setup
     out = root / 'metrics.json'
     rc = main(['evaluate', str(root / 'queries'), '--map', str(root / 'map'), '--weights',
@@ -109,22 +109,17 @@ def test_evaluate_all_rerankers_json_contract_and_report(setup, capsys):
         assert (root / 'report' / name).stat().st_size > 100
     assert '## Results' in (root / 'report' / 'report.md').read_text()
 
-
-def test_same_result_through_evaluate_and_localiser_api(setup):
-    root, cfg, cfg_path, weights = setup
-    out = root / 'msgv.json'
-    assert main(['evaluate', str(root / 'queries'), '--map', str(root / 'map'), '--weights',
-                 str(weights), '--config', str(cfg_path), '--reranker', 'msgv', '--json',
-                 str(out), '--no-progress']) == 0
-    rows = json.loads(out.read_text())['per_query']['msgv']
+    # The same queries through the Localiser API give the same ranking and pose.
     loc = Localiser.from_config(cfg, root / 'map', weights)
-    for row, (submap, _) in zip(rows, open_source(root / 'queries')):
-        res = loc.localise(submap, reranker='msgv')
-        assert row['stamp_ns'] == submap.stamp_ns
-        assert row['top5'] == [c.index for c in res.candidates[:5]]
-        est = estimate_pose(res, loc.database)
-        np.testing.assert_allclose(np.reshape(row['T_map_est'], (4, 4)), est, atol=1e-6)
-        assert row['accepted'] == res.accepted
+    for name in ('msgv', 'none'):
+        rows = data['per_query'][name]
+        for row, (submap, _) in zip(rows, open_source(root / 'queries')):
+            res = loc.localise(submap, reranker=name)
+            assert row['stamp_ns'] == submap.stamp_ns
+            assert row['top5'] == [c.index for c in res.candidates[:5]]
+            est = estimate_pose(res, loc.database)
+            np.testing.assert_allclose(np.reshape(row['T_map_est'], (4, 4)), est, atol=1e-6)
+            assert row['accepted'] == res.accepted
 
 
 @pytest.mark.slow
