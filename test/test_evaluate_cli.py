@@ -92,3 +92,25 @@ def test_map_clouds_match_by_stamp_and_pose(tmp_path):
             def stamp(self, i):
                 return 8
         load_map_clouds(tmp_path / 'src', Other(), lambda p: p)
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_on_a_tiny_world(tmp_path, capsys):
+    """`hotfloc demo` with a seeded random network (the shipped weights may not exist)."""
+    import json
+
+    import torch
+
+    from hotfloc_core.config import HotflocConfig
+    from hotfloc_core.model.network import HOTFLoc, save_network
+
+    torch.manual_seed(0)
+    weights = tmp_path / 'random.safetensors'
+    save_network(HOTFLoc.from_config(HotflocConfig().model).eval(), weights)
+    out = tmp_path / 'demo'
+    assert main(['demo', '--out', str(out), '--preset', 'tiny', '--submaps', '6', '--weights',
+                 str(weights), '--reranker', 'msgv']) == 0
+    assert '| msgv |' in capsys.readouterr().out
+    data = json.loads((out / 'metrics.json').read_text())
+    assert data['results']['msgv']['num_queries'] > 0
+    assert (out / 'report' / 'report.md').exists() and (out / 'map' / 'manifest.json').exists()
