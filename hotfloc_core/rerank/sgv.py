@@ -61,8 +61,7 @@ def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
         if len(p_xyz):
             corr_p[b] = p_xyz[nearest_feature_matches(fq, F.normalize(p_feat, dim=-1), buf)]
             valid[b] = True
-    corr_q = q_xyz[None].expand(len(candidates), -1, -1)
-    m = consistency_matrix(corr_q, corr_p, d_thresh_m, valid)                # (B, n, n)
+    m = consistency_matrix(q_xyz[None], corr_p, d_thresh_m, valid)          # (B, n, n)
     v = leading_eigenvector(m, valid, power_iterations)
     return spectral_score(m, v, valid)
 

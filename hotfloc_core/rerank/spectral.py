@@ -80,18 +80,20 @@ def consistency_matrix(q_xyz: torch.Tensor, p_xyz: torch.Tensor, sigma_d_m: floa
     """Pairwise length-consistency M (B, n, n) in [0, 1] of correspondences (q_i, p_i).
 
     m_ij = max(0, 1 - c_ij^2 / sigma_d^2) * w_i * w_j, c_ij = | |q_i - q_j| - |p_i - p_j| |.
-    q_xyz, p_xyz: (B, n, 3) metres in the query / candidate frame; valid: (B, n) bool;
+    q_xyz (B or 1, n, 3), p_xyz (B, n, 3): metres in the query / candidate frame; valid: (B, n);
     confidence w: optional (B, n) in [0, 1] (ones when None). Rows and columns of invalid
     correspondences are zero (diagonal included). Without autograd it runs in place.
     """
     inplace = not (torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in (q_xyz, p_xyz, confidence)))
-    c = pairwise_distance(q_xyz, inplace)
+    # q_xyz may have batch 1 (the same query points for every candidate, as in SGV): its
+    # distance matrix is then computed once and broadcast.
+    c = pairwise_distance(p_xyz, inplace)
     if inplace:
-        m = c.sub_(pairwise_distance(p_xyz, inplace)).square_()
+        m = c.sub_(pairwise_distance(q_xyz, inplace)).square_()
         m = m.mul_(-1.0 / (sigma_d_m * sigma_d_m)).add_(1.0).clamp_(min=0.0)
     else:
-        c = c - pairwise_distance(p_xyz)
+        c = c - pairwise_distance(q_xyz)
         m = (1.0 - c * c / (sigma_d_m * sigma_d_m)).clamp(min=0.0)
     w = None if bool(valid.all()) else valid.to(m.dtype)
     if confidence is not None:
