@@ -132,6 +132,8 @@ class TrajectorySpec:
     drift_scale_std: float = 0.01
     drift_yaw_deg_per_100m: float = 1.0
     drift_z_per_100m: float = 0.2
+    scan_jitter_m: float = 0.02                # per-sweep pose error within a submap (std)
+    scan_jitter_deg: float = 0.1
 
 
 @dataclass
@@ -295,6 +297,8 @@ def mixed_preset(seed: int) -> SimPreset:
     t.lateral_offset_m = (float(rng.uniform(0.0, 1.0)), float(rng.uniform(1.0, 3.0)))
     t.wobble_deg = float(rng.uniform(0.3, 4.0))
     t.window_m = float(rng.uniform(8.0, 20.0))
+    t.scan_jitter_m = float(rng.uniform(0.0, 0.05))
+    t.scan_jitter_deg = float(rng.uniform(0.0, 0.3))
     # Keep the ray budget per metre of travel bounded: dense sensors sweep less often.
     rays = p.sensor.beams * p.sensor.azimuth_steps
     t.scan_spacing_m = float(np.clip(rays / 40000.0, 1.0, 2.5))

@@ -66,6 +66,12 @@ def sensor_extrinsic(tilt_deg: float, spin_rad: float = 0.0) -> np.ndarray:
     return make_transform(R, np.zeros(3))
 
 
+def _scan_jitter(spec, rng: np.random.Generator) -> np.ndarray:
+    """Small per-sweep pose error (like scan-to-map registration residuals in SLAM submaps)."""
+    rot = rng.normal(0.0, np.radians(spec.scan_jitter_deg), size=3)
+    return make_transform(axis_angle_to_matrix(rot), rng.normal(0.0, spec.scan_jitter_m, 3))
+
+
 def session_scene(world: World, session: int) -> tuple[object, int]:
     """RaycastingScene of the world as it is in ``session`` and its triangle count."""
     verts, faces = session_mesh(world, session_layout(world, session))
@@ -91,6 +97,7 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
     scan_idx = np.flatnonzero(np.diff(np.concatenate([[-1.0], scan_bins])) > 0)
     lidar = SpinningLidar(preset.sensor, world.seed)
     scans: dict[int, np.ndarray] = {}
+    jitter: dict[int, np.ndarray] = {}
     half = spec.window_m / 2
     submaps = []
     iterator = range(num_submaps)
@@ -112,10 +119,12 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
                     [world.seed, 2000 + session, int(i)]))
                 body = pts @ T_body_sensor[:3, :3].T.astype(np.float32)
                 scans[i] = voxelise(body, spec.voxel_m / 4)
-            T = T_c_odom @ odom[i]
+                jitter[i] = _scan_jitter(spec, np.random.default_rng(
+                    [world.seed, 3000 + session, int(i)]))
+            T = T_c_odom @ odom[i] @ jitter[i]
             parts.append(scans[i] @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32))
         for i in [k for k in scans if traj.travel_m[k] < traj.travel_m[c] - half]:
-            del scans[i]
+            del scans[i], jitter[i]
         pts = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
         pts = pts[np.linalg.norm(pts, axis=1) <= spec.crop_radius_m]
         submaps.append(voxelise(pts, spec.voxel_m))
