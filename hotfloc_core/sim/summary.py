@@ -48,6 +48,9 @@ def plot_world(path: Path, res) -> None:
         ax.fill(xy[:, 0], xy[:, 1], color='tab:orange', alpha=0.6)
     if len(w.car_slots):
         ax.scatter(w.car_slots[:, 0], w.car_slots[:, 1], s=3, c='tab:red', label='car slots')
+    for k, tr in enumerate(w.tracks):
+        ax.plot(tr.points[:, 0], tr.points[:, 1], color='0.5', lw=0.6, ls=':',
+                label='tracks' if k == 0 else None)
     cols = ['tab:blue', 'tab:purple', 'tab:cyan', 'tab:pink']
     for k, s in enumerate(res.sessions):
         xy = s.trajectory.T_map_body[:, :2, 3]
