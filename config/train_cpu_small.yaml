@@ -13,7 +13,7 @@ train:
   out_dir: runs/cpu-small
   seed: 7
   num_threads: 2
-  max_points: 6144
+  max_points: 20000   # = preprocess.max_points: the stem sees log point counts, keep the density
   positive_radius_m: 5.0
   negative_radius_m: 20.0
   registration_radius_m: 4.0

@@ -124,3 +124,31 @@ def test_partial_checkpoint_load_keeps_matching_tensors(tmp_path):
     changed = [k for k in sb if sa[k].shape != sb[k].shape]
     assert changed and all(torch.equal(sb[k], before[k]) for k in changed)
     assert all(torch.equal(sa[k], sb[k]) for k in sb if k.startswith('backbone.'))
+
+
+def test_adam_state_is_remapped_by_parameter_name(tmp_path):
+    from hotfloc_core.train.checkpoint import (
+        load_checkpoint,
+        remap_optimizer_state,
+        save_checkpoint,
+    )
+
+    torch.manual_seed(0)
+    a = torch.nn.ModuleDict({'x': torch.nn.Linear(2, 3), 'y': torch.nn.Linear(3, 1)})
+    opt_a = torch.optim.Adam(a.parameters())
+    a['y'](a['x'](torch.randn(5, 2))).sum().backward()
+    opt_a.step()
+    names_a = [n for n, _ in a.named_parameters()]
+    save_checkpoint(tmp_path / 'a.safetensors', a, opt_a, {}, np.random.default_rng(0),
+                    param_names=names_a)
+    # b: a new tensor first, 'y' changed shape, 'x' unchanged.
+    b = torch.nn.ModuleDict({'new': torch.nn.Linear(1, 1), 'x': torch.nn.Linear(2, 3),
+                             'y': torch.nn.Linear(3, 2)})
+    ckpt = load_checkpoint(tmp_path / 'a.safetensors', b, strict=False)
+    opt_b = torch.optim.Adam(b.parameters())
+    names_b = [n for n, _ in b.named_parameters()]
+    assert remap_optimizer_state(opt_b, names_b, ckpt) == 2          # x.weight, x.bias
+    assert torch.equal(b['x'].weight, a['x'].weight)
+    st_a, st_b = opt_a.state[a['x'].weight], opt_b.state[b['x'].weight]
+    assert torch.equal(st_a['exp_avg'], st_b['exp_avg'])
+    assert b['y'].weight not in opt_b.state

@@ -36,12 +36,18 @@ class Checkpoint:
     numpy_rng_state: dict[str, Any]
     torch_rng_state: torch.Tensor
     model_config: dict[str, Any]
+    param_names: list[str] | None = None
 
 
 def save_checkpoint(path: str | Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                     progress: dict[str, Any], rng: np.random.Generator,
-                    model_config: dict[str, Any] | None = None) -> None:
-    """Atomically write model, optimiser, RNG states and ``progress`` (JSON-able) to ``path``."""
+                    model_config: dict[str, Any] | None = None,
+                    param_names: list[str] | None = None) -> None:
+    """Atomically write model, optimiser, RNG states and ``progress`` (JSON-able) to ``path``.
+
+    ``param_names``: the model parameter name of each optimiser parameter index, so the Adam
+    state can be re-mapped by name when the model gains or loses tensors.
+    """
     tensors: dict[str, torch.Tensor] = {}
     for name, t in model.state_dict().items():
         tensors[f'model.{name}'] = t.detach().cpu().clone().contiguous()
@@ -61,6 +67,7 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, optimizer: torch.o
         'optim_scalars': scalars,
         'numpy_rng': rng.bit_generator.state,
         'model_config': model_config or {},
+        'param_names': param_names,
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -118,6 +125,7 @@ def load_checkpoint(path: str | Path, model: torch.nn.Module,
         numpy_rng_state=meta['numpy_rng'],
         torch_rng_state=tensors['rng.torch'].cpu(),
         model_config=meta.get('model_config', {}),
+        param_names=meta.get('param_names'),
     )
 
 
@@ -127,3 +135,31 @@ def restore_rng(ckpt: Checkpoint) -> np.random.Generator:
     rng = np.random.default_rng()
     rng.bit_generator.state = ckpt.numpy_rng_state
     return rng
+
+
+def remap_optimizer_state(optimizer: torch.optim.Optimizer, names: list[str],
+                          ckpt: Checkpoint) -> int:
+    """Load the checkpoint's Adam state into ``optimizer`` by parameter name (``names`` = the
+    name of each of its parameter indices); skips unknown names and shape changes. Returns how
+    many parameter states were restored."""
+    current = optimizer.state_dict()
+    if ckpt.param_names is None:
+        if len(ckpt.optimizer_state['state']) and \
+                len(names) != sum(len(g['params']) for g in ckpt.optimizer_state['param_groups']):
+            return 0
+        optimizer.load_state_dict(ckpt.optimizer_state)
+        return len(ckpt.optimizer_state['state'])
+    params = [p for g in optimizer.param_groups for p in g['params']]
+    new_index = {n: i for i, n in enumerate(names)}
+    state = {}
+    for old_i, st in ckpt.optimizer_state['state'].items():
+        j = new_index.get(ckpt.param_names[int(old_i)])
+        if j is None:
+            continue
+        shapes_ok = all(v.shape == params[j].shape for v in st.values()
+                        if torch.is_tensor(v) and v.ndim > 0)
+        if shapes_ok:
+            state[j] = st
+    current['state'] = state
+    optimizer.load_state_dict(current)
+    return len(state)

@@ -22,10 +22,15 @@ import torch
 from tqdm import tqdm
 
 from hotfloc_core.config_base import to_dict
-from hotfloc_core.errors import ConfigError, HotflocError
+from hotfloc_core.errors import ConfigError, HotflocError, ModelError
 from hotfloc_core.train import losses
 from hotfloc_core.train.augmentation import Augmenter, fold_into_gt
-from hotfloc_core.train.checkpoint import load_checkpoint, restore_rng, save_checkpoint
+from hotfloc_core.train.checkpoint import (
+    load_checkpoint,
+    remap_optimizer_state,
+    restore_rng,
+    save_checkpoint,
+)
 from hotfloc_core.train.curves import CsvLog, plot_curves
 from hotfloc_core.train.datasets import (
     PairBatchSampler,
@@ -102,12 +107,23 @@ class Trainer:
     def stage_cfg(self, stage: int | None = None):
         return self.tc.stage1 if (stage or self.progress.stage) == 1 else self.tc.stage2
 
+    def _param_groups(self) -> tuple[list[str], list[str]]:
+        named = list(self.net.named_parameters())
+        return ([n for n, p in named if not _no_decay(n, p)],
+                [n for n, p in named if _no_decay(n, p)])
+
+    def optimizer_param_names(self) -> list[str]:
+        """Model parameter name of each optimiser parameter index."""
+        decay, no_decay = self._param_groups()
+        return decay + no_decay
+
     def _make_optimizer(self) -> torch.optim.Optimizer:
         sc = self.stage_cfg()
-        no_decay = [p for n, p in self.net.named_parameters() if _no_decay(n, p)]
-        decay = [p for n, p in self.net.named_parameters() if not _no_decay(n, p)]
-        return torch.optim.Adam([{'params': decay, 'weight_decay': self.tc.weight_decay},
-                                 {'params': no_decay, 'weight_decay': 0.0}], lr=sc.lr)
+        params = dict(self.net.named_parameters())
+        decay, no_decay = self._param_groups()
+        return torch.optim.Adam(
+            [{'params': [params[n] for n in decay], 'weight_decay': self.tc.weight_decay},
+             {'params': [params[n] for n in no_decay], 'weight_decay': 0.0}], lr=sc.lr)
 
     def _make_sampler(self) -> PairBatchSampler:
         sc = self.stage_cfg()
@@ -128,7 +144,7 @@ class Trainer:
     def save(self, path: Path | None = None) -> Path:
         path = path or self.checkpoint_path
         save_checkpoint(path, self.net, self.optimizer, vars(self.progress).copy(), self.rng,
-                        to_dict(self.cfg.model))
+                        to_dict(self.cfg.model), self.optimizer_param_names())
         return path
 
     def start_from(self, path: str | Path, stage: int = 2) -> None:
@@ -142,12 +158,20 @@ class Trainer:
         log.info('initialised from %s, starting at stage %d', path, stage)
 
     def resume(self, path: Path | None = None) -> None:
-        """Restore model, optimiser, RNGs and progress from a checkpoint."""
-        ckpt = load_checkpoint(path or self.checkpoint_path, self.net, self.device)
+        """Restore model, optimiser, RNGs and progress from a checkpoint. If the model changed
+        since (a head gained or lost tensors), matching tensors and their Adam state are
+        restored by name and the rest keep their initialisation (logged)."""
+        path = path or self.checkpoint_path
+        try:
+            ckpt = load_checkpoint(path, self.net, self.device)
+        except ModelError as exc:
+            log.warning('%s; resuming with a partial load', exc)
+            ckpt = load_checkpoint(path, self.net, self.device, strict=False)
         self.progress = Progress(**ckpt.progress)
         self.progress.best = {str(k): v for k, v in self.progress.best.items()}
         self.optimizer = self._make_optimizer()
-        self.optimizer.load_state_dict(ckpt.optimizer_state)
+        restored = remap_optimizer_state(self.optimizer, self.optimizer_param_names(), ckpt)
+        log.info('restored the Adam state of %d parameters', restored)
         self.sampler = self._make_sampler()
         self.rng = restore_rng(ckpt)
         self.train_log.truncate_after(self.progress.global_step)
