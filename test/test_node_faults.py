@@ -140,3 +140,24 @@ def test_two_million_points_are_handled(live):
     assert status.level in (DiagnosticStatus.OK, DiagnosticStatus.WARN), status.message
     assert float(status_values(status)['decode_ms']) >= 0.0
     assert proc.alive()
+
+
+def test_map_deleted_while_open_keeps_serving_and_reload_reports(live):
+    """rm -r of the open map: the node keeps localising from its mmaps; reload says why not."""
+    import shutil
+
+    tm, proc, probe = live
+    shutil.rmtree(tm.map_path)
+    res = probe.trigger(probe.reload, timeout=TIMEOUT_S)
+    assert not res.success and 'keeping the previous map' in res.message
+    stamp = 8_000_000_001
+    probe.cloud_pub.publish(xyz32(stamp, tm.submaps[0]))
+
+    def poses_for(s):
+        with probe.lock:
+            return [m for _, m in probe.poses if m.header.stamp == ns_to_stamp(s)]
+
+    assert probe.wait_for(lambda: poses_for(stamp), TIMEOUT_S), proc.log_text()
+    d = invert(tm.T_map_body[0]) @ pose_to_matrix(poses_for(stamp)[0].pose.pose)
+    assert np.linalg.norm(d[:3, 3]) < 2.0
+    assert proc.alive()
