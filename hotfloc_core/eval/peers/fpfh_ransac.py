@@ -33,6 +33,7 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, voxel_m: float = 0.8,
         raise InputError('open3d is not installed; the fpfh_ransac peer needs it')
     if len(source) < 10 or len(target) < 10:
         raise InputError('fpfh_ransac needs at least 10 points per cloud')
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # no stdout warnings
     o3d.utility.random.seed(int(seed))
     reg = o3d.pipelines.registration
     src, src_f = _cloud(source, voxel_m)
