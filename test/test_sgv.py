@@ -67,3 +67,12 @@ def test_from_config_and_bad_level():
     _, query, pos, _ = scene(6, n_neg=0)
     with pytest.raises(ConfigError, match='sgv.level'):
         SGVReranker(level=5).rerank(query, [pos], np.ones(1))
+
+
+def test_nan_point_gives_finite_scores_and_ranks_last():
+    _, query, pos, negs = scene(7, n_neg=2)
+    broken = [make_level(lv.xyz.clone(), lv.feats) for lv in negs[0]]
+    broken[0].xyz[0, 0] = float('nan')
+    order, scores = SGVReranker(d_thresh_m=1.0).rerank(query, [broken, pos, negs[1]],
+                                                       np.ones(3))
+    assert np.all(np.isfinite(scores)) and order[0] == 1 and scores[0] == 0.0

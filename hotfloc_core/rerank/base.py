@@ -43,6 +43,17 @@ def order_by_score(scores: np.ndarray, retrieval_scores: np.ndarray) -> np.ndarr
     return np.lexsort((np.arange(len(scores)), -retrieval, -scores)).astype(np.int64)
 
 
+def finite_scores(scores: np.ndarray, name: str) -> np.ndarray:
+    """scores (k,) float64 with non-finite entries (e.g. from NaN points) set to 0, logged."""
+    scores = np.asarray(scores, dtype=np.float64)
+    bad = ~np.isfinite(scores)
+    if bad.any():
+        log.warning('%s: %d of %d re-rank scores not finite (NaN/inf input?); set to 0',
+                    name, int(bad.sum()), len(scores))
+        scores = np.where(bad, 0.0, scores)
+    return scores
+
+
 def _check_lengths(candidate_levels_list: list, retrieval_scores: np.ndarray) -> np.ndarray:
     retrieval = np.asarray(retrieval_scores, dtype=np.float64).reshape(-1)
     if len(retrieval) != len(candidate_levels_list):
@@ -81,7 +92,7 @@ class MSGVReranker:
         query = [lv.to(device) for lv in query_levels]
         cands = [[lv.to(device) for lv in c] for c in candidate_levels_list]
         with torch.no_grad():
-            scores = self.msgv(query, cands).double().cpu().numpy()
+            scores = finite_scores(self.msgv(query, cands).double().cpu().numpy(), self.name)
         return order_by_score(scores, retrieval), scores
 
 

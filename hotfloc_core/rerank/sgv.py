@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from hotfloc_core.config import SGVConfig
 from hotfloc_core.errors import ConfigError
-from hotfloc_core.rerank.base import _check_lengths, order_by_score
+from hotfloc_core.rerank.base import _check_lengths, finite_scores, order_by_score
 from hotfloc_core.rerank.spectral import (
     capped_concat,
     consistency_matrix,
@@ -112,5 +112,6 @@ class SGVReranker:
         retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
         if len(retrieval) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
-        scores = self.scores(query_levels, candidate_levels_list).double().cpu().numpy()
+        scores = finite_scores(
+            self.scores(query_levels, candidate_levels_list).double().cpu().numpy(), self.name)
         return order_by_score(scores, retrieval), scores
