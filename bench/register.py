@@ -291,6 +291,28 @@ def print_table(title: str, res: dict) -> None:
     print(f"\nencode CPU ms per cloud: {res['_encode_cpu_ms_per_cloud']:.0f}")
 
 
+def finetune(net, args) -> None:
+    """Head-only fine-tuning on sim pairs from other worlds than the evaluation pairs."""
+    from hotfloc_core.model.registration_finetune import cache_pairs, finetune_registration_head
+    from hotfloc_core.preprocess import Preprocessor
+
+    pre = Preprocessor.from_config(HotflocConfig().preprocess)
+    pairs = sim_pairs(args.finetune_pairs, args.seed + 500)
+    cached = cache_pairs(net, [(pre(p.query), pre(p.cand), p.T_cand_query) for p in pairs])
+    t = time.process_time()
+    hist = finetune_registration_head(net.registration, cached, args.finetune_steps,
+                                      seed=args.seed)
+    first, last = np.mean(hist[:25], 0), np.mean(hist[-25:], 0)
+    print(f'head fine-tune: {len(hist)} steps on {len(cached)} pairs, '
+          f'{time.process_time() - t:.0f} CPU s; coarse {first[0]:.3f} -> {last[0]:.3f}, '
+          f'fine {first[1]:.3f} -> {last[1]:.3f}')
+    if args.save_finetuned:
+        from hotfloc_core.model.network import save_network
+
+        save_network(net, args.save_finetuned, {'note': f'head fine-tuned '
+                                                        f'{args.finetune_steps} steps'})
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--laspy', type=Path, default=Path('/tmp/laspy_sdist'),
@@ -301,6 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--patch-modes', default='parent,nearest')
     ap.add_argument('--oracle-scale', type=float, default=9.0)
     ap.add_argument('--sinkhorn-iterations', type=int, default=None)
+    ap.add_argument('--finetune-steps', type=int, default=0,
+                    help='head-only fine-tuning steps on separate sim pairs before evaluating '
+                         'the learned path (frozen backbone)')
+    ap.add_argument('--finetune-pairs', type=int, default=64)
+    ap.add_argument('--save-finetuned', type=Path, default=None,
+                    help='write the fine-tuned network here (safetensors)')
     ap.add_argument('--no-peers', action='store_true')
     ap.add_argument('--skip-las', action='store_true')
     ap.add_argument('--skip-sim', action='store_true')
@@ -324,7 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     net.eval()
     if args.sinkhorn_iterations:
         net.registration.optimal_transport.iterations = args.sinkhorn_iterations
-    learned = weights is not None
+    learned = weights is not None or args.finetune_steps > 0
+    if args.finetune_steps > 0:
+        finetune(net, args)
     modes = args.patch_modes.split(',')
     print(f'weights: {weights or "none (random init; head uses oracle features)"}; '
           f'threads {args.threads}; Sinkhorn its {net.registration.optimal_transport.iterations}')
