@@ -138,6 +138,21 @@ def test_load_errors(net, tmp_path, monkeypatch):
         load_network(None)
 
 
-def test_default_weights_path_points_at_weights_dir():
+def test_default_weights_path_source_tree_then_share_dir(tmp_path, monkeypatch):
+    import sys
+    import types
+
     p = network_mod.default_weights_path()
     assert p.name == 'cpu-small.safetensors' and p.parent.name == 'weights'
+    source, share = tmp_path / 'src' / 'weights', tmp_path / 'share' / 'hotfloc_ros' / 'weights'
+    monkeypatch.setattr(network_mod, 'SOURCE_WEIGHTS_DIR', source)
+    fake = types.ModuleType('ament_index_python.packages')
+    fake.get_package_share_directory = lambda pkg: str(tmp_path / 'share' / pkg)
+    monkeypatch.setitem(sys.modules, 'ament_index_python.packages', fake)
+    assert network_mod.default_weights_path() == source / 'cpu-small.safetensors'  # neither
+    share.mkdir(parents=True)
+    (share / 'cpu-small.safetensors').write_bytes(b'x')
+    assert network_mod.default_weights_path() == share / 'cpu-small.safetensors'
+    source.mkdir(parents=True)
+    (source / 'cpu-small.safetensors').write_bytes(b'x')
+    assert network_mod.default_weights_path() == source / 'cpu-small.safetensors'

@@ -180,9 +180,13 @@ def _compare_keys(net: nn.Module, state: dict) -> tuple[list[str], list[str]]:
     return sorted(own - set(state)), sorted(set(state) - own)
 
 
+SOURCE_WEIGHTS_DIR = Path(__file__).resolve().parents[2] / 'weights'
+
+
 def default_weights_path() -> Path:
-    """``weights/cpu-small.safetensors`` in the source tree, else in the installed share dir."""
-    source = Path(__file__).resolve().parents[2] / 'weights' / DEFAULT_WEIGHTS_NAME
+    """``weights/cpu-small.safetensors`` in the source tree, else in the installed share dir
+    (``ament_index_python``, imported lazily); the source-tree path when neither exists."""
+    source = SOURCE_WEIGHTS_DIR / DEFAULT_WEIGHTS_NAME
     if source.is_file():
         return source
     try:
