@@ -15,6 +15,12 @@ depth 1, like AMCL), ``~/candidates`` (PoseArray, re-ranked order), ``~/markers`
 
 from __future__ import annotations
 
+import os
+
+# OpenMP's default spinning wait collapses 2-thread torch on a CPU shared with other processes
+# (docs/performance.md, Encoder); must be set before torch is imported. Override by exporting it.
+os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
+
 import argparse
 import logging
 import sys
@@ -67,6 +73,7 @@ POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                         reliability=ReliabilityPolicy.RELIABLE)
 HEARTBEAT_PERIOD_S = 1.0
+BUSY_WARN_S = 30.0  # heartbeat WARN when one submap has been in the pipeline this long
 
 
 def cloud_qos(reliability: str) -> QoSProfile:
@@ -95,6 +102,7 @@ class LocaliserNode(Node):
         self._stop = threading.Event()
         self._slot = LatestSlot()
         self._last_stamp_ns: int | None = None
+        self._busy_since: float | None = None  # monotonic s when the current submap started
         self._hw = self.get_fully_qualified_name()
 
         self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/pose', POSE_QOS)
@@ -182,6 +190,10 @@ class LocaliserNode(Node):
         return response
 
     def _heartbeat(self) -> None:
+        self.diag_pub.publish(diag.diagnostic_array([self.heartbeat_status()], self._now_ns()))
+
+    def heartbeat_status(self):
+        """Node status: map loaded?, last reload failure, worker stuck?, counters."""
         with self._lock:
             loaded = self._localiser is not None
             message = 'running' if loaded else f'no map: {self._map_error}'
@@ -189,8 +201,12 @@ class LocaliserNode(Node):
             if loaded and self._map_error:
                 level, message = diag.WARN, self._map_error
             counters = diag.NodeCounters(**vars(self.counters))
-        status = diag.heartbeat_status(level, message, counters, self._hw, self._info_pairs())
-        self.diag_pub.publish(diag.diagnostic_array([status], self._now_ns()))
+        busy_since = self._busy_since
+        busy = 0.0 if busy_since is None else time.monotonic() - busy_since
+        if busy > BUSY_WARN_S and level == diag.OK:
+            level, message = diag.WARN, f'one submap has been in the pipeline for {busy:.0f} s'
+        extra = self._info_pairs() + [('worker_busy_s', f'{busy:.1f}')]
+        return diag.heartbeat_status(level, message, counters, self._hw, extra)
 
     # ------------------------------------------------------------------ worker
     def _run(self) -> None:
@@ -210,11 +226,14 @@ class LocaliserNode(Node):
             item = self._slot.get(timeout=0.25)
             if item is None:
                 continue
+            self._busy_since = time.monotonic()
             try:
                 self._process(item)
             except Exception as exc:  # the worker must survive anything a message can cause
                 log.exception('unexpected error while processing a submap')
                 self._report_error(f'internal error: {type(exc).__name__}: {exc}', 0)
+            finally:
+                self._busy_since = None
 
     def _load_localiser(self, cfg) -> None:
         from hotfloc_core.localiser import Localiser

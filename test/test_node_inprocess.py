@@ -52,3 +52,32 @@ def test_parameter_changes_are_validated_and_queued_for_the_localiser():
         assert node.get_parameter('input_mode').value == 'submap'
     finally:
         _close(ctx, node)
+
+
+def test_heartbeat_reports_missing_map_and_a_stuck_worker():
+    import time
+    from types import SimpleNamespace
+
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from hotfloc_ros.diagnostics import status_values
+
+    ctx, node = _node()
+    try:
+        end = time.monotonic() + 10.0  # the worker thread decides 'loading' -> 'not set'
+        while 'loading' in node.heartbeat_status().message and time.monotonic() < end:
+            time.sleep(0.01)
+        beat = node.heartbeat_status()
+        assert beat.level == DiagnosticStatus.ERROR and 'map_path is not set' in beat.message
+        with node._lock:
+            node._localiser, node._map_error = SimpleNamespace(database=[0, 1, 2]), ''
+        assert node.heartbeat_status().level == DiagnosticStatus.OK
+        assert status_values(node.heartbeat_status())['map_entries'] == '3'
+        node._busy_since = time.monotonic() - 45.0
+        beat = node.heartbeat_status()
+        assert beat.level == DiagnosticStatus.WARN and 'pipeline for 45 s' in beat.message
+        assert float(status_values(beat)['worker_busy_s']) >= 45.0
+    finally:
+        node._busy_since = None
+        node._localiser = None
+        _close(ctx, node)
