@@ -92,10 +92,10 @@ class LocaliserNode(Node):
         self._specs = parameter_specs()
         values = declare_parameters(self, self._specs)
         self.cfg = config_from_values(values, self._specs)  # raises ConfigError with the path
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.counters = diag.NodeCounters()
         self._lock = threading.Lock()  # guards cfg, _pending, _localiser, counters
         self._pending: set[str] = set()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.counters = diag.NodeCounters()
         self._localiser = None
         self._map_error = 'loading'
         self._force_next = threading.Event()
