@@ -44,7 +44,7 @@ FULL = [
     Benchmark('pine_plantation s1', 'pine_plantation', 1),
     Benchmark('open_woodland s1', 'open_woodland', 1),
     Benchmark('eucalypt_dense s2', 'eucalypt_dense', 2),
-    Benchmark('urban s1 (generalisation)', 'urban', 1),
+    Benchmark('urban s1 (generalisation)', 'urban', 1, radii='5,20'),  # MulRan radii
     Benchmark('cross-source eucalypt_dense s1', 'eucalypt_dense', 1, True, '30,50'),
     Benchmark('cross-source open_woodland s1', 'open_woodland', 1, True, '30,50'),
 ]
