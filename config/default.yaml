@@ -60,7 +60,7 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     positive_overlap: 0.1  # range [0.0, 1.0]
     num_gt_patches: 128  # patch pairs, range [1, 4096]
 sgv:  # SpectralGV handcrafted re-ranker.
-  level: 0  # range [0, 8]
+  level: 1  # range [0, 8]
   d_thresh_m: 1.6  # m, range [0.01, 100.0]
   max_points: 512  # points, range [16, 100000]
   power_iterations: 5  # range [1, 100]

@@ -91,9 +91,13 @@ class MSGVConfig:
 
 @dataclass
 class SGVConfig:
-    """SpectralGV handcrafted re-ranker."""
+    """SpectralGV handcrafted re-ranker.
 
-    level: int = spec(0, lo=0, hi=8)
+    level 1 (not the reference's finest level 0): with the CPU point cap, level 0 keeps ~15 % of
+    its octants and loses most true partners (docs/performance.md, re-ranking proxy test).
+    """
+
+    level: int = spec(1, lo=0, hi=8)
     d_thresh_m: float = spec(1.6, lo=0.01, hi=100.0, unit='m')
     max_points: int = spec(512, lo=16, hi=100_000, unit='points')
     power_iterations: int = spec(5, lo=1, hi=100)

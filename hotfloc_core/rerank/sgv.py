@@ -71,7 +71,7 @@ class SGVReranker:
 
     name = 'sgv'
 
-    def __init__(self, level: int = 0, d_thresh_m: float = 1.6, max_points: int = 512,
+    def __init__(self, level: int = 1, d_thresh_m: float = 1.6, max_points: int = 512,
                  power_iterations: int = 5, device: str | torch.device = 'cpu',
                  candidate_chunk: int = 4):
         self.level = int(level)
