@@ -87,6 +87,7 @@ def run_benchmark(b: Benchmark, out: Path, args) -> dict:
     result = out / 'results' / f'{slug(b.name)}.json'
     if args.fresh or not result.exists():
         extra = ['--limit', str(args.limit)] if args.limit else []
+        extra += ['--every', str(args.every)] if args.every > 1 else []
         extra += [] if args.no_peers else ['--peers', 'all', '--map-source', str(source)]
         hotfloc(['evaluate', str(session(world, 1)), '--map', str(map_dir), '--reranker', 'all',
                  '--radii', b.radii, '--json', str(result), '--report',
@@ -143,6 +144,7 @@ def write_docs(path: Path, done: list[tuple[Benchmark, dict]], args, seconds: fl
         f"{os.cpu_count()} CPUs ({platform.processor() or 'cpu'}), "
         f'load average at the end {os.getloadavg()[0]:.1f}',
         f'- {args.submaps} submaps per session'
+        + (f', every {args.every}-th query' if args.every > 1 else '')
         + (f', first {args.limit} queries per benchmark' if args.limit else ''), '',
         '### Protocol', '',
         'Paper protocol (HOTFLoc++ IV-A): Recall@N = a top-N candidate within r metres (2-D); '
@@ -196,6 +198,7 @@ def main() -> int:
     ap.add_argument('--config', default=None)
     ap.add_argument('--submaps', type=int, default=40, help='submaps per session')
     ap.add_argument('--limit', type=int, default=None, help='queries per benchmark')
+    ap.add_argument('--every', type=int, default=1, help='every N-th query (faster, spread out)')
     ap.add_argument('--only', default=None, help='comma list of benchmark-name substrings')
     ap.add_argument('--no-peers', action='store_true')
     ap.add_argument('--quick', action='store_true', help='tiny worlds: a smoke run')

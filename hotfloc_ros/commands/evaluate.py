@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from itertools import islice
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -34,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--config', default=None, help='YAML config (default: config/default.yaml)')
     p.add_argument('--device', default=None, help='torch device (default: runtime.device)')
     p.add_argument('--limit', type=int, default=None, help='evaluate only the first N queries')
+    p.add_argument('--every', type=int, default=1, metavar='N',
+                   help='evaluate every N-th query (a spread-out subsample; before --limit)')
     p.add_argument('--via-ros', action='store_true',
                    help='replay through a live localiser node (rclpy) instead of in-process')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -100,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
                           cfg.build.max_pose_gap_s)
     if args.via_ros:
         from hotfloc_core.eval.runner import run_from_poses
+
+        if args.every != 1:
+            raise InputError('--via-ros replays every query; --every is not supported')
         from hotfloc_ros.replay_ros import replay_via_ros
 
         if len(rerankers) != 1 or peers:
@@ -126,9 +132,11 @@ def run(args: argparse.Namespace) -> int:
             for source in sources:
                 map_clouds.update(load_map_clouds(source, localiser.database,
                                                   localiser.preprocessor))
-        run_data = run_evaluation(localiser, queries, rerankers, peers, map_clouds,
+        every = max(1, args.every)
+        run_data = run_evaluation(localiser, islice(queries, 0, None, every), rerankers, peers,
+                                  map_clouds,
                                   PeerOptions(sc_max_radius_m=cfg.preprocess.crop_radius_m),
-                                  limit=args.limit, total=len(queries),
+                                  limit=args.limit, total=-(-len(queries) // every),
                                   progress=not args.no_progress)
     payload = build_payload(
         run_data, radii_m=radii, map_path=args.map, queries=args.queries,
