@@ -73,6 +73,6 @@ def test_nan_point_gives_finite_scores_and_ranks_last():
     _, query, pos, negs = scene(7, n_neg=2)
     broken = [make_level(lv.xyz.clone(), lv.feats) for lv in negs[0]]
     broken[0].xyz[0, 0] = float('nan')
-    order, scores = SGVReranker(d_thresh_m=1.0).rerank(query, [broken, pos, negs[1]],
+    order, scores = SGVReranker(level=0, d_thresh_m=1.0).rerank(query, [broken, pos, negs[1]],
                                                        np.ones(3))
     assert np.all(np.isfinite(scores)) and order[0] == 1 and scores[0] == 0.0
