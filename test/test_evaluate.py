@@ -95,7 +95,8 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
         assert m['num_queries'] == 2
         assert set(m['runtime_ms']) >= {'encode', 'retrieve', 'rerank', 'register', 'total'}
         assert all(set(v) == {'mean', 'std'} for v in m['runtime_ms'].values())
-        assert 0.0 <= m['success_rate_all'] <= m['success_rate_succ'] + 1e-12 <= 1.0 + 1e-12
+        succ = m['success_rate_succ'] if m['success_rate_succ'] is not None else 1.0
+        assert 0.0 <= m['success_rate_all'] <= succ + 1e-12 <= 1.0 + 1e-12
         for r in ('3', '10', '30'):
             assert m['recall_at_1'][r] <= m['recall_at_5'][r]
     # one shared encoding: identical encode timings across the re-rankers, per query

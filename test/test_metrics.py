@@ -97,3 +97,11 @@ def test_empty_inputs_raise():
         compute_metrics([], DB_XY, [3.0])
     with pytest.raises(InputError):
         compute_metrics([rec(0, [0])], np.zeros((0, 2)), [3.0])
+
+
+def test_rates_are_none_without_denominator_and_runtime_counts_every_query():
+    far = [rec(100.0, [4], pose(100.0), total=5.0)]   # no map entry within 3 m: skipped
+    m = compute_metrics(far, DB_XY, [3.0])
+    assert m['num_queries'] == 0 and m['recall_at_1'] == {'3': None}
+    assert m['success_rate_all'] is None and m['accepted_precision'] is None
+    assert m['runtime_ms']['total']['mean'] == 5.0

@@ -147,7 +147,8 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
     rte_m, rre_deg (means over estimated poses; None if there are none), runtime_ms
     ({stage: {mean, std}}), num_queries (evaluated); extras: num_skipped, recall_curve,
     rte_median_m, rre_median_deg, num_estimates, accepted_rate, accepted_precision.
-    Fractions are in [0, 1]. ``pr_success_radius_m`` defaults to the largest radius.
+    Fractions are in [0, 1]; None when their denominator is empty (e.g. no evaluated query).
+    ``pr_success_radius_m`` defaults to the largest radius.
     """
     radii = sorted(float(r) for r in radii_m)
     pq = per_query(records, db_xy, radii, success_rte_m, success_rre_deg)
@@ -160,21 +161,21 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
     acc = pq.accepted[ev]
     has_est = np.isfinite(pq.rte_m[ev])
 
-    def frac(num: np.ndarray, den_mask: np.ndarray | None = None) -> float:
+    def frac(num: np.ndarray, den_mask: np.ndarray | None = None) -> float | None:
         den = int(den_mask.sum()) if den_mask is not None else len(num)
         sel = num[den_mask] if den_mask is not None else num
-        return float(sel.sum() / den) if den else 0.0
+        return float(sel.sum() / den) if den else None
 
     return {
-        'recall_at_1': {radius_key(r): float(recall_curve(top, r, 1)[-1]) if n_eval else 0.0
+        'recall_at_1': {radius_key(r): float(recall_curve(top, r, 1)[-1]) if n_eval else None
                         for r in radii},
-        'recall_at_5': {radius_key(r): float(recall_curve(top, r, 5)[-1]) if n_eval else 0.0
+        'recall_at_5': {radius_key(r): float(recall_curve(top, r, 5)[-1]) if n_eval else None
                         for r in radii},
         'success_rate_succ': frac(reg_ok, pr_ok),
         'success_rate_all': frac(reg_ok),
         'rte_m': _finite_mean(pq.rte_m[ev]),
         'rre_deg': _finite_mean(pq.rre_deg[ev]),
-        'runtime_ms': runtime_summary([r for r, e in zip(records, pq.evaluated) if e]),
+        'runtime_ms': runtime_summary(records),   # every processed query, evaluated or not
         'num_queries': n_eval,
         'num_skipped': int(len(records) - n_eval),
         'num_estimates': int(has_est.sum()),
