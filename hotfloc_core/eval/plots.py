@@ -74,7 +74,8 @@ def write_plots(run: EvalRun, out_dir: str | Path, radii_m: list[float],
         ax.set_ylabel('recall (%)')
         ax.set_ylim(0, 101)
         ax.grid(alpha=0.3)
-    axes.flat[0].legend(fontsize=7)
+    if axes.flat[0].get_legend_handles_labels()[0]:
+        axes.flat[0].legend(fontsize=7)
     fig.tight_layout()
     paths.append(out / 'recall_at_n.png')
     fig.savefig(paths[-1], dpi=110)
@@ -97,7 +98,8 @@ def write_plots(run: EvalRun, out_dir: str | Path, radii_m: list[float],
         ax.set_ylabel('queries (%)')
         ax.set_ylim(0, 101)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=7)
     fig.tight_layout()
     paths.append(out / 'error_cdf.png')
     fig.savefig(paths[-1], dpi=110)
