@@ -154,3 +154,25 @@ def test_evaluate_errors_are_one_line(setup, capsys):
     rc = main(['evaluate', str(root / 'queries'), '--map', str(root / 'map'), '--weights',
                str(weights), '--radii', '3,x'])
     assert rc == 1
+
+
+@pytest.mark.slow
+@pytest.mark.ros
+def test_via_ros_ranks_like_in_process(setup):
+    """`--via-ros` replays through a live localiser node: same rankings as in-process."""
+    root, cfg, cfg_path, weights = setup
+    common = [str(root / 'queries'), '--map', str(root / 'map'), '--weights', str(weights),
+              '--config', str(cfg_path), '--reranker', 'msgv', '--limit', '2', '--no-progress']
+    assert main(['evaluate', *common, '--json', str(root / 'inproc.json')]) == 0
+    assert main(['evaluate', *common, '--via-ros', '--json', str(root / 'ros.json')]) == 0
+    ours = json.loads((root / 'inproc.json').read_text())['per_query']['msgv']
+    ros = json.loads((root / 'ros.json').read_text())
+    assert ros['via_ros'] is True
+    got = ros['per_query']['msgv']
+    assert [r['stamp_ns'] for r in got] == [r['stamp_ns'] for r in ours]
+    assert [r['top5'] for r in got] == [r['top5'] for r in ours]
+    # the node publishes only accepted poses; those must match the in-process ones
+    for a, b in zip(got, ours):
+        assert a['accepted'] == b['accepted']
+        if a['accepted']:
+            np.testing.assert_allclose(a['T_map_est'], b['T_map_est'], atol=1e-5)
