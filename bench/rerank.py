@@ -5,12 +5,15 @@ octants fine -> coarse); features are random (timing does not depend on their va
 
     .venv/bin/python bench/rerank.py [--k 20] [--threads 2] [--repeats 10]
         [--sizes 5000,1200,200] [--dims 64,128,64] [--caps 1024,512] [--lambdas 512,256,128 ...]
-    .venv/bin/python bench/rerank.py --ablation [--steps 150] [--seeds 3]
+    .venv/bin/python bench/rerank.py --ablation [--steps 300] [--seeds 3]
+    .venv/bin/python bench/rerank.py --proxy [--seeds 12] [--feat-noise 4.0]
 
 Prints one line per configuration: median / min wall ms per query and CPU ms per query.
 ``--ablation`` instead trains MSGV with soft vs hard matching on synthetic pairs whose features
 carry a dominant nuisance component (so the feature MLPs must learn to ignore it) and prints the
-held-out pairwise accuracy P(beta_pos > beta_neg) and BCE of each.
+held-out pairwise accuracy P(beta_pos > beta_neg) and BCE of each. ``--proxy`` compares
+SGV (level, cap, d) and untrained MSGV on toy-forest views with oracle (smooth, noisy) features:
+1 positive (<= 6 m away) against 1 other-forest and 4 partly overlapping (14 m) negatives.
 """
 
 from __future__ import annotations
@@ -130,6 +133,58 @@ def ablation(steps: int, seeds: int, nuisance: float, lr: float) -> None:
               f'{np.mean(accs):.3f} (per seed {accs}), BCE {np.mean(bces):.3f}')
 
 
+def _proxy_view(world: np.ndarray, center: np.ndarray, rng: np.random.Generator,
+                feat_seed: int, noise: float) -> list[LevelFeatures]:
+    """A 30 m-radius view of ``world`` at ``center`` in a random yaw frame, voxel levels
+    1.875 / 3.75 / 7.5 m (like the cpu-small octree), oracle Fourier features plus noise."""
+    from hotfloc_core.geometry import apply, invert
+    from hotfloc_core.model.oracle_levels import random_fourier_features, voxel_pyramid
+
+    sel = np.linalg.norm(world[:, :2] - center[:2], axis=1) < 30.0
+    yaw = rng.uniform(0.0, 2 * np.pi)
+    T_world_body = np.eye(4)
+    T_world_body[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T_world_body[:2, 3] = center[:2]
+    pts = apply(invert(T_world_body), world[sel]) + rng.normal(0, 0.03, (int(sel.sum()), 3))
+    f = random_fourier_features(world[sel], 32, 2.0, seed=feat_seed) * 4
+    f = f + noise * rng.normal(size=f.shape) * np.abs(f).mean()
+    return voxel_pyramid(pts, [1.875, 3.75, 7.5], f)
+
+
+def proxy(seeds: int, noise: float) -> None:
+    """Top-1 of the positive among 6 candidates for SGV settings and untrained MSGV."""
+    from hotfloc_core.model.oracle_levels import toy_forest
+
+    results: dict[str, list[np.ndarray]] = {}
+    for seed in tqdm(range(seeds), desc='proxy', leave=False):
+        rng = np.random.default_rng(seed)
+        world = toy_forest(rng, num_trees=220, size_m=100.0, ground_points=12000)
+        other = toy_forest(rng, num_trees=220, size_m=100.0, ground_points=12000)
+        a = rng.uniform(-15, 15, 3)
+        query = _proxy_view(world, a, rng, seed, noise)
+        cands = [_proxy_view(world, a + np.r_[rng.uniform(-6, 6, 2), 0], rng, seed, noise),
+                 _proxy_view(other, rng.uniform(-15, 15, 3), rng, 1000 + seed, noise)]
+        cands += [_proxy_view(world, a + np.r_[d, 0.0], rng, seed, noise)
+                  for d in ([14.0, 0.0], [0.0, -14.0], [-14.0, 0.0], [0.0, 14.0])]
+        for level in (0, 1):
+            for cap in (512, 4096):
+                for d in (1.6, 3.0):
+                    sgv = SGVReranker(level=level, d_thresh_m=d, max_points=cap)
+                    results.setdefault(f'sgv level={level} cap={cap} d={d}', []).append(
+                        sgv.scores(query, cands).numpy())
+        for cap in (512, 4096):
+            msgv = MSGV.fixed_identity([256, 128, 64], [5.0] * 3, max_points_per_level=cap)
+            with torch.no_grad():
+                results.setdefault(f'msgv fixed-identity cap={cap}', []).append(
+                    msgv(query, cands).numpy())
+    print(f'proxy: seeds={seeds} feat_noise={noise}; octants per level '
+          f'{[len(lv) for lv in query]} (last query)')
+    for name, rows in results.items():
+        v = np.array(rows)
+        print(f'{name:34s} top-1 {np.mean(v.argmax(1) == 0):.2f}  positive {v[:, 0].mean():.3f}'
+              f'  negatives {v[:, 1:].mean():.3f}')
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--k', type=int, default=20)
@@ -146,10 +201,15 @@ def main() -> None:
     ap.add_argument('--seeds', type=int, default=3)
     ap.add_argument('--nuisance', type=float, default=0.8)
     ap.add_argument('--lr', type=float, default=3e-3)
+    ap.add_argument('--proxy', action='store_true', help='SGV/MSGV on toy-forest views')
+    ap.add_argument('--feat-noise', type=float, default=4.0)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.ablation:
         ablation(args.steps, args.seeds, args.nuisance, args.lr)
+        return
+    if args.proxy:
+        proxy(args.seeds, args.feat_noise)
         return
     sizes = [int(x) for x in args.sizes.split(',')]
     dims = [int(x) for x in args.dims.split(',')]
