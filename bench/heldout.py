@@ -8,7 +8,8 @@ are 70 m squares every 50 m, so every ground position lies within 36 m of a tile
 paper's 10 m radius would skip most queries). Every benchmark evaluates all
 three re-rankers (sharing one encoding per query) and the peers, on the same queries.
 
-Resumable: finished worlds, maps and result JSONs under --out are reused (--fresh redoes them).
+Resumable: worlds, and maps / result JSONs made with the same weights, under --out are reused
+(--fresh redoes everything).
 
     .venv/bin/python bench/heldout.py                    # full benchmark -> docs/evaluation.md
     .venv/bin/python bench/heldout.py --quick --docs /tmp/eval.md    # minutes-sized smoke run
@@ -72,6 +73,14 @@ def session(world: Path, k: int) -> Path:
     return bag if bag.exists() else world / 'folders' / f'session_{k:02d}'
 
 
+def _stale(path: Path, key: str, fingerprint: str) -> bool:
+    """True when ``path`` is missing or was made with another model (JSON ``key``)."""
+    try:
+        return json.loads(path.read_text()).get(key) != fingerprint
+    except (OSError, ValueError):
+        return True
+
+
 def run_benchmark(b: Benchmark, out: Path, args) -> dict:
     world = out / 'worlds' / f'{b.preset}_{b.seed}'
     if args.fresh or not (world / 'splits.json').exists():
@@ -81,11 +90,11 @@ def run_benchmark(b: Benchmark, out: Path, args) -> dict:
     source = world / 'aerial' if b.cross_source else session(world, 0)
     common = (['--weights', args.weights] if args.weights else []) + \
         (['--config', args.config] if args.config else [])
-    if args.fresh or not (map_dir / 'manifest.json').exists():
+    if args.fresh or _stale(map_dir / 'manifest.json', 'fingerprint', args.fingerprint):
         hotfloc(['build-map', str(source), '-o', str(map_dir), '--overwrite',
                  '--no-progress'] + common)
     result = out / 'results' / f'{slug(b.name)}.json'
-    if args.fresh or not result.exists():
+    if args.fresh or _stale(result, 'model_fingerprint', args.fingerprint):
         extra = ['--limit', str(args.limit)] if args.limit else []
         extra += ['--every', str(args.every)] if args.every > 1 else []
         extra += [] if args.no_peers else ['--peers', 'all', '--map-source', str(source)]
@@ -212,6 +221,9 @@ def main() -> int:
         print(f'heldout: no trained weights at {weights}; nothing to benchmark', file=sys.stderr)
         return 1
     args.weights = str(weights)
+    from hotfloc_core.model.network import load_network
+
+    args.fingerprint = load_network(weights).fingerprint()  # maps/results of other weights: redo
     benches = QUICK if args.quick else FULL
     if args.quick and args.submaps == 40:
         args.submaps = 8
