@@ -234,10 +234,12 @@ class MSGV(nn.Module):
             sim = fq @ fp.t()                                                # (Nq, Np)
         else:
             sim = torch.mm(fq, fp.t(), out=buf[:len(fq) * len(fp)].view(len(fq), len(fp)))
-        best_sim, best_j = sim.max(dim=1)                                    # (Nq,)
+        # amax is ~8x faster than max-with-indices on CPU; indices only for the kept rows.
+        best_sim = sim.amax(dim=1)                                           # (Nq,)
         sel = best_sim.topk(n_corr).indices                                  # (n,)
+        best_j = torch.index_select(sim, 0, sel).max(dim=1).indices          # (n,)
         corr_q = q_xyz[sel]
-        corr_p = p_xyz[best_j[sel]]                                          # (n, 3)
+        corr_p = p_xyz[best_j]                                               # (n, 3)
         # Soft matching: the match's similarity (1 + cos) / 2 in [0, 1] weights M; it carries
         # the gradient to the feature MLPs (positions stay hard, see the module docstring).
         conf = 0.5 * (best_sim[sel] + 1.0) if self.soft_matching else q_xyz.new_ones(n_corr)
