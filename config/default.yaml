@@ -112,6 +112,7 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
   tsap_tau: 0.01  # range [1e-05, 10.0]
   positives_per_query: 4  # range [1, 1024]
   triplet_margin: 0.2  # range [0.0, 2.0]
+  stage2_pr_loss: triplet  # one of triplet|tsap
   rerank_triplets: 4  # anchors, range [0, 1024]
   registration_pairs: 2  # pairs, range [0, 1024]
   lambda_rr: 1.0  # range [0.0, 100.0]

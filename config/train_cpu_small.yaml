@@ -15,6 +15,9 @@ train:
   num_threads: 2
   max_points: 20000   # = preprocess.max_points: the stem sees log point counts, keep the density
   positive_radius_m: 5.0
+  # The batch-hard triplet loss collapsed here (pinned at the 0.2 margin for 25 steps after a
+  # short stage 1), so stage 2 keeps TSAP; hard triplets are still mined for the MSGV loss.
+  stage2_pr_loss: tsap
   negative_radius_m: 20.0
   registration_radius_m: 4.0
   rerank_triplets: 3
@@ -32,9 +35,9 @@ train:
     warmup_steps: 10
     lr_milestones: [0.75]
   stage2:
-    epochs: 4
+    epochs: 6
     steps_per_epoch: 25
-    batch_pairs: 4
-    lr: 0.0008
+    batch_pairs: 6
+    lr: 0.0004
     warmup_steps: 5
     lr_milestones: [0.75]

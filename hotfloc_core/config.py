@@ -259,6 +259,7 @@ class TrainConfig:
     tsap_tau: float = spec(0.01, lo=1e-5, hi=10.0)
     positives_per_query: int = spec(4, lo=1, hi=1024)
     triplet_margin: float = spec(0.2, lo=0.0, hi=2.0)
+    stage2_pr_loss: str = spec('triplet', choices=('triplet', 'tsap'))
     rerank_triplets: int = spec(4, lo=0, hi=1024, unit='anchors')
     registration_pairs: int = spec(2, lo=0, hi=1024, unit='pairs')
     lambda_rr: float = spec(1.0, lo=0.0, hi=100.0)

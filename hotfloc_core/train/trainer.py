@@ -227,6 +227,9 @@ class Trainer:
             row['loss_pr'] = float(loss.detach())
             return loss, row
         loss_pr, trip = losses.batch_hard_triplet(desc, pos, neg, self.tc.triplet_margin)
+        if self.tc.stage2_pr_loss == 'tsap':    # triplets still mined for the MSGV loss
+            loss_pr = losses.truncated_smooth_ap(desc, pos, neg, self.tc.tsap_tau,
+                                                 self.tc.positives_per_query)
         row['loss_pr'] = float(loss_pr.detach())
         row['triplets'] = len(trip.anchor)
         loss = loss_pr
