@@ -130,3 +130,17 @@ def test_cap_points():
     out = cap_points(pts, 4, np.random.default_rng(0))
     assert out.shape == (4, 3) and np.all(np.diff(out[:, 0]) > 0)
     assert cap_points(pts, 20, np.random.default_rng(0)) is pts
+
+
+def test_csv_log_appends_resumes_truncates_and_widens(tmp_path):
+    from hotfloc_core.train.curves import CsvLog, read_csv
+
+    log = CsvLog(tmp_path / 'log.csv')
+    for s in range(1, 4):
+        log.write({'global_step': s, 'loss': 1.0 / s})
+    again = CsvLog(tmp_path / 'log.csv')            # a resumed run keeps the header
+    again.truncate_after(2)
+    again.write({'global_step': 3, 'loss': 0.5, 'extra': 7})
+    rows = read_csv(tmp_path / 'log.csv')
+    assert [r['global_step'] for r in rows] == ['1', '2', '3']
+    assert rows[-1]['extra'] == '7' and rows[0]['extra'] == '' and rows[-1]['loss'] == '0.5'

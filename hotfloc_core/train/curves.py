@@ -8,7 +8,7 @@ from typing import Any
 
 
 class CsvLog:
-    """Appends dict rows to a CSV file; the header is fixed by the first row ever written."""
+    """Appends dict rows to a CSV file; a row with new keys widens the header (file rewritten)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -22,6 +22,13 @@ class CsvLog:
         if new:
             self.fields = list(row)
             self.path.parent.mkdir(parents=True, exist_ok=True)
+        elif any(k not in self.fields for k in row):   # new columns: rewrite with a wider header
+            old = read_csv(self.path)
+            self.fields += [k for k in row if k not in self.fields]
+            with open(self.path, 'w', newline='') as fh:
+                w = csv.DictWriter(fh, fieldnames=self.fields)
+                w.writeheader()
+                w.writerows(old)
         with open(self.path, 'a', newline='') as fh:
             w = csv.DictWriter(fh, fieldnames=self.fields, extrasaction='ignore')
             if new:
@@ -88,7 +95,7 @@ def plot_curves(train_csv: str | Path, val_csv: str | Path, png: str | Path) -> 
         ax_l.legend(fontsize=8)
     if val:
         step = _col(val, 'global_step')
-        for key in ('recall_at_1', 'recall_at_1_msgv', 'reg_success'):
+        for key in ('recall_at_1', 'recall_at_1_msgv', 'reg_success', 'reg_success_gt_pairs'):
             ax_v.plot(step, _col(val, key), marker='o', label=key)
         ax_v.set_ylim(-0.02, 1.02)
         ax_v.set_xlabel('step')

@@ -65,7 +65,9 @@ def validate(net, data: SubmapSet, split: ValidationSplit, device: str = 'cpu',
              top_k: int = 10, radius_m: float = 3.0, max_registrations: int = 16,
              success_rte_m: float = 2.0, success_rre_deg: float = 5.0) -> dict[str, float]:
     """Run the validation protocol; returns recall_at_1, recall_at_1_msgv, recall_at_5,
-    reg_success, rte_m, rre_deg (means over successful registrations), num_queries."""
+    reg_success, rte_m, rre_deg (means over successful registrations) on the re-ranked true
+    matches, the same three with suffix ``_gt_pairs`` on (query, ground-truth nearest database
+    submap) pairs, and num_queries."""
     was_training = net.training
     net.eval()
     try:
@@ -88,6 +90,12 @@ def validate(net, data: SubmapSet, split: ValidationSplit, device: str = 'cpu',
         out.update(_registration(net, data, split, q_levels, db_levels, msgv_top1,
                                  d1 <= radius_m, max_registrations, success_rte_m,
                                  success_rre_deg))
+        # Registration alone: every query against its ground-truth nearest database submap.
+        nearest = data.distance(split.queries[:, None], split.database[None, :]).argmin(1)
+        gt = _registration(net, data, split, q_levels, db_levels, nearest,
+                           np.ones(len(nearest), bool), max_registrations, success_rte_m,
+                           success_rre_deg)
+        out.update({f'{k}_gt_pairs': v for k, v in gt.items()})
         return out
     finally:
         net.train(was_training)
