@@ -4,7 +4,9 @@ For every pyramid level s (fine -> coarse) the query and each of the k candidate
 cosine similarity of MLP-projected local features; the lambda_s query points with the best
 matches form correspondences whose pairwise length consistency (sigma_d) gives a matrix M_s. Its
 leading eigenvector (power iteration), sorted and min-max normalised, plus the spectral score
-v^T M v / n of every level feed an MLP that outputs the fitness beta in [0, 1].
+v^T M v / n of every level feed an MLP that outputs the fitness beta in [0, 1]. The feature
+MLPs are residual (zero-init MLP + orthogonal linear skip) and the head adds a learnable
+gain * (mean spectral score - offset) prior, so an untrained MSGV ranks like multi-scale SGV.
 
 Beyond the reference (where only the output MLP learns), ``soft_matching`` makes the score
 differentiable in the features: each correspondence carries its feature similarity
