@@ -35,7 +35,7 @@ train:
     warmup_steps: 10
     lr_milestones: [0.75]
   stage2:
-    epochs: 6
+    epochs: 7
     steps_per_epoch: 25
     batch_pairs: 6
     lr: 0.0004
