@@ -112,3 +112,14 @@ def test_paths_in_parameters_are_not_expanded_or_executed(bare_node, tmp_path):
         assert not res.success and repr(path) in res.message, res.message
     assert not marker.exists()
     assert proc.alive()
+
+
+def test_invalid_startup_parameter_exits_with_the_reason(colcon_install, tmp_path):
+    import subprocess
+
+    exe = colcon_install / 'hotfloc_ros' / 'lib' / 'hotfloc_ros' / 'localiser'
+    proc = subprocess.run([str(exe), '--ros-args', '-p', 'accept.min_inlier_ratio:=3.0'],
+                          env=ros_env(unique_domain_id(), installed_env(colcon_install)),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert 'accept.min_inlier_ratio' in proc.stderr and 'maximum' in proc.stderr
