@@ -1,8 +1,9 @@
 """MarkerArray for RViz: candidate positions coloured by score, the accepted match and the pose.
 
 Namespaces: ``candidates`` (one sphere per candidate, red = lowest score, green = highest,
-id = rank), ``match`` (a line from the query pose to the matched candidate) and ``pose`` (an arrow
-at the accepted pose). Every publication first deletes the previous markers (DELETEALL).
+id = rank), ``candidate_labels`` (text "map id: score" above each sphere), ``match`` (a line
+from the query pose to the matched candidate) and ``pose`` (an arrow at the accepted pose).
+Every publication first deletes the previous markers (DELETEALL).
 """
 
 from __future__ import annotations
@@ -45,8 +46,16 @@ def result_markers(result: LocalisationResult, map_frame: str) -> MarkerArray:
         m.pose = matrix_to_pose(cand.T_map_cand)
         m.scale.x = m.scale.y = m.scale.z = 2.0 if cand.index == result.matched_index else 1.0
         m.color = score_colour(float(score), float(lo), float(hi))
-        m.text = f'{cand.index}: {float(score):.3f}'
         markers.append(m)
+        label = _marker('candidate_labels', rank, Marker.TEXT_VIEW_FACING, frame,
+                        result.stamp_ns)
+        label.pose.position.x = m.pose.position.x
+        label.pose.position.y = m.pose.position.y
+        label.pose.position.z = m.pose.position.z + 2.0
+        label.scale.z = 1.0
+        label.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
+        label.text = f'{cand.index}: {float(score):.3f}'
+        markers.append(label)
     if result.accepted and result.T_map_query is not None:
         arrow = _marker('pose', 0, Marker.ARROW, frame, result.stamp_ns)
         arrow.pose = matrix_to_pose(result.T_map_query)

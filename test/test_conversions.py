@@ -119,6 +119,8 @@ def test_markers_colour_by_score_and_show_match():
     assert len(spheres) == len(res.candidates)
     assert spheres[0].color.g > spheres[-1].color.g  # best score greenest
     assert spheres[-1].color.r > spheres[0].color.r
-    assert {m.ns for m in markers} == {'', 'candidates', 'pose', 'match'}
+    assert {m.ns for m in markers} == {'', 'candidates', 'candidate_labels', 'pose', 'match'}
+    labels = [m for m in markers if m.ns == 'candidate_labels']
+    assert labels[0].text == f'{res.candidates[0].index}: 0.900'
     rejected = result_markers(_result(False, np.random.default_rng(6)), 'map').markers
-    assert {m.ns for m in rejected} == {'', 'candidates'}
+    assert {m.ns for m in rejected} == {'', 'candidates', 'candidate_labels'}
