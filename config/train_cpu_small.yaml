@@ -8,7 +8,7 @@
 # localiser sees.
 train:
   data: [data/train/train]
-  val_data: [data/train/val/mixed_2000]
+  val_data: [data/train/val/mixed_2000, data/train/val/mixed_2001]
   cache_dir: cache/train
   out_dir: runs/cpu-small
   seed: 7
@@ -20,11 +20,11 @@ train:
   stage2_pr_loss: tsap
   negative_radius_m: 20.0
   registration_radius_m: 4.0
-  rerank_triplets: 3
-  registration_pairs: 2
+  rerank_triplets: 4
+  registration_pairs: 3
   checkpoint_every_s: 180.0
-  val_queries: 20
-  val_registrations: 8
+  val_queries: 40
+  val_registrations: 16
   val_top_k: 10
   val_radius_m: 3.0
   stage1:
@@ -35,9 +35,9 @@ train:
     warmup_steps: 10
     lr_milestones: [0.75]
   stage2:
-    epochs: 7
-    steps_per_epoch: 25
-    batch_pairs: 6
+    epochs: 21
+    steps_per_epoch: 50
+    batch_pairs: 8
     lr: 0.0004
     warmup_steps: 5
     lr_milestones: [0.75]
