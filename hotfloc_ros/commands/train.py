@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
 import signal
 from pathlib import Path
@@ -29,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Spinning OpenMP workers make each step ~10x slower when another process holds a core
+    # (measured here: 48 s -> 5 s per step); must be set before torch starts its thread pool.
+    os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
     from hotfloc_core.config import load_config
     from hotfloc_core.train.trainer import Trainer
 
