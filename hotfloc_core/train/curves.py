@@ -79,14 +79,15 @@ def plot_curves(train_csv: str | Path, val_csv: str | Path, png: str | Path) -> 
     train, val = read_csv(train_csv), read_csv(val_csv)
     fig, (ax_l, ax_v) = plt.subplots(1, 2, figsize=(11, 4))
     if train:
-        step = _col(train, 'global_step')
+        step = np.asarray(_col(train, 'global_step'))
         for key in ('loss', 'loss_pr', 'loss_rr', 'loss_cm', 'loss_fm'):
             y = np.asarray(_col(train, key))
-            if not np.isfinite(y).any():
+            ok = np.isfinite(y)
+            if not ok.any():
                 continue
-            w = max(1, min(25, len(y) // 10))
-            ys = np.convolve(np.nan_to_num(y), np.ones(w) / w, mode='valid')
-            ax_l.plot(step[w - 1:], ys, label=key)
+            w = max(1, min(25, int(ok.sum()) // 10))
+            ys = np.convolve(y[ok], np.ones(w) / w, mode='valid')
+            ax_l.plot(step[ok][w - 1:], ys, label=key)
         for r0, r1 in zip(train, train[1:]):
             if r0['stage'] != r1['stage']:
                 ax_l.axvline(float(r1['global_step']), color='k', ls=':', lw=1)
