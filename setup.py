@@ -11,6 +11,8 @@ HERE = Path(__file__).resolve().parent
 def share_files(folder: str) -> list[tuple[str, list[str]]]:
     """data_files entries installing ``folder`` (recursively) under share/hotfloc_ros/."""
     out = []
+    if not (HERE / folder).is_dir():
+        return out
     for d in sorted(p for p in (HERE / folder).rglob('*') if p.is_dir()) + [HERE / folder]:
         files = [str(f.relative_to(HERE)) for f in d.iterdir() if f.is_file()]
         if files:
