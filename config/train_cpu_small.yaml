@@ -35,7 +35,7 @@ train:
     warmup_steps: 10
     lr_milestones: [0.75]
   stage2:
-    epochs: 13
+    epochs: 17
     steps_per_epoch: 50
     batch_pairs: 8
     lr: 0.0004
