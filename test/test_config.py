@@ -5,8 +5,13 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from hotfloc_core.config import (DEFAULT_CONFIG_PATH, HotflocConfig, dump_commented, dump_config,
-                                 load_config)
+from hotfloc_core.config import (
+    DEFAULT_CONFIG_PATH,
+    HotflocConfig,
+    dump_commented,
+    dump_config,
+    load_config,
+)
 from hotfloc_core.config_base import flatten, set_dotted
 from hotfloc_core.errors import ConfigError
 

@@ -12,7 +12,7 @@ import pytest
 
 pytestmark = pytest.mark.ros
 
-PUBLISHER = textwrap.dedent('''
+PUBLISHER = textwrap.dedent("""
     import sys, time
     import numpy as np
     import rclpy
@@ -32,7 +32,7 @@ PUBLISHER = textwrap.dedent('''
     while time.time() < end:
         pub.publish(msg)
         rclpy.spin_once(node, timeout_sec=0.1)
-''')
+""")
 
 
 def test_pointcloud2_between_processes():
