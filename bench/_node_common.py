@@ -7,7 +7,6 @@ import argparse
 import json
 import os
 import random
-import signal
 import subprocess
 import sys
 import tempfile
@@ -18,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from hotfloc_ros.replay_ros import stop_process
 
 
 def add_load_arguments(p: argparse.ArgumentParser, duration_s: float) -> None:
@@ -278,7 +279,7 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
             stages = {k: float(np.median(v)) for k, v in listener.stage_ms.items()}
     finally:
         listener.close()
-        _stop(proc)
+        stop_process(proc, timeout_s=15.0)
         log.close()
     t = np.array([r[0] for r in rss])
     m = np.array([r[1] for r in rss])
@@ -313,14 +314,6 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(15.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def write_json(report: LoadReport, path: str | None, extra: dict | None = None) -> None:

@@ -193,7 +193,7 @@ def replay_via_ros(queries: str | Path, map_path: str | Path, weights: str | Pat
             node.destroy_node()
             rclpy.try_shutdown(context=context)
             spin.join(timeout=5.0)
-            _stop(proc)
+            stop_process(proc)
             log_file.close()
     return results
 
@@ -214,13 +214,14 @@ def _wait_matched(publisher, timeout_s: float) -> None:
         raise HotflocError(f'no localiser subscribed to {publisher.topic_name} in {timeout_s} s')
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGINT ``proc`` (a node shuts down cleanly), SIGKILL it after ``timeout_s``."""
     import signal
 
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(10.0)
+            proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
