@@ -98,7 +98,7 @@ def make_sim_map(out: Path, num_submaps: int = 8, seed: int = 3, max_points: int
     import torch
 
     from hotfloc_core.config import HotflocConfig
-    from hotfloc_core.database_writer import MapDatabaseWriter
+    from hotfloc_core.mapping import write_map_from_clouds
     from hotfloc_core.model.network import HOTFLoc, save_network
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.sim.generate import simulate
@@ -112,12 +112,9 @@ def make_sim_map(out: Path, num_submaps: int = 8, seed: int = 3, max_points: int
     net = HOTFLoc.from_config(cfg.model).eval()
     weights = out / 'weights.safetensors'
     save_network(net, weights)
-    pre = Preprocessor.from_config(cfg.preprocess)
-    with MapDatabaseWriter(out / 'map', net.fingerprint(), net.level_dims, 'bench') as w:
-        for pts, T, stamp in zip(session.submaps, session.T_map_body, session.stamps_ns):
-            with torch.inference_mode():
-                enc = net.encode([torch.from_numpy(pre(pts))])
-            w.add(enc.cloud(0), enc.global_desc[0], T, int(stamp))
+    write_map_from_clouds(out / 'map', net.encode, net.fingerprint(), net.level_dims,
+                          Preprocessor.from_config(cfg.preprocess), session.submaps,
+                          session.T_map_body, session.stamps_ns, 'bench')
     return weights, out / 'map', list(session.submaps)
 
 

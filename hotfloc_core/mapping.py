@@ -96,6 +96,17 @@ def build_map(source_path: str | Path, out_path: str | Path,
             'seconds': round(time.perf_counter() - t0, 3)}
 
 
+def write_map_from_clouds(path: str | Path, encoder: Callable, fingerprint: str,
+                          level_dims: list[int], preprocessor, clouds, T_map_body, stamps_ns,
+                          source: str) -> Path:
+    """Encode in-memory clouds ((N, 3) float32 body frame, with (4, 4) T_map_body and int ns
+    stamps) one by one and write them as a new map database at ``path``."""
+    with MapDatabaseWriter(path, fingerprint, level_dims, source) as writer:
+        for pts, T, stamp in zip(clouds, T_map_body, stamps_ns):
+            _encode_and_add(writer, encoder, [(preprocessor(pts), T, int(stamp))])
+    return Path(path)
+
+
 def _encode_and_add(writer: MapDatabaseWriter, encoder: Callable,
                     batch: list[tuple[np.ndarray, np.ndarray, int]]) -> None:
     enc = encoder([torch.from_numpy(np.ascontiguousarray(p)) for p, _, _ in batch])

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from hotfloc_core.config import HotflocConfig, load_config
-from hotfloc_core.database_writer import MapDatabaseWriter
+from hotfloc_core.mapping import write_map_from_clouds
 from hotfloc_core.model.network import HOTFLoc, save_network
 from hotfloc_core.preprocess import Preprocessor
 from hotfloc_core.sim.generate import simulate
@@ -39,13 +39,9 @@ def node_config() -> HotflocConfig:
 
 def write_map(path: Path, net: HOTFLoc, cfg: HotflocConfig, submaps, T_map_body, stamps_ns,
               ) -> Path:
-    pre = Preprocessor.from_config(cfg.preprocess)
-    with MapDatabaseWriter(path, net.fingerprint(), net.level_dims, 'node test') as writer:
-        for pts, T, stamp in zip(submaps, T_map_body, stamps_ns):
-            with torch.inference_mode():
-                enc = net.encode([torch.from_numpy(pre(pts))])
-            writer.add(enc.cloud(0), enc.global_desc[0], T, int(stamp))
-    return path
+    return write_map_from_clouds(path, net.encode, net.fingerprint(), net.level_dims,
+                                 Preprocessor.from_config(cfg.preprocess), submaps, T_map_body,
+                                 stamps_ns, 'node test')
 
 
 def make_test_map(out: Path, num_submaps: int = 4, seed: int = 3) -> TestMap:
