@@ -152,3 +152,18 @@ def test_adam_state_is_remapped_by_parameter_name(tmp_path):
     st_a, st_b = opt_a.state[a['x'].weight], opt_b.state[b['x'].weight]
     assert torch.equal(st_a['exp_avg'], st_b['exp_avg'])
     assert b['y'].weight not in opt_b.state
+
+
+def test_start_from_accepts_an_exported_weights_file(runs, tmp_path):
+    from hotfloc_core.model.network import save_network
+
+    cfg = tiny_config(runs, tmp_path / 'cache')
+    torch.manual_seed(3)
+    src = Trainer(cfg, tmp_path / 'a').net
+    save_network(src, tmp_path / 'exported.safetensors')
+    torch.manual_seed(4)                      # a differently initialised trainer
+    tr = Trainer(cfg, tmp_path / 'b')
+    tr.start_from(tmp_path / 'exported.safetensors', stage=2)
+    assert tr.progress.stage == 2 and tr.progress.global_step == 0
+    for (name, a), b in zip(src.state_dict().items(), tr.net.state_dict().values()):
+        assert torch.equal(a, b), name

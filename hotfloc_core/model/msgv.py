@@ -190,67 +190,75 @@ class MSGV(nn.Module):
         mlp = self.feature_mlps[s]
         q_xyz, q_feat = self._capped(query)                                  # (Nq, 3), (Nq, C)
         fq = F.normalize(mlp(q_feat), dim=-1) if len(q_xyz) else None        # (Nq, D)
-        # All candidates' capped points go through the MLP in one call; matching then runs per
-        # candidate (no padding; row-wise GEMMs give the same values as one-by-one calls).
+        # All candidates' capped points go through the MLP in one call and are matched in one
+        # batched GEMM (padded to the largest candidate).
         p_xyz, p_feat, counts = capped_concat(cands, self.max_points_per_level)
         fp = F.normalize(mlp(p_feat), dim=-1) if len(p_xyz) else p_feat      # (M, D)
-        # Without autograd one similarity buffer serves every candidate (fewer page faults).
-        track = torch.is_grad_enabled() and fp.requires_grad
-        buf = None if track or not len(q_xyz) else q_xyz.new_empty(len(q_xyz) * max(counts))
-        matches = [self._match(q_xyz, fq, xyz_b, fp_b, lam, buf) for xyz_b, fp_b in
-                   zip(torch.split(p_xyz, counts), torch.split(fp, counts))]
-        corr_q = torch.stack([m[0] for m in matches])                       # (k, lam, 3)
-        corr_p = torch.stack([m[1] for m in matches])                       # (k, lam, 3)
-        conf = torch.stack([m[2] for m in matches]) if self.soft_matching else None
-        valid = torch.stack([m[3] for m in matches])                        # (k, lam) bool
+        corr_q, corr_p, conf, valid = self._match_all(q_xyz, fq, p_xyz, fp, counts, lam)
         # Chunks of candidates keep the (chunk, lam, lam) intermediates cache-sized: on CPU
         # that is several times faster than one (k, lam, lam) pass, with identical results.
         out_v, out_sc = [], []
         for i in range(0, len(cands), self.candidate_chunk):
             part = slice(i, i + self.candidate_chunk)
             m = consistency_matrix(corr_q[part], corr_p[part], self.sigma_d_m[s], valid[part],
-                                   None if conf is None else conf[part])   # (c, lam, lam)
+                                   conf[part] if self.soft_matching else None)  # (c, lam, lam)
             v = leading_eigenvector(m, valid[part], self.power_iterations)
             out_v.append(sorted_minmax(v, valid[part]))
             out_sc.append(spectral_score(m, v, valid[part]))
         return torch.cat(out_v), torch.cat(out_sc)
 
-    def _match(self, q_xyz: torch.Tensor, fq: torch.Tensor | None, p_xyz: torch.Tensor,
-               fp: torch.Tensor, lam: int, buf: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Top-lam correspondences of one candidate, padded to lam.
+    def _match_all(self, q_xyz: torch.Tensor, fq: torch.Tensor | None, p_xyz: torch.Tensor,
+                   fp: torch.Tensor, counts: list[int], lam: int
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Top-lam correspondences of every candidate at once, padded to lam.
 
-        q_xyz (Nq, 3) / p_xyz (Np, 3) metres; fq (Nq, D) / fp (Np, D) unit projected features;
-        buf: optional flat float32 scratch of >= Nq * Np elements for the similarity (no grad).
+        q_xyz (Nq, 3) query-frame metres and fq (Nq, D) unit projected features; p_xyz (M, 3)
+        and fp (M, D) the k candidates' capped points concatenated (``counts`` per candidate).
+        The candidates are padded to P = max(counts) and matched with one batched GEMM (k, Nq,
+        P): per-candidate GEMMs and reductions cost more in dispatch than in arithmetic on CPU.
 
-        Returns corr_q (lam, 3) query-frame metres, corr_p (lam, 3) candidate-frame metres of
-        the best match, conf (lam,) feature confidence (1 + cos) / 2 in [0, 1] (ones when hard)
-        and valid (lam,) bool.
+        Returns corr_q (k, lam, 3), corr_p (k, lam, 3) candidate-frame metres of each query
+        point's best match, conf (k, lam) feature confidence (1 + cos) / 2 in [0, 1] (ones when
+        hard) and valid (k, lam) bool; the lam kept query points have the highest best-match
+        similarity.
         """
-        n_corr = min(lam, len(q_xyz)) if len(p_xyz) else 0
-        valid = torch.arange(lam, device=q_xyz.device) < n_corr
-        if n_corr == 0:
-            zeros = q_xyz.new_zeros((lam, 3))
-            return zeros, zeros, q_xyz.new_zeros(lam), valid
-        if buf is None:
-            sim = fq @ fp.t()                                                # (Nq, Np)
-        else:
-            sim = torch.mm(fq, fp.t(), out=buf[:len(fq) * len(fp)].view(len(fq), len(fp)))
-        # amax is ~8x faster than max-with-indices on CPU; indices only for the kept rows.
-        best_sim = sim.amax(dim=1)                                           # (Nq,)
-        sel = best_sim.topk(n_corr).indices                                  # (n,)
-        best_j = torch.index_select(sim, 0, sel).max(dim=1).indices          # (n,)
-        corr_q = q_xyz[sel]
-        corr_p = p_xyz[best_j]                                               # (n, 3)
+        k, nq = len(counts), int(q_xyz.shape[0])
+        n_corr = torch.tensor([min(lam, nq) if n else 0 for n in counts], device=q_xyz.device)
+        valid = torch.arange(lam, device=q_xyz.device)[None, :] < n_corr[:, None]   # (k, lam)
+        if nq == 0 or max(counts, default=0) == 0:
+            zeros = q_xyz.new_zeros((k, lam, 3))
+            return zeros, zeros, q_xyz.new_zeros((k, lam)), valid
+        width = max(counts)
+        cand = torch.repeat_interleave(torch.arange(k, device=q_xyz.device),
+                                       torch.tensor(counts, device=q_xyz.device))
+        slot = torch.arange(len(cand), device=q_xyz.device) - torch.repeat_interleave(
+            torch.cumsum(torch.tensor([0] + counts[:-1], device=q_xyz.device), 0),
+            torch.tensor(counts, device=q_xyz.device))
+        fp_pad = fp.new_zeros((k, width, fp.shape[1]))
+        fp_pad[cand, slot] = fp                                              # (k, P, D)
+        xyz_pad = p_xyz.new_zeros((k, width, 3))
+        xyz_pad[cand, slot] = p_xyz                                          # (k, P, 3)
+        sim = torch.matmul(fq, fp_pad.transpose(1, 2))                       # (k, Nq, P)
+        padded = torch.arange(width, device=q_xyz.device)[None, :] >= torch.tensor(
+            counts, device=q_xyz.device)[:, None]                            # (k, P)
+        if bool(padded.any()):
+            sim = sim.masked_fill(padded[:, None, :], -2.0)  # below any cosine: never a match
+        # amax is several times faster than max-with-indices on CPU; indices only for the kept
+        # rows. An empty candidate's rows are all -2 and end up invalid.
+        best_sim = sim.amax(dim=2)                                           # (k, Nq)
+        top = min(lam, nq)
+        sel = best_sim.topk(top, dim=1).indices                              # (k, top)
+        rows = torch.gather(sim, 1, sel[:, :, None].expand(k, top, width))   # (k, top, P)
+        best_j = rows.argmax(dim=2)                                          # (k, top)
+        corr_q = q_xyz[sel]                                                  # (k, top, 3)
+        corr_p = torch.gather(xyz_pad, 1, best_j[:, :, None].expand(k, top, 3))
         # Soft matching: the match's similarity (1 + cos) / 2 in [0, 1] weights M; it carries
         # the gradient to the feature MLPs (positions stay hard, see the module docstring).
-        conf = 0.5 * (best_sim[sel] + 1.0) if self.soft_matching else q_xyz.new_ones(n_corr)
-        return self._pad(corr_q, corr_p, conf, valid, lam)
-
-    @staticmethod
-    def _pad(corr_q: torch.Tensor, corr_p: torch.Tensor, conf: torch.Tensor,
-             valid: torch.Tensor, lam: int
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        pad = lam - int(corr_q.shape[0])
-        return (F.pad(corr_q, (0, 0, 0, pad)), F.pad(corr_p, (0, 0, 0, pad)),
-                F.pad(conf, (0, pad)), valid)
+        conf = 0.5 * (torch.gather(best_sim, 1, sel) + 1.0) if self.soft_matching else \
+            q_xyz.new_ones((k, top))
+        pad = lam - top
+        if pad:
+            corr_q, corr_p = F.pad(corr_q, (0, 0, 0, pad)), F.pad(corr_p, (0, 0, 0, pad))
+            conf = F.pad(conf, (0, pad))
+        keep = valid.to(conf.dtype)
+        return corr_q * keep[:, :, None], corr_p * keep[:, :, None], conf * keep, valid

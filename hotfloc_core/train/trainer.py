@@ -148,10 +148,18 @@ class Trainer:
         return path
 
     def start_from(self, path: str | Path, stage: int = 2) -> None:
-        """Fine-tune: take the model weights of a training checkpoint (RNG, optimiser and
-        progress start fresh) and begin at ``stage`` (the paper's stage 2 from stage 1).
+        """Fine-tune: take the model weights of a training checkpoint or an exported weights
+        file (RNG, optimiser and progress start fresh) and begin at ``stage``.
         Tensors whose name or shape no longer match the model keep their initialisation."""
-        load_checkpoint(path, self.net, self.device, strict=False)
+        from hotfloc_core.model.network import load_network, read_metadata
+
+        if 'hotfloc_checkpoint' in read_metadata(Path(path)):
+            load_checkpoint(path, self.net, self.device, strict=False)
+        else:   # an exported weights file (e.g. weights/cpu-small.safetensors)
+            src = load_network(path).state_dict()
+            own = self.net.state_dict()
+            own.update({k: v for k, v in src.items() if k in own and own[k].shape == v.shape})
+            self.net.load_state_dict(own)
         self.progress = Progress(stage=stage)
         self.optimizer = self._make_optimizer()
         self.sampler = self._make_sampler()
