@@ -39,6 +39,9 @@ class SubmapSource:
         self.skip_bad = skip_bad
         self.skipped_no_pose = 0
         self.skipped_bad = 0
+        self._tf = None          # TfTree when poses come from TF (clouds may be in a sensor frame)
+        self._tf_child = ''
+        self._extrinsic_warned: set[str] = set()
         if folders.is_folder_dataset(self.path):
             self.kind = 'folder'
             self._rows = folders.read_poses_csv(self.path)
@@ -49,7 +52,11 @@ class SubmapSource:
             topics = bags.list_topics(self.path)
             self.cloud_topic = bags.resolve_cloud_topic(self.path, cloud_topic, topics)
             self.pose_topic = bags.resolve_pose_topic(self.path, pose_topic, topics)
-            stamps, poses = bags.read_poses(self.path, self.pose_topic)
+            if topics[self.pose_topic.partition(':')[0]] == bags.TF_TYPE:
+                stamps, poses, self._tf, _, self._tf_child = bags.read_tf_poses(
+                    self.path, self.pose_topic, max_gap_s)
+            else:
+                stamps, poses = bags.read_poses(self.path, self.pose_topic)
             self._interp = bags.PoseInterpolator(stamps, poses, max_gap_s)
             self._count = bags.count_messages(self.path, self.cloud_topic)
         elif self.path.exists():
@@ -98,11 +105,37 @@ class SubmapSource:
         for stamp, points, frame in iter_cloud_messages(self.path, self.cloud_topic,
                                                         on_error=self._bad):
             T = self._interp.at(stamp)
+            if T is not None and self._tf is not None and frame:
+                T = self._to_cloud_frame(T, frame, stamp)
             if T is None:
                 self.skipped_no_pose += 1
                 log.debug('cloud at %d ns has no pose within the max gap; skipped', stamp)
                 continue
             yield Submap(points, stamp, frame or 'base_link'), T
+
+
+    def _to_cloud_frame(self, T_map_child: np.ndarray, frame: str, stamp: int
+                        ) -> np.ndarray | None:
+        """T_map_cloud = T_map_child @ T_child_cloud when the cloud's frame is another TF frame
+        (e.g. a LiDAR under base_link via /tf_static); unchanged if the tree lacks it."""
+        from hotfloc_core.io.tf_tree import frame_name
+
+        if frame_name(frame) == frame_name(self._tf_child):
+            return T_map_child
+        try:
+            T_child_cloud = self._tf.lookup(self._tf_child, frame, stamp) \
+                if frame in self._tf else None
+            missing = frame not in self._tf
+        except InputError as exc:
+            T_child_cloud, missing = None, True
+            log.debug('%s', exc)
+        if missing:
+            if frame not in self._extrinsic_warned:
+                self._extrinsic_warned.add(frame)
+                log.warning('cloud frame %r is not connected to %r in TF: using the %r pose '
+                            'as the cloud pose', frame, self._tf_child, self._tf_child)
+            return T_map_child
+        return None if T_child_cloud is None else T_map_child @ T_child_cloud
 
 
 def open_source(path: str | Path, cloud_topic: str | None = None, pose_topic: str | None = None,

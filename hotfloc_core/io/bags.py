@@ -13,13 +13,16 @@ import logging
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hotfloc_core.errors import InputError
 from hotfloc_core.geometry import interpolate_pose, make_transform, quat_to_matrix
 from hotfloc_core.io.pointcloud2 import decode_pointcloud2
+
+if TYPE_CHECKING:
+    from hotfloc_core.io.tf_tree import TfTree
 
 log = logging.getLogger(__name__)
 
@@ -211,29 +214,86 @@ def _transform_to_matrix(tf: Any) -> np.ndarray:
     return make_transform(quat_to_matrix([q.x, q.y, q.z, q.w]), [t.x, t.y, t.z])
 
 
+TF_TYPE = 'tf2_msgs/msg/TFMessage'
+
+
+def read_tf_tree(path: str | Path, max_gap_s: float = 2.0) -> TfTree:
+    """Every transform of every TF topic of the bag (``/tf``, ``/tf_static``, ...) as a tree;
+    topics whose name contains ``static`` hold static transforms."""
+    from hotfloc_core.io.tf_tree import TfTree
+
+    tree = TfTree(max_gap_s)
+    with open_bag(path) as reader:
+        conns = [c for c in reader.connections if normalise_type(c.msgtype) == TF_TYPE]
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            for tf in msg.transforms:
+                tree.add(str(tf.header.frame_id), str(tf.child_frame_id),
+                         stamp_ns(tf.header, t_ns), _transform_to_matrix(tf.transform),
+                         static='static' in conn.topic)
+    return tree
+
+
+def parse_tf_pose_topic(topic: str) -> tuple[str, str | None, str | None]:
+    """``/tf:CHILD`` or ``/tf:TARGET>CHILD`` -> (topic, target or None, child or None)."""
+    name, _, frames = topic.partition(':')
+    target, sep, child = frames.rpartition('>')
+    return name, (target or None) if sep else None, child or None
+
+
+def read_tf_poses(path: str | Path, topic: str, max_gap_s: float = 2.0
+                  ) -> tuple[np.ndarray, np.ndarray, TfTree, str, str]:
+    """Poses of a TF frame composed through the whole tree (e.g. map -> odom -> base_link).
+
+    ``topic`` is ``/tf:CHILD`` (target = the root of CHILD's tree) or ``/tf:TARGET>CHILD``.
+    Returns stamps (M,) int64 ns (those of the first dynamic edge above CHILD), T_target_child
+    (M, 4, 4) float64, the tree, the target frame and the child frame.
+    """
+    name, target, child = parse_tf_pose_topic(topic)
+    if not child:
+        raise InputError(f'{name} is a TF topic: give the body frame as --pose-topic '
+                         f'{name}:CHILD_FRAME (or {name}:MAP_FRAME>CHILD_FRAME)')
+    tree = read_tf_tree(path, max_gap_s)
+    for frame in (child, target):
+        if frame is not None and frame not in tree:
+            raise InputError(f'{path}: TF frame {frame!r} not found; frames: '
+                             f'{", ".join(tree.frames) or "none"}')
+    target = target or tree.root(child)
+    stamps = tree.sample_stamps(child)
+    if stamps.size == 0:
+        raise InputError(f'{path}: TF chain {target} -> {child} is static (no motion)')
+    mats = [tree.lookup(target, child, int(t)) for t in stamps]
+    keep = [i for i, T in enumerate(mats) if T is not None]
+    if not keep:
+        raise InputError(f'{path}: no time at which the TF chain {target} -> {child} is known')
+    return stamps[keep], np.stack([mats[i] for i in keep]), tree, target, child
+
+
 def read_poses(path: str | Path, topic: str | None = None, child_frame: str | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
     """Poses of a topic as ``(stamps (M,) int64 ns sorted, T_map_body (M, 4, 4) float64)``.
 
-    PoseStamped, PoseWithCovarianceStamped, Odometry, or TFMessage (``child_frame`` or a
-    ``/tf:child`` topic selects the transform whose child_frame_id is the body). Messages are
+    PoseStamped, PoseWithCovarianceStamped, Odometry, or TFMessage: ``/tf:CHILD`` (or
+    ``child_frame``) composes the transforms of all TF topics from the root of CHILD's tree
+    down to CHILD (``/tf:MAP>CHILD`` names the target frame; ``read_tf_poses``). Messages are
     sorted by stamp (out-of-order input is fine) and duplicate stamps keep the first message.
     """
     stamps: list[int] = []
     mats: list[np.ndarray] = []
     with open_bag(path) as reader:
         topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
-        topic = resolve_pose_topic(path, topic, topics)
-        name, _, child = topic.partition(':')
-        child = child_frame or child or None
-        msgtype = topics[name]
-        if msgtype == 'tf2_msgs/msg/TFMessage' and not child:
-            raise InputError(f'{name} is a TF topic: give the body frame as --pose-topic '
-                             f'{name}:CHILD_FRAME')
+    topic = resolve_pose_topic(path, topic, topics)
+    name = topic.partition(':')[0]
+    if topics[name] == TF_TYPE:
+        if child_frame:
+            topic = f'{name}:{child_frame}'
+        st, poses = read_tf_poses(path, topic)[:2]
+        return st, poses
+    with open_bag(path) as reader:
         conns = [c for c in reader.connections if c.topic == name]
         for conn, t_ns, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
-            for stamp, T in _poses_of(msg, msgtype, child, t_ns):
+            for stamp, T in _poses_of(msg, topics[name], t_ns):
                 stamps.append(stamp)
                 mats.append(T)
     if not stamps:
@@ -245,16 +305,11 @@ def read_poses(path: str | Path, topic: str | None = None, child_frame: str | No
     return st[keep], poses[keep]
 
 
-def _poses_of(msg: Any, msgtype: str, child: str | None, t_ns: int
-              ) -> Iterator[tuple[int, np.ndarray]]:
+def _poses_of(msg: Any, msgtype: str, t_ns: int) -> Iterator[tuple[int, np.ndarray]]:
     if msgtype == 'geometry_msgs/msg/PoseStamped':
         yield stamp_ns(msg.header, t_ns), _pose_to_matrix(msg.pose)
     elif msgtype in ('geometry_msgs/msg/PoseWithCovarianceStamped', 'nav_msgs/msg/Odometry'):
         yield stamp_ns(msg.header, t_ns), _pose_to_matrix(msg.pose.pose)
-    else:
-        for tf in msg.transforms:
-            if str(tf.child_frame_id).lstrip('/') == str(child).lstrip('/'):
-                yield stamp_ns(tf.header, t_ns), _transform_to_matrix(tf.transform)
 
 
 class PoseInterpolator:

@@ -15,7 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--cloud-topic', default=None, help='PointCloud2 topic (bags; auto if one)')
     p.add_argument('--pose-topic', default=None,
                    help='pose topic: PoseStamped, PoseWithCovarianceStamped, Odometry, or '
-                        '/tf:CHILD_FRAME (bags; auto if one, else /gt_pose)')
+                        '/tf:CHILD_FRAME or /tf:MAP_FRAME>CHILD_FRAME, TF chains composed '
+                        '(bags; auto if one, else /gt_pose)')
     p.add_argument('--weights', default=None, help='weights file (default: shipped weights)')
     p.add_argument('--config', default=None, help='YAML config (default: config/default.yaml)')
     p.add_argument('--device', default=None, help='torch device (default: runtime.device)')

@@ -17,7 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--map', required=True, help='map database directory (hotfloc build-map)')
     p.add_argument('--cloud-topic', default=None, help='PointCloud2 topic (bags; auto if one)')
     p.add_argument('--gt-topic', default=None,
-                   help='ground-truth pose topic (PoseStamped/Odometry/TF; bags; auto if one)')
+                   help='ground-truth pose topic (PoseStamped/Odometry or /tf:CHILD_FRAME, '
+                        'TF chains composed; bags; auto if one)')
     p.add_argument('--reranker', choices=RERANKER_CHOICES, default=None,
                    help='re-ranker to evaluate; all = none, sgv and msgv sharing one encoding '
                         '(default: config reranker)')
