@@ -177,22 +177,20 @@ class Listener:
             self.pose_at[self._ns(msg.header.stamp)] = time.time_ns()
 
     def _on_diag(self, msg) -> None:
-        from diagnostic_msgs.msg import DiagnosticStatus
+        from hotfloc_ros.diagnostics import read_status
 
         now = time.time_ns()
         with self.lock:
             for s in msg.status:
-                values = {kv.key: kv.value for kv in s.values}
-                if s.name.endswith('node'):
-                    self.node_ok = self.node_ok or s.level == DiagnosticStatus.OK
-                    if s.level == DiagnosticStatus.ERROR and 'loading' not in s.message:
-                        self.node_error = s.message
-                elif values.get('stamp_ns'):
-                    self.report_at.setdefault(int(values['stamp_ns']), now)
-                    for key, value in values.items():
+                r = read_status(s)
+                self.node_ok = self.node_ok or r.ok
+                self.node_error = r.error or self.node_error
+                if r.stamp_ns is not None:
+                    self.report_at.setdefault(r.stamp_ns, now)
+                    for key, value in r.values.items():
                         if key.endswith('_ms'):
                             self.stage_ms.setdefault(key[:-3], []).append(float(value))
-                self.counters = values
+                self.counters = r.values
 
     def close(self) -> None:
         import rclpy

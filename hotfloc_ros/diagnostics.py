@@ -99,3 +99,32 @@ def diagnostic_array(statuses: list[DiagnosticStatus], stamp_ns: int) -> Diagnos
 def status_values(status: DiagnosticStatus) -> dict[str, str]:
     """{key: value} of a DiagnosticStatus (for tests and tools)."""
     return {kv.key: kv.value for kv in status.values}
+
+
+@dataclass
+class StatusReading:
+    """What a listener (replay, benches) takes from one of the node's DiagnosticStatus.
+
+    heartbeat: the node status (``HEARTBEAT_NAME``); ok: its level is OK; error: its ERROR
+    message (None while the map is still loading); stamp_ns: the submap stamp of a per-submap
+    status (None otherwise); level: int level; values: the key/value pairs.
+    """
+
+    heartbeat: bool
+    ok: bool
+    error: str | None
+    stamp_ns: int | None
+    level: int
+    values: dict[str, str]
+
+
+def read_status(status: DiagnosticStatus) -> StatusReading:
+    values = status_values(status)
+    level = int.from_bytes(status.level, 'little') if isinstance(status.level, bytes) \
+        else int(status.level)
+    heartbeat = status.name.endswith('node')
+    error = status.message if (heartbeat and status.level == ERROR
+                               and 'loading' not in status.message) else None
+    stamp = int(values['stamp_ns']) if not heartbeat and values.get('stamp_ns') else None
+    return StatusReading(heartbeat, heartbeat and status.level == OK, error, stamp, level,
+                         values)

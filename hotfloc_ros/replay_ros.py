@@ -79,20 +79,17 @@ class _Collector:
             self.cond.notify_all()
 
     def _on_diag(self, msg) -> None:
-        from diagnostic_msgs.msg import DiagnosticStatus
+        from hotfloc_ros.diagnostics import read_status
 
         with self.cond:
             for s in msg.status:
                 if s.hardware_id != self._hw:
                     continue
-                values = {kv.key: kv.value for kv in s.values}
-                if s.name.endswith('node'):
-                    self.node_ok = self.node_ok or s.level == DiagnosticStatus.OK
-                    if s.level == DiagnosticStatus.ERROR and 'loading' not in s.message:
-                        self.node_error = s.message
-                elif values.get('stamp_ns'):
-                    values['_level'] = str(int.from_bytes(s.level, 'little'))
-                    self.reports[int(values['stamp_ns'])] = values
+                r = read_status(s)
+                self.node_ok = self.node_ok or r.ok
+                self.node_error = r.error or self.node_error
+                if r.stamp_ns is not None:
+                    self.reports[r.stamp_ns] = {**r.values, '_level': str(r.level)}
             self.cond.notify_all()
 
     def wait(self, predicate, timeout_s: float) -> bool:

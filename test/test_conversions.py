@@ -109,6 +109,17 @@ def test_diagnostics_levels_and_values():
     err = diag.error_status('InputError: no z field', 7, counters, 'hw')
     assert err.level == DiagnosticStatus.ERROR
     assert diag.status_values(err)['reason'] == 'InputError: no z field'
+    # the listeners' reading of the same statuses (replay --via-ros, node benches)
+    r_ok, r_err = diag.read_status(ok), diag.read_status(err)
+    assert not r_ok.heartbeat and r_ok.stamp_ns == int(v['stamp_ns']) and r_ok.level == 0
+    assert r_err.stamp_ns == 7 and r_err.level == 2 and r_err.error is None
+    beat = diag.read_status(diag.heartbeat_status(DiagnosticStatus.ERROR, 'map corrupt',
+                                                  counters, 'hw'))
+    assert beat.heartbeat and not beat.ok and beat.error == 'map corrupt'
+    assert beat.stamp_ns is None
+    loading = diag.read_status(diag.heartbeat_status(DiagnosticStatus.ERROR, 'loading map',
+                                                     counters, 'hw'))
+    assert loading.error is None
 
 
 def test_markers_colour_by_score_and_show_match():
