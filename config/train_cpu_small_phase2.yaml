@@ -3,7 +3,7 @@
 # Data: .venv/bin/python bench/make_training_data.py data/train --train-seeds 1000-1053 \
 #           --val-seeds 2000-2003
 # Run:  .venv/bin/hotfloc train config/train_cpu_small_phase2.yaml \
-#           --init-from weights/cpu-small.safetensors --start-stage 2 --max-minutes 95 \
+#           --init-from weights/cpu-small.safetensors --start-stage 2 --max-minutes 80 \
 #           --export weights/cpu-small.safetensors
 #       (resume an interrupted run with --resume instead of --init-from)
 train:
@@ -15,9 +15,13 @@ train:
   seed: 8
   num_threads: 2
   max_points: 20000
-  positive_radius_m: 5.0
+  # Hard negatives: each batch packs a world's anchors just beyond negative_radius_m, so the
+  # PR loss has to tell apart places 7-10 m apart (phase 1 ignored everything within 20 m and
+  # its descriptor could not separate neighbouring places, even within one session).
+  positive_radius_m: 4.0
+  negative_radius_m: 7.0
+  hard_negative_batches: true
   stage2_pr_loss: tsap
-  negative_radius_m: 20.0
   registration_radius_m: 4.0
   rerank_triplets: 4
   registration_pairs: 3
@@ -29,7 +33,7 @@ train:
   stage1:
     epochs: 0
   stage2:
-    epochs: 30
+    epochs: 24
     steps_per_epoch: 50
     batch_pairs: 8
     lr: 0.0004

@@ -255,6 +255,8 @@ class TrainConfig:
     positive_radius_m: float = spec(5.0, lo=0.1, hi=500.0, unit='m')
     negative_radius_m: float = spec(20.0, lo=0.1, hi=5000.0, unit='m')
     registration_radius_m: float = spec(6.0, lo=0.1, hi=500.0, unit='m')
+    hard_negative_batches: bool = spec(False, doc='anchors of a world packed just beyond '
+                                              'negative_radius_m (hardest negatives)')
     overlap_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
     tsap_tau: float = spec(0.01, lo=1e-5, hi=10.0)
     positives_per_query: int = spec(4, lo=1, hi=1024)

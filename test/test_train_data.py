@@ -144,3 +144,26 @@ def test_csv_log_appends_resumes_truncates_and_widens(tmp_path):
     rows = read_csv(tmp_path / 'log.csv')
     assert [r['global_step'] for r in rows] == ['1', '2', '3']
     assert rows[-1]['extra'] == '7' and rows[0]['extra'] == '' and rows[-1]['loss'] == '0.5'
+
+
+def test_hard_negative_batches_pack_anchors_just_beyond_the_negative_radius(submaps):
+    def nearest_negative(hard):
+        sampler = PairBatchSampler(submaps, batch_pairs=4, positive_radius_m=1.5,
+                                   negative_radius_m=3.0, hard_negatives=hard)
+        rng = np.random.default_rng(1)
+        out = []
+        for _ in range(30):
+            b = sampler.sample(rng)
+            anchors = b.indices[0::2]
+            d = submaps.distance(anchors[:, None], anchors[None, :])
+            same_world = np.isfinite(d) & ~np.eye(len(anchors), dtype=bool)
+            if hard:
+                assert (d[same_world] >= 3.0).all()      # anchors are each other's negatives
+            for k in range(4):
+                assert b.pos_mask[2 * k, 2 * k + 1]
+            dn = np.where(b.neg_mask, submaps.distance(b.indices[:, None], b.indices[None, :]),
+                          np.inf).min(1)
+            out.append(dn[np.isfinite(dn)])
+        return float(np.median(np.concatenate(out)))
+
+    assert nearest_negative(True) < nearest_negative(False)

@@ -197,12 +197,18 @@ class PRBatch:
 class PairBatchSampler:
     """Place-recognition batches of ``batch_pairs`` positive pairs from at most two worlds (so
     that hard same-world negatives occur); the first ``registration_pairs`` pairs are chosen
-    within ``registration_radius_m`` and serve as registration pairs too."""
+    within ``registration_radius_m`` and serve as registration pairs too.
+
+    ``hard_negatives``: instead of random anchors, each world's anchors are the places nearest
+    to a random centre that are at least ``negative_radius_m`` apart, so every anchor's
+    same-world negatives are the closest places that still count as different (what Recall@1
+    with a few-metre radius has to tell apart)."""
 
     def __init__(self, data: SubmapSet, batch_pairs: int, positive_radius_m: float,
                  negative_radius_m: float, registration_pairs: int = 0,
-                 registration_radius_m: float = 5.0) -> None:
+                 registration_radius_m: float = 5.0, hard_negatives: bool = False) -> None:
         self.data = data
+        self.hard_negatives = hard_negatives
         self.batch_pairs = batch_pairs
         self.positive_radius_m = positive_radius_m
         self.negative_radius_m = negative_radius_m
@@ -215,10 +221,25 @@ class PairBatchSampler:
         if not self.worlds:
             raise InputError(f'no submap has a positive within {positive_radius_m} m')
 
+    def _nearby_anchors(self, pool: np.ndarray, n: int, rng: np.random.Generator
+                        ) -> np.ndarray:
+        """Hard negatives: n anchors of one world packed just beyond the negative radius."""
+        return _nearest_spread(self.data, pool, n, self.negative_radius_m, rng)
+
     def sample(self, rng: np.random.Generator) -> PRBatch:
         chosen = rng.choice(len(self.worlds), size=min(2, len(self.worlds)), replace=False)
-        pool = np.concatenate([self.worlds[w] for w in chosen])
-        anchors = rng.choice(pool, size=self.batch_pairs, replace=len(pool) < self.batch_pairs)
+        if self.hard_negatives:
+            share = [self.batch_pairs - self.batch_pairs // 2, self.batch_pairs // 2]
+            anchors = np.concatenate([self._nearby_anchors(self.worlds[w], n, rng)
+                                      for w, n in zip(chosen, share[:len(chosen)])])
+            if len(anchors) < self.batch_pairs:     # a world too small for a full chain
+                pool = np.concatenate([self.worlds[w] for w in chosen])
+                anchors = np.concatenate([anchors, rng.choice(
+                    pool, size=self.batch_pairs - len(anchors))])
+        else:
+            pool = np.concatenate([self.worlds[w] for w in chosen])
+            anchors = rng.choice(pool, size=self.batch_pairs,
+                                 replace=len(pool) < self.batch_pairs)
         indices, registration = [], []
         for k, a in enumerate(anchors):
             for_reg = k < self.registration_pairs and len(self.reg[a]) > 0
@@ -232,6 +253,21 @@ class PairBatchSampler:
         dist = self.data.distance(idx[:, None], idx[None, :])
         pos, neg = batch_masks(dist, self.positive_radius_m, self.negative_radius_m)
         return PRBatch(idx, pos, neg, registration)
+
+
+def _nearest_spread(data: SubmapSet, pool: np.ndarray, n: int, min_gap_m: float,
+                    rng: np.random.Generator) -> np.ndarray:
+    """Up to n entries of ``pool`` around a random centre, nearest first, each at least
+    ``min_gap_m`` from every one already taken (so they are each other's negatives)."""
+    centre = rng.choice(pool)
+    order = pool[np.argsort(data.distance(pool, np.full(len(pool), centre)), kind='stable')]
+    taken: list[int] = []
+    for i in order:
+        if all(data.distance(np.array([i]), np.array([j]))[0] >= min_gap_m for j in taken):
+            taken.append(int(i))
+            if len(taken) == n:
+                break
+    return np.asarray(taken, dtype=np.int64)
 
 
 def cap_points(points: np.ndarray, max_points: int, rng: np.random.Generator) -> np.ndarray:

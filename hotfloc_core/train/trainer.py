@@ -130,7 +130,7 @@ class Trainer:
         reg_pairs = self.tc.registration_pairs if self.progress.stage == 2 else 0
         return PairBatchSampler(self.train_data, sc.batch_pairs, self.tc.positive_radius_m,
                                 self.tc.negative_radius_m, reg_pairs,
-                                self.tc.registration_radius_m)
+                                self.tc.registration_radius_m, self.tc.hard_negative_batches)
 
     def total_steps(self, stage: int) -> int:
         sc = self.stage_cfg(stage)
