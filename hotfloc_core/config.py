@@ -164,7 +164,10 @@ class AcceptConfig:
 @dataclass
 class RuntimeConfig:
     device: str = spec('cpu')
-    num_threads: int = spec(2, lo=1, hi=256, unit='threads')
+    num_threads: int = spec(1, lo=1, hi=256, unit='threads',
+                            doc='torch CPU threads; 1 is the robust choice (docs/performance.md: '
+                                '2 threads only pay on an otherwise idle machine with '
+                                'OMP_WAIT_POLICY unset)')
 
     def validate(self, path: str) -> None:
         if not (self.device == 'cpu' or self.device.startswith('cuda')
