@@ -117,19 +117,16 @@ class SubmapSource:
     def _to_cloud_frame(self, T_map_child: np.ndarray, frame: str, stamp: int
                         ) -> np.ndarray | None:
         """T_map_cloud = T_map_child @ T_child_cloud when the cloud's frame is another TF frame
-        (e.g. a LiDAR under base_link via /tf_static); unchanged if the tree lacks it."""
-        from hotfloc_core.io.tf_tree import frame_name
-
-        if frame_name(frame) == frame_name(self._tf_child):
-            return T_map_child
-        try:
-            T_child_cloud = self._tf.lookup(self._tf_child, frame, stamp) \
-                if frame in self._tf else None
-            missing = frame not in self._tf
-        except InputError as exc:
-            T_child_cloud, missing = None, True
-            log.debug('%s', exc)
-        if missing:
+        (e.g. a LiDAR under base_link via /tf_static); unchanged if the tree lacks it, None
+        if the chain is not known at ``stamp``."""
+        connected, T_child_cloud = frame in self._tf, None
+        if connected:
+            try:
+                T_child_cloud = self._tf.lookup(self._tf_child, frame, stamp)
+            except InputError as exc:                 # in the tree, under another root
+                connected = False
+                log.debug('%s', exc)
+        if not connected:
             if frame not in self._extrinsic_warned:
                 self._extrinsic_warned.add(frame)
                 log.warning('cloud frame %r is not connected to %r in TF: using the %r pose '

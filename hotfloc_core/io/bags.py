@@ -278,17 +278,14 @@ def read_poses(path: str | Path, topic: str | None = None, child_frame: str | No
     down to CHILD (``/tf:MAP>CHILD`` names the target frame; ``read_tf_poses``). Messages are
     sorted by stamp (out-of-order input is fine) and duplicate stamps keep the first message.
     """
-    stamps: list[int] = []
-    mats: list[np.ndarray] = []
-    with open_bag(path) as reader:
-        topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
+    topics = list_topics(path)
     topic = resolve_pose_topic(path, topic, topics)
     name = topic.partition(':')[0]
     if topics[name] == TF_TYPE:
-        if child_frame:
-            topic = f'{name}:{child_frame}'
-        st, poses = read_tf_poses(path, topic)[:2]
+        st, poses = read_tf_poses(path, f'{name}:{child_frame}' if child_frame else topic)[:2]
         return st, poses
+    stamps: list[int] = []
+    mats: list[np.ndarray] = []
     with open_bag(path) as reader:
         conns = [c for c in reader.connections if c.topic == name]
         for conn, t_ns, raw in reader.messages(connections=conns):

@@ -222,25 +222,20 @@ class MSGV(nn.Module):
         hard) and valid (k, lam) bool; the lam kept query points have the highest best-match
         similarity.
         """
-        k, nq = len(counts), int(q_xyz.shape[0])
-        n_corr = torch.tensor([min(lam, nq) if n else 0 for n in counts], device=q_xyz.device)
-        valid = torch.arange(lam, device=q_xyz.device)[None, :] < n_corr[:, None]   # (k, lam)
+        k, nq, dev = len(counts), int(q_xyz.shape[0]), q_xyz.device
+        n = torch.tensor(counts, device=dev)                                 # (k,)
+        n_corr = torch.where(n > 0, min(lam, nq), 0)
+        valid = torch.arange(lam, device=dev)[None, :] < n_corr[:, None]     # (k, lam)
         if nq == 0 or max(counts, default=0) == 0:
             zeros = q_xyz.new_zeros((k, lam, 3))
             return zeros, zeros, q_xyz.new_zeros((k, lam)), valid
         width = max(counts)
-        cand = torch.repeat_interleave(torch.arange(k, device=q_xyz.device),
-                                       torch.tensor(counts, device=q_xyz.device))
-        slot = torch.arange(len(cand), device=q_xyz.device) - torch.repeat_interleave(
-            torch.cumsum(torch.tensor([0] + counts[:-1], device=q_xyz.device), 0),
-            torch.tensor(counts, device=q_xyz.device))
+        padded = torch.arange(width, device=dev)[None, :] >= n[:, None]      # (k, P)
         fp_pad = fp.new_zeros((k, width, fp.shape[1]))
-        fp_pad[cand, slot] = fp                                              # (k, P, D)
+        fp_pad[~padded] = fp                                                 # (k, P, D)
         xyz_pad = p_xyz.new_zeros((k, width, 3))
-        xyz_pad[cand, slot] = p_xyz                                          # (k, P, 3)
+        xyz_pad[~padded] = p_xyz                                             # (k, P, 3)
         sim = torch.matmul(fq, fp_pad.transpose(1, 2))                       # (k, Nq, P)
-        padded = torch.arange(width, device=q_xyz.device)[None, :] >= torch.tensor(
-            counts, device=q_xyz.device)[:, None]                            # (k, P)
         if bool(padded.any()):
             sim = sim.masked_fill(padded[:, None, :], -2.0)  # below any cosine: never a match
         # amax is several times faster than max-with-indices on CPU; indices only for the kept

@@ -99,12 +99,8 @@ def load_checkpoint(path: str | Path, model: torch.nn.Module,
         raise ModelError(f'{path}: unknown checkpoint format {meta.get("format")!r}')
     model_state = {k[len('model.'):]: v for k, v in tensors.items() if k.startswith('model.')}
     if not strict:
-        own = model.state_dict()
-        usable = {k: v for k, v in model_state.items() if k in own and own[k].shape == v.shape}
-        log.warning('%s: partial load, %d of %d model tensors taken', path, len(usable),
-                    len(own))
-        own.update(usable)
-        model_state = own
+        load_matching_state(model, model_state, path)
+        model_state = model.state_dict()
     own = model.state_dict()
     missing = (set(own) ^ set(model_state)) | {
         k for k, v in model_state.items() if k in own and own[k].shape != v.shape}
@@ -127,6 +123,20 @@ def load_checkpoint(path: str | Path, model: torch.nn.Module,
         model_config=meta.get('model_config', {}),
         param_names=meta.get('param_names'),
     )
+
+
+def load_matching_state(model: torch.nn.Module, state: dict[str, torch.Tensor],
+                        source: str | Path) -> int:
+    """Copy into ``model`` the tensors of ``state`` whose name and shape match; the others keep
+    the model's values (logged). Returns how many tensors were taken."""
+    own = model.state_dict()
+    usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    if len(usable) < len(own):
+        log.warning('%s: partial load, %d of %d model tensors taken', source, len(usable),
+                    len(own))
+    own.update(usable)
+    model.load_state_dict(own)
+    return len(usable)
 
 
 def restore_rng(ckpt: Checkpoint) -> np.random.Generator:

@@ -221,17 +221,13 @@ class PairBatchSampler:
         if not self.worlds:
             raise InputError(f'no submap has a positive within {positive_radius_m} m')
 
-    def _nearby_anchors(self, pool: np.ndarray, n: int, rng: np.random.Generator
-                        ) -> np.ndarray:
-        """Hard negatives: n anchors of one world packed just beyond the negative radius."""
-        return _nearest_spread(self.data, pool, n, self.negative_radius_m, rng)
-
     def sample(self, rng: np.random.Generator) -> PRBatch:
         chosen = rng.choice(len(self.worlds), size=min(2, len(self.worlds)), replace=False)
         if self.hard_negatives:
             share = [self.batch_pairs - self.batch_pairs // 2, self.batch_pairs // 2]
-            anchors = np.concatenate([self._nearby_anchors(self.worlds[w], n, rng)
-                                      for w, n in zip(chosen, share[:len(chosen)])])
+            anchors = np.concatenate([
+                _nearest_spread(self.data, self.worlds[w], n, self.negative_radius_m, rng)
+                for w, n in zip(chosen, share[:len(chosen)])])
             if len(anchors) < self.batch_pairs:     # a world too small for a full chain
                 pool = np.concatenate([self.worlds[w] for w in chosen])
                 anchors = np.concatenate([anchors, rng.choice(
@@ -263,7 +259,8 @@ def _nearest_spread(data: SubmapSet, pool: np.ndarray, n: int, min_gap_m: float,
     order = pool[np.argsort(data.distance(pool, np.full(len(pool), centre)), kind='stable')]
     taken: list[int] = []
     for i in order:
-        if all(data.distance(np.array([i]), np.array([j]))[0] >= min_gap_m for j in taken):
+        if not taken or data.distance(np.full(len(taken), i), np.asarray(taken)).min() \
+                >= min_gap_m:
             taken.append(int(i))
             if len(taken) == n:
                 break

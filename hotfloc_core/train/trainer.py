@@ -27,6 +27,7 @@ from hotfloc_core.train import losses
 from hotfloc_core.train.augmentation import Augmenter, fold_into_gt
 from hotfloc_core.train.checkpoint import (
     load_checkpoint,
+    load_matching_state,
     remap_optimizer_state,
     restore_rng,
     save_checkpoint,
@@ -156,10 +157,7 @@ class Trainer:
         if 'hotfloc_checkpoint' in read_metadata(Path(path)):
             load_checkpoint(path, self.net, self.device, strict=False)
         else:   # an exported weights file (e.g. weights/cpu-small.safetensors)
-            src = load_network(path).state_dict()
-            own = self.net.state_dict()
-            own.update({k: v for k, v in src.items() if k in own and own[k].shape == v.shape})
-            self.net.load_state_dict(own)
+            load_matching_state(self.net, load_network(path).state_dict(), path)
         self.progress = Progress(stage=stage)
         self.optimizer = self._make_optimizer()
         self.sampler = self._make_sampler()
