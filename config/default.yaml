@@ -109,6 +109,7 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
   negative_radius_m: 20.0  # m, range [0.1, 5000.0]
   registration_radius_m: 6.0  # m, range [0.1, 500.0]
   hard_negative_batches: false
+  freeze: []
   overlap_radius_m: 1.6  # m, range [0.01, 50.0]
   tsap_tau: 0.01  # range [1e-05, 10.0]
   positives_per_query: 4  # range [1, 1024]

@@ -260,6 +260,8 @@ class TrainConfig:
     registration_radius_m: float = spec(6.0, lo=0.1, hi=500.0, unit='m')
     hard_negative_batches: bool = spec(False, doc='anchors of a world packed just beyond '
                                               'negative_radius_m (hardest negatives)')
+    freeze: list[str] = spec([], doc='parameter name prefixes kept fixed (e.g. '
+                                     'backbone.stem): no gradient, not in the optimiser')
     overlap_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
     tsap_tau: float = spec(0.01, lo=1e-5, hi=10.0)
     positives_per_query: int = spec(4, lo=1, hi=1024)

@@ -167,3 +167,26 @@ def test_start_from_accepts_an_exported_weights_file(runs, tmp_path):
     assert tr.progress.stage == 2 and tr.progress.global_step == 0
     for (name, a), b in zip(src.state_dict().items(), tr.net.state_dict().values()):
         assert torch.equal(a, b), name
+
+
+def test_frozen_prefixes_stay_fixed_and_unknown_ones_are_errors(runs, tmp_path):
+    from hotfloc_core.errors import ConfigError
+
+    frozen = ['backbone.stem', 'backbone.level0_blocks']
+    cfg = tiny_config(runs, tmp_path / 'cache')
+    cfg.train.freeze = frozen
+    tr = Trainer(cfg, tmp_path / 'run')
+    before = {k: v.clone() for k, v in tr.net.state_dict().items()}
+    batch = tr.sampler.sample(np.random.default_rng(0))
+    loss, _ = tr.compute_loss(batch, *tr.augmented_clouds(batch.indices))
+    tr.optimizer.zero_grad()
+    loss.backward()
+    tr.optimizer.step()
+    after = tr.net.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and not any(k.startswith(tuple(frozen)) for k in changed)
+    assert any(k.startswith('backbone.hosa') for k in changed)
+    bad = tiny_config(runs, tmp_path / 'cache')
+    bad.train.freeze = ['backbone.nothing']
+    with pytest.raises(ConfigError, match='train.freeze'):
+        Trainer(bad, tmp_path / 'run2')

@@ -238,13 +238,13 @@ class MSGV(nn.Module):
         sim = torch.matmul(fq, fp_pad.transpose(1, 2))                       # (k, Nq, P)
         if bool(padded.any()):
             sim = sim.masked_fill(padded[:, None, :], -2.0)  # below any cosine: never a match
-        # amax is several times faster than max-with-indices on CPU; indices only for the kept
-        # rows. An empty candidate's rows are all -2 and end up invalid.
-        best_sim = sim.amax(dim=2)                                           # (k, Nq)
+        # One max-with-indices pass over all rows: on CPU it costs ~1/3 of amax + gathering
+        # the kept rows + argmax on them (argmax is several times slower than max). An empty
+        # candidate's rows are all -2 and end up invalid.
+        best_sim, best_all = sim.max(dim=2)                                  # (k, Nq)
         top = min(lam, nq)
         sel = best_sim.topk(top, dim=1).indices                              # (k, top)
-        rows = torch.gather(sim, 1, sel[:, :, None].expand(k, top, width))   # (k, top, P)
-        best_j = rows.argmax(dim=2)                                          # (k, top)
+        best_j = torch.gather(best_all, 1, sel)                              # (k, top)
         corr_q = q_xyz[sel]                                                  # (k, top, 3)
         corr_p = torch.gather(xyz_pad, 1, best_j[:, :, None].expand(k, top, 3))
         # Soft matching: the match's similarity (1 + cos) / 2 in [0, 1] weights M; it carries

@@ -80,6 +80,7 @@ class Trainer:
             from hotfloc_core.model.network import HOTFLoc
             net = HOTFLoc.from_config(cfg.model)
         self.net = net.to(self.device)
+        self._freeze(self.tc.freeze)
         self.train_data = train_data if train_data is not None else self._load(self.tc.data)
         self.val_data = val_data
         if self.val_data is None and self.tc.val_data:
@@ -108,8 +109,19 @@ class Trainer:
     def stage_cfg(self, stage: int | None = None):
         return self.tc.stage1 if (stage or self.progress.stage) == 1 else self.tc.stage2
 
+    def _freeze(self, prefixes: list[str]) -> None:
+        """requires_grad = False on parameters named by ``prefixes`` (ConfigError if a prefix
+        matches nothing): autograd then skips the frozen part's backward entirely."""
+        names = [n for n, _ in self.net.named_parameters()]
+        for prefix in prefixes:
+            hits = [n for n in names if n == prefix or n.startswith(prefix + '.')]
+            if not hits:
+                raise ConfigError(f"train.freeze: '{prefix}' names no parameter of the model")
+            for n in hits:
+                self.net.get_parameter(n).requires_grad_(False)
+
     def _param_groups(self) -> tuple[list[str], list[str]]:
-        named = list(self.net.named_parameters())
+        named = [(n, p) for n, p in self.net.named_parameters() if p.requires_grad]
         return ([n for n, p in named if not _no_decay(n, p)],
                 [n for n, p in named if _no_decay(n, p)])
 
