@@ -155,8 +155,12 @@ class RetrievalConfig:
 class AcceptConfig:
     """Gates a registration must pass for the pose to be published."""
 
-    max_registrations: int = spec(3, lo=1, hi=100, unit='candidates')
-    min_inliers: int = spec(12, lo=3, hi=100_000, unit='correspondences')
+    max_registrations: int = spec(10, lo=1, hi=100, unit='candidates')
+    selection: str = spec('most_inliers', choices=('most_inliers', 'first_passing'),
+                          doc='most_inliers: register all max_registrations candidates, keep '
+                              'the passing one with most inliers; first_passing: stop at the '
+                              'first that passes')
+    min_inliers: int = spec(30, lo=3, hi=100_000, unit='correspondences')
     min_inlier_ratio: float = spec(0.05, lo=0.0, hi=1.0)
     min_rerank_score: float = spec(0.0, lo=0.0, hi=1.0)
 

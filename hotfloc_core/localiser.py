@@ -24,6 +24,8 @@ from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Sub
 
 log = logging.getLogger(__name__)
 
+SELECTIONS = ('most_inliers', 'first_passing')
+
 
 @dataclass
 class EncodedQuery:
@@ -72,9 +74,13 @@ class Localiser:
     def __init__(self, network, database, rerankers: dict, preprocessor, *, top_k: int = 20,
                  default_reranker: str = 'msgv', max_registrations: int = 3,
                  min_inliers: int = 12, min_inlier_ratio: float = 0.05,
-                 min_rerank_score: float = 0.0, device: str | torch.device = 'cpu') -> None:
+                 min_rerank_score: float = 0.0, selection: str = 'first_passing',
+                 device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
+        if selection not in SELECTIONS:
+            raise InputError(f"selection '{selection}' is not one of {list(SELECTIONS)}")
+        self.selection = selection
         self.network = network
         self.rerankers = dict(rerankers)
         self.preprocessor = preprocessor
@@ -114,7 +120,7 @@ class Localiser:
                    top_k=cfg.retrieval.top_k, default_reranker=cfg.reranker,
                    max_registrations=a.max_registrations, min_inliers=a.min_inliers,
                    min_inlier_ratio=a.min_inlier_ratio, min_rerank_score=a.min_rerank_score,
-                   device=dev)
+                   selection=a.selection, device=dev)
 
     # ------------------------------------------------------------------ database
     @property
@@ -224,7 +230,15 @@ class Localiser:
 
     def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels
                   ) -> LocalisationResult:
-        first = None
+        """Register the first ``max_registrations`` candidates in re-ranked order.
+
+        ``first_passing``: accept the first registration that passes the gates.
+        ``most_inliers``: register all of them and accept, among those passing the gates, the
+        one with most inliers (ties: better rank). Not accepted: the result still carries the
+        attempt the localiser settled on (first_passing: the first; most_inliers: the most
+        inliers) so evaluation can score it.
+        """
+        attempts = []                       # (rank, candidate, registration, failed gates)
         reasons = []
         for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
                                                   cand_levels)):
@@ -233,22 +247,36 @@ class Localiser:
             except (RegistrationError, InputError) as exc:
                 reasons.append(f'#{rank} (map {cand.index}): {exc}')
                 continue
-            if first is None:
-                first = (cand, reg)
             why = self._gate(reg, cand)
-            if not why:
-                T_map_query = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
-                return LocalisationResult(
-                    query.stamp_ns, True, T_map_query,
-                    covariance_to_map(reg.covariance, cand.T_map_cand), candidates, reg,
-                    cand.index, {}, reason='')
-            reasons.append(f'#{rank} (map {cand.index}): {why}')
+            attempts.append((rank, cand, reg, why))
+            if why:
+                reasons.append(f'#{rank} (map {cand.index}): {why}')
+            elif self.selection == 'first_passing':
+                break
+        passing = [a for a in attempts if not a[3]]
+        if passing:
+            rank, cand, reg, _ = passing[0] if self.selection == 'first_passing' else \
+                max(passing, key=_most_inliers)
+            T_map_query = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
+            return LocalisationResult(
+                query.stamp_ns, True, T_map_query,
+                covariance_to_map(reg.covariance, cand.T_map_cand), candidates, reg,
+                cand.index, {}, reason='')
         if not candidates:
             reasons.append('map returned no candidates')
+        settled = None
+        if attempts:
+            settled = attempts[0] if self.selection == 'first_passing' else \
+                max(attempts, key=_most_inliers)
         return LocalisationResult(
             query.stamp_ns, False, None, None, candidates,
-            first[1] if first else None, first[0].index if first else None, {},
+            settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted')
+
+
+def _most_inliers(attempt) -> tuple[int, int]:
+    rank, _, reg, _ = attempt
+    return int(reg.inlier_count), -rank
 
 
 def estimate_pose(result: LocalisationResult, database) -> np.ndarray | None:

@@ -14,6 +14,7 @@ def apply_live_config(localiser, cfg, changed: set[str]) -> None:
     a = cfg.accept
     localiser.top_k = cfg.retrieval.top_k
     localiser.max_registrations = a.max_registrations
+    localiser.selection = a.selection
     localiser.min_inliers = a.min_inliers
     localiser.min_inlier_ratio = a.min_inlier_ratio
     localiser.min_rerank_score = a.min_rerank_score

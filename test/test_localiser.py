@@ -147,6 +147,25 @@ def test_rejection_keeps_first_attempt_and_reasons():
     np.testing.assert_allclose(estimate_pose(res, loc.database), loc.database.pose(2))
 
 
+def test_most_inliers_registers_all_and_keeps_the_best_passing_one():
+    loc, net = make(max_registrations=4, selection='most_inliers')
+    T_best = make_transform(rotation_z(0.2), [1.0, 0.0, 0.0])
+    net.registration.table = {2: (np.eye(4), 40, 0.5), 0: (np.eye(4), 500, 0.01),  # fails ratio
+                              1: (T_best, 90, 0.5), 3: (np.eye(4), 90, 0.5)}       # tie: rank
+    res = loc.localise(submap(2.0))      # re-ranked order 2, 0, 1, 3
+    assert net.registration.calls == [2, 0, 1, 3]
+    assert res.accepted and res.matched_index == 1 and res.registration.inlier_count == 90
+    np.testing.assert_allclose(res.T_map_query, loc.database.pose(1) @ T_best)
+    loc.min_inliers = 100                # nothing passes: settle on the most inliers (entry 0)
+    res = loc.localise(submap(2.0))
+    assert not res.accepted and res.matched_index == 0 and res.registration.inlier_count == 500
+    assert res.reason.count('inliers') >= 3
+    loc.selection = 'first_passing'      # the old policy settles on the first attempt
+    assert loc.localise(submap(2.0)).matched_index == 2
+    with pytest.raises(InputError, match='selection'):
+        make(selection='best')
+
+
 def test_registration_errors_are_reasons_not_crashes():
     loc, net = make()
     res = loc.localise(submap(3.0))           # empty table: every register() raises

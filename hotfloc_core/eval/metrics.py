@@ -37,6 +37,8 @@ class QueryRecord:
         produced one.
     accepted: whether the localiser's gates accepted the estimate.
     timings_ms: per-stage wall time in milliseconds (keys from ``STAGES``; missing = not run).
+    matched_index: database index of the candidate whose registration gave T_map_est (None:
+        unknown or none); the registration peers register exactly this pair.
     """
 
     stamp_ns: int
@@ -45,6 +47,7 @@ class QueryRecord:
     T_map_est: np.ndarray | None
     accepted: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
+    matched_index: int | None = None
 
 
 def radius_key(r: float) -> str:

@@ -113,9 +113,13 @@ class _Peers:
                     ranked) else None
                 timings = {'encode': t_desc, 'retrieve': t_ret, 'register': _ms(t)}
             else:
+                # Exactly the pair our registration settled on (the re-ranked top-1 unless the
+                # localiser's most-inliers selection picked another of the top candidates).
                 ranked = ours.ranked_indices
+                pair = ours.matched_index if ours.matched_index is not None else \
+                    (int(ranked[0]) if len(ranked) else None)
                 t = time.perf_counter()
-                est = self._register(name, query_pts, int(ranked[0])) if len(ranked) else None
+                est = self._register(name, query_pts, int(pair)) if pair is not None else None
                 timings = {s: v for s, v in ours.timings_ms.items() if s != 'total'}
                 timings['register'] = _ms(t)
             timings['total'] = sum(timings.values())
@@ -164,7 +168,7 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
             res = localiser.localise_encoded(query, name, database=db)
             records[name].append(QueryRecord(
                 query.stamp_ns, T_gt, np.array([c.index for c in res.candidates], np.int64),
-                estimate_pose(res, db), res.accepted, dict(res.timings_ms)))
+                estimate_pose(res, db), res.accepted, dict(res.timings_ms), res.matched_index))
         if peer_runner is not None:
             got = peer_runner.run(query.stamp_ns, T_gt, query.points, records[pair_method][-1],
                                   localiser.top_k)

@@ -231,12 +231,16 @@ class MSGV(nn.Module):
             return zeros, zeros, q_xyz.new_zeros((k, lam)), valid
         width = max(counts)
         padded = torch.arange(width, device=dev)[None, :] >= n[:, None]      # (k, P)
-        fp_pad = fp.new_zeros((k, width, fp.shape[1]))
-        fp_pad[~padded] = fp                                                 # (k, P, D)
-        xyz_pad = p_xyz.new_zeros((k, width, 3))
-        xyz_pad[~padded] = p_xyz                                             # (k, P, 3)
+        any_padded = min(counts) < width
+        if any_padded:
+            fp_pad = fp.new_zeros((k, width, fp.shape[1]))
+            fp_pad[~padded] = fp                                             # (k, P, D)
+            xyz_pad = p_xyz.new_zeros((k, width, 3))
+            xyz_pad[~padded] = p_xyz                                         # (k, P, 3)
+        else:  # every candidate has P points (the usual case at capped levels): no copy
+            fp_pad, xyz_pad = fp.view(k, width, -1), p_xyz.view(k, width, 3)
         sim = torch.matmul(fq, fp_pad.transpose(1, 2))                       # (k, Nq, P)
-        if bool(padded.any()):
+        if any_padded:
             sim = sim.masked_fill(padded[:, None, :], -2.0)  # below any cosine: never a match
         # One max-with-indices pass over all rows: on CPU it costs ~1/3 of amax + gathering
         # the kept rows + argmax on them (argmax is several times slower than max). An empty

@@ -1,0 +1,92 @@
+"""How to pick the pose among the top-N retrieved candidates: first that passes the gates vs
+the registration with most inliers. Registers each validation query against its descriptor
+top-N and prints, per policy and N, the share of queries whose chosen pose is a success
+(RTE < 2 m, RRE < 5 deg) and the top-N recall (a true match within --radius among the N).
+
+    .venv/bin/python bench/registration_selection.py weights/cpu-small.safetensors \\
+        data/train/val/mixed_200{0,1,2,3} --top-n 10 --json bench_out/reg_selection.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('weights')
+    ap.add_argument('data', nargs='+')
+    ap.add_argument('--queries', type=int, default=160)
+    ap.add_argument('--top-n', type=int, default=10)
+    ap.add_argument('--radius', type=float, default=3.0)
+    ap.add_argument('--threads', type=int, default=2)
+    ap.add_argument('--cache', default='cache/train')
+    ap.add_argument('--json', type=Path, default=None)
+    args = ap.parse_args(argv)
+
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from hotfloc_core.config import HotflocConfig
+    from hotfloc_core.errors import HotflocError
+    from hotfloc_core.geometry import rre_deg, rte_m
+    from hotfloc_core.model.network import load_network
+    from hotfloc_core.preprocess import Preprocessor
+    from hotfloc_core.train.datasets import SubmapSet
+    from hotfloc_core.train.validation import ValidationSplit, encode_all
+
+    torch.set_num_threads(args.threads)
+    cfg = HotflocConfig()
+    net = load_network(args.weights)
+    data = SubmapSet.load(args.data, Preprocessor.from_config(cfg.preprocess), args.cache)
+    split = ValidationSplit.make(data, args.radius, args.queries)
+    db_desc, db_levels = encode_all(net, data, split.database, 'cpu')
+    q_desc, q_levels = encode_all(net, data, split.queries, 'cpu')
+    top = torch.cdist(q_desc, db_desc).topk(args.top_n, largest=False).indices.numpy()
+    rows = []
+    for qi in tqdm(range(len(split.queries)), desc='register top-N'):
+        q = int(split.queries[qi])
+        for rank, c in enumerate(top[qi]):
+            cand = int(split.database[c])
+            row = {'query': qi, 'rank': rank, 'true': bool(data.distance(q, cand) <= args.radius)}
+            try:
+                with torch.no_grad():
+                    res = net.registration.register(q_levels[qi], db_levels[c])
+            except HotflocError:
+                row.update(inliers=0, ratio=0.0, success=False)
+                rows.append(row)
+                continue
+            T_gt = data.T_cand_query(cand, q)
+            T = np.asarray(res.T_cand_query, dtype=np.float64)
+            row.update(inliers=int(res.inlier_count), ratio=float(res.inlier_ratio),
+                       success=bool(rte_m(T, T_gt) < cfg.eval.success_rte_m
+                                    and rre_deg(T, T_gt) < cfg.eval.success_rre_deg))
+            rows.append(row)
+    a = cfg.accept
+    by_q = [[r for r in rows if r['query'] == qi] for qi in range(len(split.queries))]
+
+    def gate(r):
+        return r['inliers'] >= a.min_inliers and r['ratio'] >= a.min_inlier_ratio
+
+    summary = []
+    for n in sorted({1, 3, 5, args.top_n}):
+        first = [next((r for r in rs[:n] if gate(r)), rs[0]) for rs in by_q]
+        most = [max(rs[:n], key=lambda r: (r['inliers'], -r['rank'])) for rs in by_q]
+        summary.append({
+            'n': n, 'recall_at_n': float(np.mean([any(r['true'] for r in rs[:n]) for rs in by_q])),
+            'success_first_passing': float(np.mean([r['success'] for r in first])),
+            'success_most_inliers': float(np.mean([r['success'] for r in most])),
+            'any_success': float(np.mean([any(r['success'] for r in rs[:n]) for rs in by_q]))})
+        print(json.dumps(summary[-1]), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({'weights': args.weights, 'summary': summary,
+                                         'rows': rows}, indent=0))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
