@@ -64,6 +64,27 @@ def test_learned_path_runs_on_random_weights():
     assert res.correspondences >= res.inlier_count >= 0
 
 
+def test_query_side_memo_matches_fresh_computation_and_expires_with_training():
+    torch.manual_seed(1)
+    q, c, _ = oracle_pair(0)
+    _, other, _ = oracle_pair(5)
+    head = _head()
+    state = {k: v.clone() for k, v in head.state_dict().items()}
+    memo_runs = [head.register(q, cand) for cand in (c, other, c)]   # one query, memo reused
+    for cand, got in zip((c, other, c), memo_runs):
+        fresh = _head()
+        fresh.load_state_dict(state)
+        want = fresh.register(q, cand)
+        np.testing.assert_array_equal(got.T_cand_query, want.T_cand_query)
+        assert got.inlier_count == want.inlier_count
+    with torch.no_grad():                 # an in-place update (as an optimiser step makes)
+        next(head.transformer.parameters()).add_(0.5)
+    fresh = _head()
+    fresh.load_state_dict(head.state_dict())
+    after, want = head.register(q, other), fresh.register(q, other)
+    np.testing.assert_array_equal(after.T_cand_query, want.T_cand_query)
+
+
 def test_from_config_maps_fields():
     cfg = RegistrationConfig(patch_mode='nearest', patch_size=32, num_correspondences=16)
     head = RegistrationHead.from_config(cfg, [16, 24, 40])

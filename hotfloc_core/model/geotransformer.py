@@ -138,13 +138,30 @@ class GeometricTransformer(nn.Module):
             else CrossAttention(hidden_dim, num_heads) for b in self.blocks)
         self.out_proj = nn.Linear(hidden_dim, out_dim)
 
-    def forward(self, xyz_q: torch.Tensor, feats_q: torch.Tensor, xyz_p: torch.Tensor,
-                feats_p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """xyz (N, 3) metres in each cloud's body frame, feats (N, in_dim) -> (N, out_dim) unit."""
-        geo_q = self.embedding(xyz_q) if 'self' in self.blocks else None
-        geo_p = self.embedding(xyz_p) if 'self' in self.blocks else None
-        q, p = self.in_proj(feats_q), self.in_proj(feats_p)
+    def prefix(self, xyz: torch.Tensor, feats: torch.Tensor
+               ) -> tuple[torch.Tensor | None, torch.Tensor, int]:
+        """One cloud's part that sees only that cloud: (geometric embedding (N, N, hidden) or
+        None, features after in_proj and the leading self blocks (N, hidden), number of leading
+        self blocks applied). A query registered against several candidates needs it once."""
+        geo = self.embedding(xyz) if 'self' in self.blocks else None
+        x = self.in_proj(feats)
+        n = 0
         for kind, layer in zip(self.blocks, self.layers):
+            if kind != 'self':
+                break
+            x = layer(x, geo)
+            n += 1
+        return geo, x, n
+
+    def forward(self, xyz_q: torch.Tensor, feats_q: torch.Tensor, xyz_p: torch.Tensor,
+                feats_p: torch.Tensor, prefix_q: tuple | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """xyz (N, 3) metres in each cloud's body frame, feats (N, in_dim) -> (N, out_dim) unit.
+
+        ``prefix_q``: ``prefix(xyz_q, feats_q)`` computed earlier (feats_q is then unused)."""
+        geo_q, q, start = prefix_q if prefix_q is not None else self.prefix(xyz_q, feats_q)
+        geo_p, p, _ = self.prefix(xyz_p, feats_p)
+        for kind, layer in list(zip(self.blocks, self.layers))[start:]:
             if kind == 'self':
                 q, p = layer(q, geo_q), layer(p, geo_p)
             else:

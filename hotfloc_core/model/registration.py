@@ -145,9 +145,31 @@ class RegistrationHead(nn.Module):
             return (nn.functional.normalize(cq.feats.float(), dim=1),
                     nn.functional.normalize(cp.feats.float(), dim=1), fq.feats.float(),
                     fp.feats.float())
-        coarse_q, coarse_p = self.transformer(cq.xyz, self.coarse_decoder(cq.feats), cp.xyz,
-                                              self.coarse_decoder(cp.feats))
-        return coarse_q, coarse_p, self.fine_decoder(fq.feats), self.fine_decoder(fp.feats)
+        if torch.is_grad_enabled() or self.training:
+            coarse_q, coarse_p = self.transformer(cq.xyz, self.coarse_decoder(cq.feats), cp.xyz,
+                                                  self.coarse_decoder(cp.feats))
+            return coarse_q, coarse_p, self.fine_decoder(fq.feats), self.fine_decoder(fp.feats)
+        ctx = self._query_context(query_levels)
+        coarse_q, coarse_p = self.transformer(cq.xyz, None, cp.xyz, self.coarse_decoder(cp.feats),
+                                              prefix_q=ctx['prefix'])
+        return coarse_q, coarse_p, ctx['fine'], self.fine_decoder(fp.feats)
+
+    def _query_context(self, query_levels: list[LevelFeatures]) -> dict:
+        """Query-only inference results (transformer prefix, fine features, patches), kept for
+        the last query: registering one query against k candidates computes them once. The memo
+        holds the level objects themselves, so a hit means the very same query."""
+        # Parameter versions change with every in-place optimiser step: a memo made before
+        # fine-tuning never survives it.
+        version = tuple(p._version for p in self.parameters())
+        memo = getattr(self, '_query_memo', None)
+        if memo is not None and memo[2] == version and len(memo[0]) == len(query_levels) and all(
+                a is b for a, b in zip(memo[0], query_levels)):
+            return memo[1]
+        cq, fq = query_levels[-1], query_levels[self.fine_level]
+        ctx = {'prefix': self.transformer.prefix(cq.xyz, self.coarse_decoder(cq.feats)),
+               'fine': self.fine_decoder(fq.feats), 'patches': self.patches(query_levels)}
+        self._query_memo = (list(query_levels), ctx, version)
+        return ctx
 
     def patches(self, levels: list[LevelFeatures]) -> Patches:
         """Fine-octant patches of every superpoint of one cloud (``patch_mode``)."""
@@ -176,7 +198,9 @@ class RegistrationHead(nn.Module):
             coarse_q, coarse_p, fine_q, fine_p = self.decode(query_levels, cand_levels, ideal)
         finally:
             self.train(was_training)
-        pq, pp = self.patches(query_levels), self.patches(cand_levels)
+        pq = self._query_context(query_levels)['patches'] if not ideal else \
+            self.patches(query_levels)
+        pp = self.patches(cand_levels)
         idx_q, idx_p, _ = coarse_matches(coarse_q, coarse_p, pq.valid, pp.valid,
                                          self.num_correspondences)
         fine_xyz_q = query_levels[self.fine_level].xyz
