@@ -159,13 +159,15 @@ def write_docs(path: Path, done: list[tuple[Benchmark, dict]], args, seconds: fl
         'Paper protocol (HOTFLoc++ IV-A): Recall@N = a top-N candidate within r metres (2-D); '
         'queries with no map entry within the smallest r are skipped. Registration success = '
         'RTE < 2 m and RRE < 5 deg of the pose of the registration the localiser settled on '
-        '(acceptance gates ignored, as in the paper); SR succ counts queries whose top-1 is '
+        '(acceptance gates ignored, as in the paper; with the default `accept.selection: '
+        'most_inliers` that is the most-inliers registration of the re-ranked top '
+        '`accept.max_registrations`); SR succ counts queries whose top-1 is '
         'within the largest r, SR all every evaluated query. RTE/RRE are means over all '
         'estimated poses. `none`/`sgv`/`msgv` share one encoding per query. Peers: '
         '`scan_context` = Scan Context + ring-key retrieval, FPFH+RANSAC on its top-1; '
         '`fpfh_ransac` / `kiss_matcher` = our retrieval and MSGV ranking, registration by open3d '
-        'FPFH+RANSAC / KISS-Matcher of exactly the same pairs. Runtimes are per query on the '
-        'shared 2-core machine (other jobs running), preprocess included in total. '
+        'FPFH+RANSAC / KISS-Matcher of exactly the pair ours settled on. Runtimes are per '
+        'query on the 2-core machine, preprocess included in total. '
         'Cross-source radii are 30 and 50 m (aerial tiles every 50 m).', '',
         '### Reproduce', '', '```', f'.venv/bin/{cmd}',
         '# one benchmark by hand (what the script runs):',
