@@ -5,12 +5,15 @@ The map is a real MapDatabase of 10k entries (unique random unit descriptors, fa
 search) whose per-entry local features come from a pool of real encodings of distinct forest
 submaps (16 by default): writing 10k full feature pyramids of 20k-point submaps would take
 ~7 GB of disk, and the pooled entries cost the same to load and re-rank as unique ones.
-One registration per query (accept.max_registrations = 1, the common case once a candidate is
-accepted). Weights: --weights FILE, else the shipped weights, else a seeded random network
-(costs depend on shapes, not on weight values, except for how many registrations are tried).
+Registrations per query: --registrations (default 1 = one registration, the issue-9 figure;
+the localiser's default pose selection, accept.selection most_inliers, registers
+accept.max_registrations = 10 candidates: pass --registrations 10 for that figure).
+Weights: --weights FILE, else the shipped weights, else a seeded random network (costs depend
+on shapes, not on weight values).
 
     .venv/bin/python bench/pipeline.py [--entries 10000] [--points 20000] [--k 20]
-        [--queries 12] [--reranker msgv] [--threads 2] [--profile] [--json OUT]
+        [--queries 12] [--reranker msgv] [--registrations 1] [--threads 2] [--profile]
+        [--json OUT]
 """
 
 from __future__ import annotations
@@ -117,6 +120,8 @@ def main() -> int:
     ap.add_argument('--warmup', type=int, default=2)
     ap.add_argument('--pool', type=int, default=16)
     ap.add_argument('--reranker', default='msgv', choices=('msgv', 'sgv', 'none'))
+    ap.add_argument('--registrations', type=int, default=1,
+                    help='candidates registered per query (most-inliers selection)')
     ap.add_argument('--weights', default=None)
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--device', default='cpu')
@@ -151,7 +156,8 @@ def main() -> int:
         build_s = time.perf_counter() - t0
         db = PooledDatabase(MapDatabase.open(Path(tmp) / 'map'), pool)
         loc = Localiser(net, db, {args.reranker: make_reranker(args.reranker, net, cfg)}, pre,
-                        top_k=args.k, default_reranker=args.reranker, max_registrations=1,
+                        top_k=args.k, default_reranker=args.reranker,
+                        max_registrations=args.registrations, selection='most_inliers',
                         min_inliers=0, min_inlier_ratio=0.0, device=args.device)
         queries = [pre(forest(raw, 5000 + q)) for q in range(args.warmup + args.queries)]
         from hotfloc_core.types import Submap
@@ -182,7 +188,8 @@ def main() -> int:
     pipe = rows['pipeline']['mean']
     print(f'\nmap {args.entries} entries (built in {build_s:.0f} s), k = {args.k}, '
           f'{np.mean(n_points):.0f} points per query (pool {mean_pts:.0f}), '
-          f'reranker {args.reranker}, {args.threads} threads, weights '
+          f'reranker {args.reranker}, {args.registrations} registration(s) per query, '
+          f'{args.threads} threads, weights '
           f'{weights or "random (seeded)"}, {args.queries} queries after {args.warmup} warm-up, '
           f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs')
     print('| stage | mean ms | std | p50 | p90 | share of pipeline |')
