@@ -158,7 +158,8 @@ def main() -> int:
         loc = Localiser(net, db, {args.reranker: make_reranker(args.reranker, net, cfg)}, pre,
                         top_k=args.k, default_reranker=args.reranker,
                         max_registrations=args.registrations, selection='most_inliers',
-                        min_inliers=0, min_inlier_ratio=0.0, device=args.device)
+                        min_inliers=0, min_inlier_ratio=0.0,
+                        candidate_cache=cfg.runtime.candidate_cache, device=args.device)
         queries = [pre(forest(raw, 5000 + q)) for q in range(args.warmup + args.queries)]
         from hotfloc_core.types import Submap
 

@@ -75,9 +75,10 @@ accept:  # Gates a registration must pass for the pose to be published.
   min_inliers: 30  # correspondences, range [3, 100000]
   min_inlier_ratio: 0.05  # range [0.0, 1.0]
   min_rerank_score: 0.0  # range [0.0, 1.0]
-runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1)
+runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)
   device: cpu
   num_threads: 1  # threads, range [1, 256]
+  candidate_cache: 32  # map entries, range [0, 100000]
 build:  # `hotfloc build-map` options.
   keyframe_spacing_m: 0.0  # m, range [0.0, 1000.0]
   batch_size: 4  # clouds, range [1, 256]

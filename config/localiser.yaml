@@ -23,6 +23,7 @@
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
     runtime.device: cpu  # runtime.device; read-only at run time
     runtime.num_threads: 1  # torch CPU threads; 1 is the robust choice (docs/performance.md: 2 threads only pay on an otherwise idle machine with OMP_WAIT_POLICY unset); unit threads; range [1, 256]; read-only at run time
+    runtime.candidate_cache: 32  # LRU of map entries (features + registration preparation) reused by consecutive queries; 0 = off; ~6 MB per entry; unit map entries; range [0, 100000]; read-only at run time
     map_path: ''  # map database directory (hotfloc build-map); reload_map re-reads it
     weights: ''  # network weights (.safetensors); empty = shipped default; read-only at run time
     cloud_topic: cloud  # PointCloud2 input (submaps, or raw scans); read-only at run time

@@ -172,6 +172,9 @@ class RuntimeConfig:
                             doc='torch CPU threads; 1 is the robust choice (docs/performance.md: '
                                 '2 threads only pay on an otherwise idle machine with '
                                 'OMP_WAIT_POLICY unset)')
+    candidate_cache: int = spec(32, lo=0, hi=100_000, unit='map entries',
+                                doc='LRU of map entries (features + registration preparation) '
+                                    'reused by consecutive queries; 0 = off; ~6 MB per entry')
 
     def validate(self, path: str) -> None:
         if not (self.device == 'cpu' or self.device.startswith('cuda')

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
@@ -75,12 +76,13 @@ class Localiser:
                  default_reranker: str = 'msgv', max_registrations: int = 3,
                  min_inliers: int = 12, min_inlier_ratio: float = 0.05,
                  min_rerank_score: float = 0.0, selection: str = 'first_passing',
-                 device: str | torch.device = 'cpu') -> None:
+                 candidate_cache: int = 0, device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
         if selection not in SELECTIONS:
             raise InputError(f"selection '{selection}' is not one of {list(SELECTIONS)}")
         self.selection = selection
+        self.candidate_cache = CandidateCache(candidate_cache)
         self.network = network
         self.rerankers = dict(rerankers)
         self.preprocessor = preprocessor
@@ -120,7 +122,8 @@ class Localiser:
                    top_k=cfg.retrieval.top_k, default_reranker=cfg.reranker,
                    max_registrations=a.max_registrations, min_inliers=a.min_inliers,
                    min_inlier_ratio=a.min_inlier_ratio, min_rerank_score=a.min_rerank_score,
-                   selection=a.selection, device=dev)
+                   selection=a.selection, candidate_cache=cfg.runtime.candidate_cache,
+                   device=dev)
 
     # ------------------------------------------------------------------ database
     @property
@@ -133,6 +136,7 @@ class Localiser:
         Returns the previous database."""
         with self._db_lock:
             old, self._database = self._database, database
+        self.candidate_cache.clear()
         log.info('map database swapped (%d entries)', len(database))
         return old
 
@@ -181,7 +185,8 @@ class Localiser:
             scores = np.asarray(scores, dtype=np.float64).reshape(-1)
             keep = indices >= 0
             indices, scores = indices[keep], scores[keep]
-            cand_levels = [db.levels(int(i), self.device) for i in indices]
+            cand_levels = [self.candidate_cache.levels(db, int(i), self.device)
+                           for i in indices]
             timings['retrieve'] = _ms(t)
 
             t = time.perf_counter()
@@ -196,7 +201,7 @@ class Localiser:
                           stamp_ns=int(db.stamp(int(indices[j]))))
                 for j in order]
             t = time.perf_counter()
-            result = self._register(query, candidates, [cand_levels[j] for j in order])
+            result = self._register(query, candidates, [cand_levels[j] for j in order], db)
             timings['register'] = _ms(t)
         timings['total'] = sum(timings[s] for s in
                                ('preprocess', 'encode', 'retrieve', 'rerank', 'register'))
@@ -228,8 +233,8 @@ class Localiser:
             reasons.append('non-finite transform')
         return ', '.join(reasons)
 
-    def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels
-                  ) -> LocalisationResult:
+    def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,
+                  db=None) -> LocalisationResult:
         """Register the first ``max_registrations`` candidates in re-ranked order.
 
         ``first_passing``: accept the first registration that passes the gates.
@@ -243,7 +248,7 @@ class Localiser:
         for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
                                                   cand_levels)):
             try:
-                reg = self.network.registration.register(query.levels, levels)
+                reg = self._register_pair(query.levels, levels, db, cand.index)
             except (RegistrationError, InputError) as exc:
                 reasons.append(f'#{rank} (map {cand.index}): {exc}')
                 continue
@@ -272,6 +277,14 @@ class Localiser:
             query.stamp_ns, False, None, None, candidates,
             settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted')
+
+
+    def _register_pair(self, q_levels, levels, db, index: int):
+        head = self.network.registration
+        if self.candidate_cache.size and db is not None and hasattr(head, 'prepare'):
+            prepared = self.candidate_cache.prepared(db, index, levels, head)
+            return head.register(q_levels, levels, cand_prepared=prepared)
+        return head.register(q_levels, levels)
 
 
 def _most_inliers(attempt) -> tuple[int, int]:

@@ -153,14 +153,15 @@ class GeometricTransformer(nn.Module):
             n += 1
         return geo, x, n
 
-    def forward(self, xyz_q: torch.Tensor, feats_q: torch.Tensor, xyz_p: torch.Tensor,
-                feats_p: torch.Tensor, prefix_q: tuple | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, xyz_q: torch.Tensor, feats_q: torch.Tensor | None, xyz_p: torch.Tensor,
+                feats_p: torch.Tensor | None, prefix_q: tuple | None = None,
+                prefix_p: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (N, 3) metres in each cloud's body frame, feats (N, in_dim) -> (N, out_dim) unit.
 
-        ``prefix_q``: ``prefix(xyz_q, feats_q)`` computed earlier (feats_q is then unused)."""
+        ``prefix_q`` / ``prefix_p``: ``prefix(xyz, feats)`` computed earlier (that cloud's feats
+        are then unused)."""
         geo_q, q, start = prefix_q if prefix_q is not None else self.prefix(xyz_q, feats_q)
-        geo_p, p, _ = self.prefix(xyz_p, feats_p)
+        geo_p, p, _ = prefix_p if prefix_p is not None else self.prefix(xyz_p, feats_p)
         for kind, layer in list(zip(self.blocks, self.layers))[start:]:
             if kind == 'self':
                 q, p = layer(q, geo_q), layer(p, geo_p)

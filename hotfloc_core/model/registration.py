@@ -134,10 +134,12 @@ class RegistrationHead(nn.Module):
                                     f'{len(coarse)})')
 
     def decode(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
-               ideal: bool = False) -> tuple[torch.Tensor, ...]:
+               ideal: bool = False, cand_prepared: dict | None = None
+               ) -> tuple[torch.Tensor, ...]:
         """Coarse (unit, (N, coarse_dim)) and fine ((n, fine_dim)) features of both clouds.
 
-        Returns (coarse_q, coarse_p, fine_q, fine_p). ``ideal`` skips the learned layers.
+        Returns (coarse_q, coarse_p, fine_q, fine_p). ``ideal`` skips the learned layers;
+        ``cand_prepared`` = ``prepare(cand_levels)`` (inference only).
         """
         cq, cp = query_levels[-1], cand_levels[-1]
         fq, fp = query_levels[self.fine_level], cand_levels[self.fine_level]
@@ -149,15 +151,31 @@ class RegistrationHead(nn.Module):
             coarse_q, coarse_p = self.transformer(cq.xyz, self.coarse_decoder(cq.feats), cp.xyz,
                                                   self.coarse_decoder(cp.feats))
             return coarse_q, coarse_p, self.fine_decoder(fq.feats), self.fine_decoder(fp.feats)
-        ctx = self._query_context(query_levels)
-        coarse_q, coarse_p = self.transformer(cq.xyz, None, cp.xyz, self.coarse_decoder(cp.feats),
-                                              prefix_q=ctx['prefix'])
-        return coarse_q, coarse_p, ctx['fine'], self.fine_decoder(fp.feats)
+        ctx_q = self._query_context(query_levels)
+        ctx_p = cand_prepared if cand_prepared is not None else self.prepare(cand_levels)
+        coarse_q, coarse_p = self.transformer(cq.xyz, None, cp.xyz, None, prefix_q=ctx_q['prefix'],
+                                              prefix_p=ctx_p['prefix'])
+        return coarse_q, coarse_p, ctx_q['fine'], ctx_p['fine']
+
+    @torch.no_grad()
+    def prepare(self, levels: list[LevelFeatures]) -> dict:
+        """The inference work that depends on one cloud only: {'prefix': transformer prefix
+        (geometric embedding + leading self blocks), 'fine': fine features, 'patches'}. Pass it
+        as ``cand_prepared`` to reuse a map entry's preparation across queries."""
+        self._check_levels(levels, 'cloud')
+        was_training = self.training
+        self.eval()
+        try:
+            c, f = levels[-1], levels[self.fine_level]
+            return {'prefix': self.transformer.prefix(c.xyz, self.coarse_decoder(c.feats)),
+                    'fine': self.fine_decoder(f.feats), 'patches': self.patches(levels)}
+        finally:
+            self.train(was_training)
 
     def _query_context(self, query_levels: list[LevelFeatures]) -> dict:
-        """Query-only inference results (transformer prefix, fine features, patches), kept for
-        the last query: registering one query against k candidates computes them once. The memo
-        holds the level objects themselves, so a hit means the very same query."""
+        """``prepare(query_levels)``, kept for the last query: registering one query against k
+        candidates computes it once. The memo holds the level objects themselves, so a hit means
+        the very same query."""
         # Parameter versions change with every in-place optimiser step: a memo made before
         # fine-tuning never survives it.
         version = tuple(p._version for p in self.parameters())
@@ -165,9 +183,7 @@ class RegistrationHead(nn.Module):
         if memo is not None and memo[2] == version and len(memo[0]) == len(query_levels) and all(
                 a is b for a, b in zip(memo[0], query_levels)):
             return memo[1]
-        cq, fq = query_levels[-1], query_levels[self.fine_level]
-        ctx = {'prefix': self.transformer.prefix(cq.xyz, self.coarse_decoder(cq.feats)),
-               'fine': self.fine_decoder(fq.feats), 'patches': self.patches(query_levels)}
+        ctx = self.prepare(query_levels)
         self._query_memo = (list(query_levels), ctx, version)
         return ctx
 
@@ -188,19 +204,22 @@ class RegistrationHead(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def match(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
-              ideal: bool = False) -> Matching:
+              ideal: bool = False, cand_prepared: dict | None = None) -> Matching:
         """Coarse matches, patches and LGR for one pair (steps 1-7; see ``Matching``)."""
         self._check_levels(query_levels, 'query')
         self._check_levels(cand_levels, 'candidate')
         was_training = self.training
         self.eval()
         try:
-            coarse_q, coarse_p, fine_q, fine_p = self.decode(query_levels, cand_levels, ideal)
+            coarse_q, coarse_p, fine_q, fine_p = self.decode(query_levels, cand_levels, ideal,
+                                                             cand_prepared)
         finally:
             self.train(was_training)
-        pq = self._query_context(query_levels)['patches'] if not ideal else \
-            self.patches(query_levels)
-        pp = self.patches(cand_levels)
+        if ideal:
+            pq, pp = self.patches(query_levels), self.patches(cand_levels)
+        else:
+            pq = self._query_context(query_levels)['patches']
+            pp = (cand_prepared or self.prepare(cand_levels))['patches']
         idx_q, idx_p, _ = coarse_matches(coarse_q, coarse_p, pq.valid, pp.valid,
                                          self.num_correspondences)
         fine_xyz_q = query_levels[self.fine_level].xyz
@@ -223,14 +242,14 @@ class RegistrationHead(nn.Module):
 
     @torch.no_grad()
     def register(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
-                 ideal: bool = False) -> RegistrationResult:
+                 ideal: bool = False, cand_prepared: dict | None = None) -> RegistrationResult:
         """Estimate T_cand_query for one pair (single clouds, batch index 0, any device).
 
         Raises RegistrationError on degenerate input (too few octants), InputError on a wrong
         level count or batched levels. If fewer than 3 inliers survive, returns inlier_count 0,
         the identity and a 1e6 x I covariance.
         """
-        lgr = self.match(query_levels, cand_levels, ideal).lgr
+        lgr = self.match(query_levels, cand_levels, ideal, cand_prepared).lgr
         n_corr, n_in = int(lgr.weights.numel()), int(lgr.inliers.sum())
         if n_in < 3:
             return self._failed(n_corr)
