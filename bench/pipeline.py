@@ -7,7 +7,7 @@ submaps (16 by default): writing 10k full feature pyramids of 20k-point submaps 
 ~7 GB of disk, and the pooled entries cost the same to load and re-rank as unique ones.
 Registrations per query: --registrations (default 1 = one registration, the issue-9 figure;
 the localiser's default pose selection, accept.selection most_inliers, registers
-accept.max_registrations = 10 candidates: pass --registrations 10 for that figure).
+accept.max_registrations = 20 candidates: pass --registrations 20 for that figure).
 Weights: --weights FILE, else the shipped weights, else a seeded random network (costs depend
 on shapes, not on weight values).
 

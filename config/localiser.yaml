@@ -16,7 +16,7 @@
     retrieval.index: flat  # retrieval.index; one of flat|ivf
     retrieval.ivf_threshold: 100000  # retrieval.ivf_threshold; unit entries; range [1000, ]
     retrieval.ivf_nprobe: 16  # retrieval.ivf_nprobe; unit lists; range [1, 4096]
-    accept.max_registrations: 10  # accept.max_registrations; unit candidates; range [1, 100]
+    accept.max_registrations: 20  # accept.max_registrations; unit candidates; range [1, 100]
     accept.selection: most_inliers  # most_inliers: register all max_registrations candidates, keep the passing one with most inliers; first_passing: stop at the first that passes; one of most_inliers|first_passing
     accept.min_inliers: 30  # accept.min_inliers; unit correspondences; range [3, 100000]
     accept.min_inlier_ratio: 0.05  # accept.min_inlier_ratio; range [0.0, 1.0]

@@ -155,7 +155,7 @@ class RetrievalConfig:
 class AcceptConfig:
     """Gates a registration must pass for the pose to be published."""
 
-    max_registrations: int = spec(10, lo=1, hi=100, unit='candidates')
+    max_registrations: int = spec(20, lo=1, hi=100, unit='candidates')
     selection: str = spec('most_inliers', choices=('most_inliers', 'first_passing'),
                           doc='most_inliers: register all max_registrations candidates, keep '
                               'the passing one with most inliers; first_passing: stop at the '
