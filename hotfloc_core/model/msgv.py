@@ -197,9 +197,13 @@ class MSGV(nn.Module):
         corr_q, corr_p, conf, valid = self._match_all(q_xyz, fq, p_xyz, fp, counts, lam)
         # Chunks of candidates keep the (chunk, lam, lam) intermediates cache-sized: on CPU
         # that is several times faster than one (k, lam, lam) pass, with identical results.
+        # candidate_chunk is sized for the first level's lam; coarser levels (smaller lam) take
+        # proportionally more candidates per chunk (fewer op dispatches, same cache footprint).
+        lam0 = self.num_correspondences[0]
+        chunk = self.candidate_chunk * max(1, (lam0 * lam0) // max(1, lam * lam))
         out_v, out_sc = [], []
-        for i in range(0, len(cands), self.candidate_chunk):
-            part = slice(i, i + self.candidate_chunk)
+        for i in range(0, len(cands), chunk):
+            part = slice(i, i + chunk)
             m = consistency_matrix(corr_q[part], corr_p[part], self.sigma_d_m[s], valid[part],
                                    conf[part] if self.soft_matching else None)  # (c, lam, lam)
             v = leading_eigenvector(m, valid[part], self.power_iterations)
