@@ -122,6 +122,9 @@ def main() -> int:
     ap.add_argument('--reranker', default='msgv', choices=('msgv', 'sgv', 'none'))
     ap.add_argument('--registrations', type=int, default=1,
                     help='candidates registered per query (most-inliers selection)')
+    ap.add_argument('--candidate-cache', type=int, default=None,
+                    help='runtime.candidate_cache entries (default: the config); 0 = every '
+                         'query reads and prepares its candidates afresh (cold)')
     ap.add_argument('--weights', default=None)
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--device', default='cpu')
@@ -159,7 +162,8 @@ def main() -> int:
                         top_k=args.k, default_reranker=args.reranker,
                         max_registrations=args.registrations, selection='most_inliers',
                         min_inliers=0, min_inlier_ratio=0.0,
-                        candidate_cache=cfg.runtime.candidate_cache, device=args.device)
+                        candidate_cache=cfg.runtime.candidate_cache if args.candidate_cache is None
+                        else args.candidate_cache, device=args.device)
         queries = [pre(forest(raw, 5000 + q)) for q in range(args.warmup + args.queries)]
         from hotfloc_core.types import Submap
 
@@ -190,6 +194,8 @@ def main() -> int:
     print(f'\nmap {args.entries} entries (built in {build_s:.0f} s), k = {args.k}, '
           f'{np.mean(n_points):.0f} points per query (pool {mean_pts:.0f}), '
           f'reranker {args.reranker}, {args.registrations} registration(s) per query, '
+          f'candidate cache {loc.candidate_cache.size} (hits {loc.candidate_cache.hits}, misses '
+          f'{loc.candidate_cache.misses}), '
           f'{args.threads} threads, weights '
           f'{weights or "random (seeded)"}, {args.queries} queries after {args.warmup} warm-up, '
           f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs')
