@@ -73,6 +73,7 @@ accept:  # Gates a registration must pass for the pose to be published.
   max_registrations: 20  # candidates, range [1, 100]
   selection: most_inliers  # one of most_inliers|first_passing
   min_inliers: 30  # correspondences, range [3, 100000]
+  confident_inliers: 50  # correspondences, range [0, 100000]
   min_inlier_ratio: 0.05  # range [0.0, 1.0]
   min_rerank_score: 0.0  # range [0.0, 1.0]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)

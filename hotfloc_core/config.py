@@ -161,6 +161,9 @@ class AcceptConfig:
                               'the passing one with most inliers; first_passing: stop at the '
                               'first that passes')
     min_inliers: int = spec(30, lo=3, hi=100_000, unit='correspondences')
+    confident_inliers: int = spec(50, lo=0, hi=100_000, unit='correspondences',
+                                  doc='most_inliers: stop registering at a passing candidate '
+                                      'with at least this many inliers; 0 = register all')
     min_inlier_ratio: float = spec(0.05, lo=0.0, hi=1.0)
     min_rerank_score: float = spec(0.0, lo=0.0, hi=1.0)
 

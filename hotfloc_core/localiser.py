@@ -76,12 +76,14 @@ class Localiser:
                  default_reranker: str = 'msgv', max_registrations: int = 3,
                  min_inliers: int = 12, min_inlier_ratio: float = 0.05,
                  min_rerank_score: float = 0.0, selection: str = 'first_passing',
-                 candidate_cache: int = 0, device: str | torch.device = 'cpu') -> None:
+                 candidate_cache: int = 0, confident_inliers: int = 0,
+                 device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
         if selection not in SELECTIONS:
             raise InputError(f"selection '{selection}' is not one of {list(SELECTIONS)}")
         self.selection = selection
+        self.confident_inliers = int(confident_inliers)
         self.candidate_cache = CandidateCache(candidate_cache)
         self.network = network
         self.rerankers = dict(rerankers)
@@ -123,6 +125,7 @@ class Localiser:
                    max_registrations=a.max_registrations, min_inliers=a.min_inliers,
                    min_inlier_ratio=a.min_inlier_ratio, min_rerank_score=a.min_rerank_score,
                    selection=a.selection, candidate_cache=cfg.runtime.candidate_cache,
+                   confident_inliers=a.confident_inliers,
                    device=dev)
 
     # ------------------------------------------------------------------ database
@@ -238,8 +241,9 @@ class Localiser:
         """Register the first ``max_registrations`` candidates in re-ranked order.
 
         ``first_passing``: accept the first registration that passes the gates.
-        ``most_inliers``: register all of them and accept, among those passing the gates, the
-        one with most inliers (ties: better rank). Not accepted: the result still carries the
+        ``most_inliers``: register all of them (or stop at a passing one with at least
+        ``confident_inliers``) and accept, among those passing the gates, the one with most
+        inliers (ties: better rank). Not accepted: the result still carries the
         attempt the localiser settled on (first_passing: the first; most_inliers: the most
         inliers) so evaluation can score it.
         """
@@ -256,7 +260,8 @@ class Localiser:
             attempts.append((rank, cand, reg, why))
             if why:
                 reasons.append(f'#{rank} (map {cand.index}): {why}')
-            elif self.selection == 'first_passing':
+            elif self.selection == 'first_passing' or (
+                    self.confident_inliers and reg.inlier_count >= self.confident_inliers):
                 break
         passing = [a for a in attempts if not a[3]]
         if passing:

@@ -15,6 +15,7 @@ def apply_live_config(localiser, cfg, changed: set[str]) -> None:
     localiser.top_k = cfg.retrieval.top_k
     localiser.max_registrations = a.max_registrations
     localiser.selection = a.selection
+    localiser.confident_inliers = a.confident_inliers
     localiser.min_inliers = a.min_inliers
     localiser.min_inlier_ratio = a.min_inlier_ratio
     localiser.min_rerank_score = a.min_rerank_score

@@ -160,6 +160,11 @@ def test_most_inliers_registers_all_and_keeps_the_best_passing_one():
     res = loc.localise(submap(2.0))
     assert not res.accepted and res.matched_index == 0 and res.registration.inlier_count == 500
     assert res.reason.count('inliers') >= 3
+    loc.min_inliers = 10
+    loc.confident_inliers = 40           # 2 (40 inliers, passes) is confident: stop there
+    res = loc.localise(submap(2.0))
+    assert res.accepted and res.matched_index == 2 and net.registration.calls[-1] == 2
+    loc.confident_inliers, loc.min_inliers = 0, 100
     loc.selection = 'first_passing'      # the old policy settles on the first attempt
     assert loc.localise(submap(2.0)).matched_index == 2
     with pytest.raises(InputError, match='selection'):
