@@ -184,6 +184,16 @@ def test_sinkhorn_scaling_path_matches_log_domain_values_and_gradients():
         np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-3)
 
 
+@pytest.mark.parametrize('spread', [4.0, 40.0, 150.0])   # float32 / float32 / float64 scaling
+def test_sinkhorn_scaling_precisions_match_the_log_domain(spread):
+    torch.manual_seed(2)
+    scores = torch.randn(3, 6, 5) * spread / 4
+    fast = log_sinkhorn(scores, torch.tensor(1.0), iterations=40)
+    slow = log_sinkhorn(scores, torch.tensor(1.0), iterations=40, log_domain=True)
+    assert torch.isfinite(fast).all()
+    np.testing.assert_allclose(fast.exp().numpy(), slow.exp().numpy(), atol=1e-5)
+
+
 def test_geometric_transformer_is_invariant_to_rigid_motion_of_each_cloud():
     from hotfloc_core.model.geotransformer import GeometricTransformer
 

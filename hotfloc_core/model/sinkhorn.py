@@ -22,8 +22,9 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
     row_mask: (B, M) bool, True for real rows (default all True); col_mask: (B, N) likewise.
     Returns (B, M + 1, N + 1) log assignment, shifted so that each valid real row (and column) of
     ``exp(result)`` sums to ~1 including its dustbin entry; masked rows/columns hold ~-1e12.
-    The iterations run as float64 matrix scaling unless ``log_domain`` (or scores so spread that
-    the scaling would underflow), which runs them as log-sum-exp (slower, same fixed point).
+    The iterations run as float32 (or, for widely spread scores, float64) matrix scaling unless
+    ``log_domain`` (or scores so spread that the scaling would underflow), which runs them as
+    log-sum-exp (slower, same fixed point).
     """
     B, M, N = scores.shape
     dev, dt = scores.device, scores.dtype
@@ -48,10 +49,14 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
     log_mu = log_mu.masked_fill(~rows, _NEG)
     log_nu = log_nu.masked_fill(~cols, _NEG)
 
-    fast = None if log_domain else _scaling_sinkhorn(padded, log_mu, log_nu, rows, cols,
-                                                      iterations)
-    if fast is not None:
-        return fast - norm[:, None, None]
+    if not log_domain:
+        # float32 scaling when no valid row / column of K comes near float32's range (score
+        # spread < ~69), else float64 (spread < ~700), else the log domain below.
+        for dtype, floor in ((torch.float32, 1e-30), (torch.float64, None)):
+            fast = _scaling_sinkhorn(padded, log_mu, log_nu, rows, cols, iterations, dtype,
+                                     floor)
+            if fast is not None:
+                return fast - norm[:, None, None]
     u = torch.zeros_like(log_mu)
     v = torch.zeros_like(log_nu)
     for _ in range(iterations):
@@ -61,24 +66,28 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
 
 
 def _scaling_sinkhorn(padded: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
-                      rows: torch.Tensor, cols: torch.Tensor,
-                      iterations: int) -> torch.Tensor | None:
-    """Same iterations as the log domain, as float64 matrix scaling (u = mu / K v, v = nu / K^T u)
-    with K = exp(scores - max) per batch: ~10x faster on CPU. Returns None (caller falls back to
-    the log domain) when a valid row or column of K underflows (scores spread > ~700)."""
+                      rows: torch.Tensor, cols: torch.Tensor, iterations: int,
+                      dtype: torch.dtype = torch.float64,
+                      floor: float | None = None) -> torch.Tensor | None:
+    """Same iterations as the log domain, as matrix scaling (u = mu / K v, v = nu / K^T u) in
+    ``dtype`` with K = exp(scores - max) per batch: ~5-8x faster on CPU. Returns None (caller
+    falls back) when the largest entry of a valid row or column of K is not above ``floor``
+    (default: the dtype's smallest normal; float32 callers pass a margin so that u, v stay
+    finite)."""
     valid = rows[:, :, None] & cols[:, None, :]
-    z = padded.to(torch.float64)
+    z = padded.to(dtype)
     shift = z.masked_fill(~valid, float('-inf')).amax((1, 2), keepdim=True)
     K = torch.exp(z - shift).masked_fill(~valid, 0.0)
-    tiny = torch.finfo(torch.float64).tiny
-    row_ok = (K.amax(2) > tiny) | ~rows
-    col_ok = (K.amax(1) > tiny) | ~cols
+    tiny = torch.finfo(dtype).tiny
+    floor = tiny if floor is None else floor
+    row_ok = (K.amax(2) > floor) | ~rows
+    col_ok = (K.amax(1) > floor) | ~cols
     if not bool(row_ok.all() and col_ok.all()):
         return None
-    mu = torch.exp(log_mu.to(torch.float64)) * rows
-    nu = torch.exp(log_nu.to(torch.float64)) * cols
-    v = cols.to(torch.float64)
-    u = rows.to(torch.float64)
+    mu = torch.exp(log_mu.to(dtype)) * rows
+    nu = torch.exp(log_nu.to(dtype)) * cols
+    v = cols.to(dtype)
+    u = rows.to(dtype)
     for _ in range(iterations):
         u = mu / (K @ v[:, :, None])[..., 0].clamp(min=tiny)
         v = nu / (K.transpose(1, 2) @ u[:, :, None])[..., 0].clamp(min=tiny)
