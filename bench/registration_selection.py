@@ -24,6 +24,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--radius', type=float, default=3.0)
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--cache', default='cache/train')
+    ap.add_argument('--head', nargs='*', default=[], metavar='KEY=VALUE',
+                    help='registration head settings to try (model.registration names, e.g. '
+                         'num_correspondences=256)')
     ap.add_argument('--json', type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -42,6 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     cfg = HotflocConfig()
     net = load_network(args.weights)
+    for item in args.head:
+        key, value = item.split('=', 1)
+        if not hasattr(net.registration, key):
+            raise SystemExit(f'--head: the registration head has no setting {key!r}')
+        setattr(net.registration, key, type(getattr(net.registration, key))(value))
     data = SubmapSet.load(args.data, Preprocessor.from_config(cfg.preprocess), args.cache)
     split = ValidationSplit.make(data, args.radius, args.queries)
     db_desc, db_levels = encode_all(net, data, split.database, 'cpu')
@@ -83,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
             'any_success': float(np.mean([any(r['success'] for r in rs[:n]) for rs in by_q]))})
         print(json.dumps(summary[-1]), flush=True)
     if args.json:
-        args.json.write_text(json.dumps({'weights': args.weights, 'summary': summary,
+        args.json.write_text(json.dumps({'weights': args.weights, 'head': args.head,
+                                         'summary': summary,
                                          'rows': rows}, indent=0))
     return 0
 

@@ -46,13 +46,13 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     angle_k: 3  # range [1, 16]
     coarse_dim: 128  # range [8, 1024]
     fine_dim: 64  # range [8, 1024]
-    num_correspondences: 128  # range [1, 4096]
+    num_correspondences: 256  # range [1, 4096]
     patch_mode: nearest  # one of parent|nearest
     patch_size: 64  # points, range [4, 1024]
     sinkhorn_iterations: 50  # range [1, 500]
     confidence_threshold: 0.05  # range [0.0, 1.0]
     mutual_topk: 2  # range [1, 16]
-    acceptance_radius_m: 1.6  # m, range [0.01, 50.0]
+    acceptance_radius_m: 2.0  # m, range [0.01, 50.0]
     correspondence_threshold: 3  # range [3, 100]
     refinement_steps: 5  # range [1, 50]
     fine_level: 0  # range [0, 8]
@@ -72,8 +72,8 @@ retrieval:  # Global-descriptor search over the map database (faiss inner produc
 accept:  # Gates a registration must pass for the pose to be published.
   max_registrations: 20  # candidates, range [1, 100]
   selection: most_inliers  # one of most_inliers|first_passing
-  min_inliers: 30  # correspondences, range [3, 100000]
-  confident_inliers: 50  # correspondences, range [0, 100000]
+  min_inliers: 70  # correspondences, range [3, 100000]
+  confident_inliers: 0  # correspondences, range [0, 100000]
   min_inlier_ratio: 0.05  # range [0.0, 1.0]
   min_rerank_score: 0.0  # range [0.0, 1.0]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)

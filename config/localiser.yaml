@@ -18,8 +18,8 @@
     retrieval.ivf_nprobe: 16  # retrieval.ivf_nprobe; unit lists; range [1, 4096]
     accept.max_registrations: 20  # accept.max_registrations; unit candidates; range [1, 100]
     accept.selection: most_inliers  # most_inliers: register all max_registrations candidates, keep the passing one with most inliers; first_passing: stop at the first that passes; one of most_inliers|first_passing
-    accept.min_inliers: 30  # accept.min_inliers; unit correspondences; range [3, 100000]
-    accept.confident_inliers: 50  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
+    accept.min_inliers: 70  # accept.min_inliers; unit correspondences; range [3, 100000]
+    accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
     accept.min_inlier_ratio: 0.05  # accept.min_inlier_ratio; range [0.0, 1.0]
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
     runtime.device: cpu  # runtime.device; read-only at run time

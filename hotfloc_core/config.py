@@ -115,13 +115,13 @@ class RegistrationConfig:
     angle_k: int = spec(3, lo=1, hi=16)
     coarse_dim: int = spec(128, lo=8, hi=1024)
     fine_dim: int = spec(64, lo=8, hi=1024)
-    num_correspondences: int = spec(128, lo=1, hi=4096)
+    num_correspondences: int = spec(256, lo=1, hi=4096)
     patch_mode: str = spec('nearest', choices=('parent', 'nearest'))
     patch_size: int = spec(64, lo=4, hi=1024, unit='points')
     sinkhorn_iterations: int = spec(50, lo=1, hi=500)
     confidence_threshold: float = spec(0.05, lo=0.0, hi=1.0)
     mutual_topk: int = spec(2, lo=1, hi=16)
-    acceptance_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
+    acceptance_radius_m: float = spec(2.0, lo=0.01, hi=50.0, unit='m')
     correspondence_threshold: int = spec(3, lo=3, hi=100)
     refinement_steps: int = spec(5, lo=1, hi=50)
     fine_level: int = spec(0, lo=0, hi=8)
@@ -160,8 +160,8 @@ class AcceptConfig:
                           doc='most_inliers: register all max_registrations candidates, keep '
                               'the passing one with most inliers; first_passing: stop at the '
                               'first that passes')
-    min_inliers: int = spec(30, lo=3, hi=100_000, unit='correspondences')
-    confident_inliers: int = spec(50, lo=0, hi=100_000, unit='correspondences',
+    min_inliers: int = spec(70, lo=3, hi=100_000, unit='correspondences')
+    confident_inliers: int = spec(0, lo=0, hi=100_000, unit='correspondences',
                                   doc='most_inliers: stop registering at a passing candidate '
                                       'with at least this many inliers; 0 = register all')
     min_inlier_ratio: float = spec(0.05, lo=0.0, hi=1.0)
