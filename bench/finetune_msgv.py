@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from hotfloc_core.config import HotflocConfig
-    from hotfloc_core.model.network import load_network, read_metadata, save_network
+    from hotfloc_core.model.network import load_network, save_derived
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.datasets import SubmapSet
     from hotfloc_core.train.msgv_finetune import (
@@ -101,13 +101,10 @@ def main(argv: list[str] | None = None) -> int:
         args.log.parent.mkdir(parents=True, exist_ok=True)
         args.log.write_text(json.dumps(hist))
     if args.out:
-        meta = {k: v for k, v in read_metadata(args.weights).items()
-                if k not in ('model_config', 'fingerprint')}
-        meta['msgv_finetune'] = json.dumps({
+        save_derived(net, args.weights, args.out, 'msgv_finetune', {
             'script': 'bench/finetune_msgv.py', 'steps': args.steps, 'top_k': args.top_k,
             'lr': args.lr, 'seed': args.seed, 'best_step': best['step'],
             'before': report['before'], 'after_recall_at_1_msgv': best['r1']})
-        save_network(net, args.out, meta)
         report['out'] = str(args.out)
     print(json.dumps(report, indent=1))
     return 0

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from hotfloc_core.config import HotflocConfig
-    from hotfloc_core.model.network import load_network, read_metadata, save_network
+    from hotfloc_core.model.network import load_network, save_derived
     from hotfloc_core.model.pooling import PyramidAttnPool
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.augmentation import Augmenter
@@ -114,13 +114,10 @@ def main(argv: list[str] | None = None) -> int:
         args.log.parent.mkdir(parents=True, exist_ok=True)
         args.log.write_text(json.dumps(hist))
     if args.out:
-        meta = {k: v for k, v in read_metadata(args.weights).items()
-                if k not in ('model_config', 'fingerprint')}
-        meta['pooling_finetune'] = json.dumps({
+        save_derived(net, args.weights, args.out, 'pooling_finetune', {
             'script': 'bench/finetune_pooling.py', **{k: report[k] for k in (
                 'steps', 'batch_pairs', 'copies', 'lr', 'seed', 'best_step',
                 'recall_at_1_before', 'recall_at_1_after')}})
-        save_network(net, args.out, meta)
         report['out'] = str(args.out)
     print(json.dumps(report, indent=1))
     return 0

@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from hotfloc_core.config import HotflocConfig
-    from hotfloc_core.model.network import load_network, read_metadata, save_network
+    from hotfloc_core.model.network import load_network, save_derived
     from hotfloc_core.model.registration_finetune import cache_pairs, finetune_registration_head
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.datasets import SubmapSet
@@ -104,12 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     report['after'] = gt_pair_success(net, val, args.val_pairs, 3.0)
     print('after:', json.dumps(report['after']), flush=True)
     if args.out:
-        meta = {k: v for k, v in read_metadata(args.weights).items()
-                if k not in ('model_config', 'fingerprint')}
-        meta['registration_finetune'] = json.dumps({
+        save_derived(net, args.weights, args.out, 'registration_finetune', {
             'script': 'bench/finetune_registration.py', 'steps': args.steps,
             'pairs': args.pairs, 'lr': args.lr, 'seed': args.seed, 'after': report['after']})
-        save_network(net, args.out, meta)
         report['out'] = str(args.out)
     print(json.dumps(report, indent=1))
     return 0

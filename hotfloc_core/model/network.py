@@ -117,6 +117,16 @@ def save_network(net: HOTFLoc, path: str | Path, metadata: dict | None = None) -
     tmp.replace(path)
 
 
+def save_derived(net: HOTFLoc, source: str | Path, path: str | Path, key: str,
+                 info: dict) -> None:
+    """Save ``net`` as a weights file derived from ``source``: the source's metadata (minus
+    model_config / fingerprint, recomputed) plus ``info`` as JSON under ``key``."""
+    meta = {k: v for k, v in read_metadata(source).items()
+            if k not in ('model_config', 'fingerprint')}
+    meta[key] = json.dumps(info)
+    save_network(net, path, meta)
+
+
 def read_metadata(path: str | Path) -> dict[str, str]:
     """The metadata dict of a safetensors weights file (ModelError if unreadable)."""
     from safetensors import safe_open

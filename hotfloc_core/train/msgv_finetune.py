@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from hotfloc_core.rerank.spectral import coordinate_subset
 from hotfloc_core.train.datasets import SubmapSet
+from hotfloc_core.train.head_loop import step_and_record
 from hotfloc_core.types import LevelFeatures
 
 log = logging.getLogger(__name__)
@@ -116,14 +117,7 @@ def finetune_msgv(msgv, cache: RerankCache, data: SubmapSet, lists, steps: int,
         weight = torch.where(target > 0, 0.5 / n_pos, 0.5 / (len(target) - n_pos))
         loss = F.binary_cross_entropy_with_logits(logits, target, weight=weight,
                                                   reduction='sum')
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        rec = {'step': step + 1, 'loss': float(loss.detach())}
-        if eval_fn is not None and eval_every and (step + 1) % eval_every == 0:
-            msgv.eval()
-            rec['eval'] = eval_fn(msgv)
+        rec = step_and_record(opt, sched, loss, step, msgv, eval_fn, eval_every)
         history.append(rec)
         if progress and step % 25 == 0:
             bar.set_postfix(loss=f'{rec["loss"]:.3f}')

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from hotfloc_core.train.augmentation import Augmenter
 from hotfloc_core.train.datasets import PairBatchSampler, SubmapSet
+from hotfloc_core.train.head_loop import step_and_record
 from hotfloc_core.train.losses import truncated_smooth_ap
 
 log = logging.getLogger(__name__)
@@ -115,14 +116,8 @@ def finetune_pooling(pooling, cache: PooledCache, data: SubmapSet, steps: int,
         desc = pooled_descriptors(pooling, cache, batch.indices, copy_ids)
         loss = truncated_smooth_ap(desc, torch.from_numpy(batch.pos_mask),
                                    torch.from_numpy(batch.neg_mask), tau)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        rec = {'step': step + 1, 'loss': float(loss.detach())}
-        if eval_fn is not None and eval_every and (step + 1) % eval_every == 0:
-            pooling.eval()
-            rec['eval'] = eval_fn(pooling)
+        rec = step_and_record(opt, sched, loss, step, pooling, eval_fn, eval_every)
+        if 'eval' in rec:
             log.info('pooling fine-tune step %d: loss %.3f eval %.3f', step + 1, rec['loss'],
                      rec['eval'])
         history.append(rec)
