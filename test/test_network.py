@@ -156,3 +156,17 @@ def test_default_weights_path_source_tree_then_share_dir(tmp_path, monkeypatch):
     source.mkdir(parents=True)
     (source / 'cpu-small.safetensors').write_bytes(b'x')
     assert network_mod.default_weights_path() == source / 'cpu-small.safetensors'
+
+
+def test_shipped_weights_load_and_match_the_default_model_config():
+    """The shipped file must load (fingerprint intact) with exactly the default model config, so
+    maps, docs and config/default.yaml describe the network every command loads."""
+    import dataclasses
+
+    from hotfloc_core.config import ModelConfig
+    from hotfloc_core.model.network import load_network
+
+    path = network_mod.SOURCE_WEIGHTS_DIR / network_mod.DEFAULT_WEIGHTS_NAME
+    net = load_network(path)
+    assert dataclasses.asdict(net.model_cfg) == dataclasses.asdict(ModelConfig())
+    assert net.registration.num_correspondences == ModelConfig().registration.num_correspondences
