@@ -283,8 +283,8 @@ class Localiser:
             settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted')
 
-
     def _register_pair(self, q_levels, levels, db, index: int):
+        """One registration; the map entry's preparation comes from the candidate cache."""
         head = self.network.registration
         if self.candidate_cache.size and db is not None and hasattr(head, 'prepare'):
             prepared = self.candidate_cache.prepared(db, index, levels, head)

@@ -208,6 +208,8 @@ class RegistrationHead(nn.Module):
         """Coarse matches, patches and LGR for one pair (steps 1-7; see ``Matching``)."""
         self._check_levels(query_levels, 'query')
         self._check_levels(cand_levels, 'candidate')
+        if not ideal and cand_prepared is None:     # once: decode and the patches share it
+            cand_prepared = self.prepare(cand_levels)
         was_training = self.training
         self.eval()
         try:
@@ -219,7 +221,7 @@ class RegistrationHead(nn.Module):
             pq, pp = self.patches(query_levels), self.patches(cand_levels)
         else:
             pq = self._query_context(query_levels)['patches']
-            pp = (cand_prepared or self.prepare(cand_levels))['patches']
+            pp = cand_prepared['patches']
         idx_q, idx_p, _ = coarse_matches(coarse_q, coarse_p, pq.valid, pp.valid,
                                          self.num_correspondences)
         fine_xyz_q = query_levels[self.fine_level].xyz
