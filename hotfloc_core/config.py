@@ -151,12 +151,15 @@ class RetrievalConfig:
     ivf_nprobe: int = spec(16, lo=1, hi=4096, unit='lists')
 
 
+POSE_SELECTIONS = ('most_inliers', 'first_passing')  # accept.selection (hotfloc_core.localiser)
+
+
 @dataclass
 class AcceptConfig:
     """Gates a registration must pass for the pose to be published."""
 
     max_registrations: int = spec(20, lo=1, hi=100, unit='candidates')
-    selection: str = spec('most_inliers', choices=('most_inliers', 'first_passing'),
+    selection: str = spec('most_inliers', choices=POSE_SELECTIONS,
                           doc='most_inliers: register all max_registrations candidates, keep '
                               'the passing one with most inliers; first_passing: stop at the '
                               'first that passes')

@@ -20,12 +20,11 @@ import numpy as np
 import torch
 
 from hotfloc_core.candidate_cache import CandidateCache
+from hotfloc_core.config import POSE_SELECTIONS
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
 log = logging.getLogger(__name__)
-
-SELECTIONS = ('most_inliers', 'first_passing')
 
 
 @dataclass
@@ -80,8 +79,8 @@ class Localiser:
                  device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
-        if selection not in SELECTIONS:
-            raise InputError(f"selection '{selection}' is not one of {list(SELECTIONS)}")
+        if selection not in POSE_SELECTIONS:
+            raise InputError(f"selection '{selection}' is not one of {list(POSE_SELECTIONS)}")
         self.selection = selection
         self.confident_inliers = int(confident_inliers)
         self.candidate_cache = CandidateCache(candidate_cache)
@@ -237,7 +236,7 @@ class Localiser:
         return ', '.join(reasons)
 
     def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,
-                  db=None) -> LocalisationResult:
+                  db) -> LocalisationResult:
         """Register the first ``max_registrations`` candidates in re-ranked order.
 
         ``first_passing``: accept the first registration that passes the gates.
@@ -286,7 +285,7 @@ class Localiser:
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""
         head = self.network.registration
-        if self.candidate_cache.size and db is not None and hasattr(head, 'prepare'):
+        if self.candidate_cache.size and hasattr(head, 'prepare'):
             prepared = self.candidate_cache.prepared(db, index, levels, head)
             return head.register(q_levels, levels, cand_prepared=prepared)
         return head.register(q_levels, levels)

@@ -234,9 +234,9 @@ class MSGV(nn.Module):
             zeros = q_xyz.new_zeros((k, lam, 3))
             return zeros, zeros, q_xyz.new_zeros((k, lam)), valid
         width = max(counts)
-        padded = torch.arange(width, device=dev)[None, :] >= n[:, None]      # (k, P)
         any_padded = min(counts) < width
         if any_padded:
+            padded = torch.arange(width, device=dev)[None, :] >= n[:, None]  # (k, P)
             fp_pad = fp.new_zeros((k, width, fp.shape[1]))
             fp_pad[~padded] = fp                                             # (k, P, D)
             xyz_pad = p_xyz.new_zeros((k, width, 3))
