@@ -76,6 +76,11 @@ accept:  # Gates a registration must pass for the pose to be published.
   confident_inliers: 0  # correspondences, range [0, 100000]
   min_inlier_ratio: 0.05  # range [0.0, 1.0]
   min_rerank_score: 0.0  # range [0.0, 1.0]
+refine:  # ICP refinement of the best registrations on the fine-level octant centroids.
+  candidates: 3  # registrations, range [0, 100]
+  radii_m: [3.0, 2.0, 1.0]  # m, range [0.05, 50.0]
+  iterations: 10  # range [1, 100]
+  tolerance_m: 0.02  # m, range [0.0, 1.0]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)
   device: cpu
   num_threads: 1  # threads, range [1, 256]

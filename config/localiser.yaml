@@ -22,6 +22,10 @@
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
     accept.min_inlier_ratio: 0.05  # accept.min_inlier_ratio; range [0.0, 1.0]
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
+    refine.candidates: 3  # most_inliers: refine the registrations with most inliers, then gate and select on the inliers recounted under the refined poses (the others are not selected); first_passing: refine each attempt before its gate; 0 = off; unit registrations; range [0, 100]
+    refine.radii_m: [3.0, 2.0, 1.0]  # ICP match radius of each stage, coarse to fine; unit m; range [0.05, 50.0]
+    refine.iterations: 10  # ICP steps per radius at most; range [1, 100]
+    refine.tolerance_m: 0.02  # a radius stage ends when no point moves more than this; unit m; range [0.0, 1.0]
     runtime.device: cpu  # runtime.device; read-only at run time
     runtime.num_threads: 1  # torch CPU threads; 1 is the robust choice (docs/performance.md: 2 threads only pay on an otherwise idle machine with OMP_WAIT_POLICY unset); unit threads; range [1, 256]; read-only at run time
     runtime.candidate_cache: 32  # LRU of map entries (features + registration preparation) reused by consecutive queries; 0 = off; ~6 MB per entry; unit map entries; range [0, 100000]; read-only at run time

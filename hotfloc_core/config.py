@@ -172,6 +172,26 @@ class AcceptConfig:
 
 
 @dataclass
+class RefineConfig:
+    """ICP refinement of the best registrations on the fine-level octant centroids."""
+
+    candidates: int = spec(3, lo=0, hi=100, unit='registrations',
+                           doc='most_inliers: refine the registrations with most inliers, then '
+                               'gate and select on the inliers recounted under the refined '
+                               'poses (the others are not selected); first_passing: refine each '
+                               'attempt before its gate; 0 = off')
+    radii_m: list[float] = spec([3.0, 2.0, 1.0], lo=0.05, hi=50.0, unit='m',
+                                doc='ICP match radius of each stage, coarse to fine')
+    iterations: int = spec(10, lo=1, hi=100, doc='ICP steps per radius at most')
+    tolerance_m: float = spec(0.02, lo=0.0, hi=1.0, unit='m',
+                              doc='a radius stage ends when no point moves more than this')
+
+    def validate(self, path: str) -> None:
+        if not self.radii_m:
+            raise ConfigError(f'{path}.radii_m: needs at least one radius')
+
+
+@dataclass
 class RuntimeConfig:
     device: str = spec('cpu')
     num_threads: int = spec(1, lo=1, hi=256, unit='threads',
@@ -306,6 +326,7 @@ class HotflocConfig:
     sgv: SGVConfig = section(SGVConfig)
     retrieval: RetrievalConfig = section(RetrievalConfig)
     accept: AcceptConfig = section(AcceptConfig)
+    refine: RefineConfig = section(RefineConfig)
     runtime: RuntimeConfig = section(RuntimeConfig)
     build: BuildConfig = section(BuildConfig)
     eval: EvalConfig = section(EvalConfig)

@@ -22,6 +22,7 @@ import torch
 from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.config import POSE_SELECTIONS
 from hotfloc_core.errors import InputError, RegistrationError
+from hotfloc_core.model.icp import refine_registration
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,21 @@ def covariance_to_map(cov_cand: np.ndarray, T_map_cand: np.ndarray) -> np.ndarra
     return 0.5 * (cov + cov.T)
 
 
+@dataclass(frozen=True)
+class RefineSettings:
+    """ICP refinement of registrations (config ``refine``); candidates 0 = off."""
+
+    candidates: int = 0
+    radii_m: tuple[float, ...] = (3.0, 2.0, 1.0)
+    iterations: int = 10
+    tolerance_m: float = 0.02
+
+    @classmethod
+    def from_config(cls, cfg) -> RefineSettings:
+        return cls(int(cfg.candidates), tuple(float(r) for r in cfg.radii_m),
+                   int(cfg.iterations), float(cfg.tolerance_m))
+
+
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
@@ -76,6 +92,7 @@ class Localiser:
                  min_inliers: int = 12, min_inlier_ratio: float = 0.05,
                  min_rerank_score: float = 0.0, selection: str = 'first_passing',
                  candidate_cache: int = 0, confident_inliers: int = 0,
+                 refine: RefineSettings = RefineSettings(),
                  device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
@@ -83,6 +100,7 @@ class Localiser:
             raise InputError(f"selection '{selection}' is not one of {list(POSE_SELECTIONS)}")
         self.selection = selection
         self.confident_inliers = int(confident_inliers)
+        self.refine = refine
         self.candidate_cache = CandidateCache(candidate_cache)
         self.network = network
         self.rerankers = dict(rerankers)
@@ -125,7 +143,7 @@ class Localiser:
                    min_inlier_ratio=a.min_inlier_ratio, min_rerank_score=a.min_rerank_score,
                    selection=a.selection, candidate_cache=cfg.runtime.candidate_cache,
                    confident_inliers=a.confident_inliers,
-                   device=dev)
+                   refine=RefineSettings.from_config(cfg.refine), device=dev)
 
     # ------------------------------------------------------------------ database
     @property
@@ -239,33 +257,39 @@ class Localiser:
                   db) -> LocalisationResult:
         """Register the first ``max_registrations`` candidates in re-ranked order.
 
-        ``first_passing``: accept the first registration that passes the gates.
+        ``first_passing``: accept the first registration that passes the gates (each attempt
+        ICP-refined first when refinement is on).
         ``most_inliers``: register all of them (or stop at a passing one with at least
-        ``confident_inliers``) and accept, among those passing the gates, the one with most
-        inliers (ties: better rank). Not accepted: the result still carries the
+        ``confident_inliers``); with refinement on, ICP-refine the ``refine.candidates`` with
+        most inliers and keep only those; accept, among those passing the gates, the one with
+        most inliers (ties: better rank). Not accepted: the result still carries the
         attempt the localiser settled on (first_passing: the first; most_inliers: the most
         inliers) so evaluation can score it.
         """
-        attempts = []                       # (rank, candidate, registration, failed gates)
+        attempts = []                       # (rank, candidate, registration, levels)
         reasons = []
+        first_passing = self.selection == 'first_passing'
         for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
                                                   cand_levels)):
             try:
                 reg = self._register_pair(query.levels, levels, db, cand.index)
+                if first_passing:
+                    reg = self._refine_pair(query.levels, levels, reg)
             except (RegistrationError, InputError) as exc:
                 reasons.append(f'#{rank} (map {cand.index}): {exc}')
                 continue
-            why = self._gate(reg, cand)
-            attempts.append((rank, cand, reg, why))
-            if why:
-                reasons.append(f'#{rank} (map {cand.index}): {why}')
-            elif self.selection == 'first_passing' or (
-                    self.confident_inliers and reg.inlier_count >= self.confident_inliers):
+            attempts.append((rank, cand, reg, levels))
+            passes = not self._gate(reg, cand)
+            if passes and (first_passing or (self.confident_inliers
+                                             and reg.inlier_count >= self.confident_inliers)):
                 break
-        passing = [a for a in attempts if not a[3]]
+        if not first_passing and self.refine.candidates:
+            attempts = self._refine_most_inliers(query, attempts, reasons)
+        gated = [(rank, cand, reg, self._gate(reg, cand)) for rank, cand, reg, _ in attempts]
+        reasons += [f'#{rank} (map {cand.index}): {why}' for rank, cand, _, why in gated if why]
+        passing = [a for a in gated if not a[3]]
         if passing:
-            rank, cand, reg, _ = passing[0] if self.selection == 'first_passing' else \
-                max(passing, key=_most_inliers)
+            rank, cand, reg, _ = passing[0] if first_passing else max(passing, key=_most_inliers)
             T_map_query = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
             return LocalisationResult(
                 query.stamp_ns, True, T_map_query,
@@ -274,13 +298,39 @@ class Localiser:
         if not candidates:
             reasons.append('map returned no candidates')
         settled = None
-        if attempts:
-            settled = attempts[0] if self.selection == 'first_passing' else \
-                max(attempts, key=_most_inliers)
+        if gated:
+            settled = gated[0] if first_passing else max(gated, key=_most_inliers)
         return LocalisationResult(
             query.stamp_ns, False, None, None, candidates,
             settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted')
+
+    def _refine_most_inliers(self, query: EncodedQuery, attempts: list, reasons: list) -> list:
+        """The ``refine.candidates`` attempts with most inliers, ICP-refined (rank order)."""
+        best = sorted(attempts, key=_most_inliers, reverse=True)[:self.refine.candidates]
+        for rank, cand, _, _ in attempts:
+            if all(b[0] != rank for b in best):
+                reasons.append(f'#{rank} (map {cand.index}): not among the '
+                               f'{self.refine.candidates} refined')
+        refined = []
+        for rank, cand, reg, levels in sorted(best, key=lambda a: a[0]):
+            try:
+                refined.append((rank, cand, self._refine_pair(query.levels, levels, reg),
+                                levels))
+            except InputError as exc:
+                reasons.append(f'#{rank} (map {cand.index}): refinement: {exc}')
+        return refined
+
+    def _refine_pair(self, q_levels, levels, reg):
+        """ICP refinement of one registration (unchanged when off or without correspondences)."""
+        if not self.refine.candidates or reg.corr_query is None:
+            return reg
+        head = self.network.registration
+        lv = head.fine_level
+        return refine_registration(
+            reg, q_levels[lv].xyz.detach().cpu().numpy(), levels[lv].xyz.detach().cpu().numpy(),
+            head.acceptance_radius_m, self.refine.radii_m, self.refine.iterations,
+            self.refine.tolerance_m)
 
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""

@@ -109,6 +109,12 @@ class RegistrationResult:
 
     T_cand_query: (4, 4) float64 maps query body-frame points into the candidate's body frame.
     covariance: (6, 6) float64 of the pose, (x, y, z, rot x, rot y, rot z), candidate frame.
+    fitness: share of query fine-level octants with a candidate octant within the head's
+        acceptance radius under T_cand_query.
+    corr_query, corr_cand: (M, 3) float64 the head's fine correspondence set (query body frame,
+        candidate body frame; M = correspondences), or None; lets a refinement recount inliers.
+    refined: T_cand_query was refined by ICP (hotfloc_core.model.icp) and the inliers recounted
+        under it.
     """
 
     T_cand_query: np.ndarray
@@ -117,6 +123,9 @@ class RegistrationResult:
     correspondences: int
     fitness: float
     covariance: np.ndarray = field(default_factory=lambda: np.eye(6))
+    corr_query: np.ndarray | None = None
+    corr_cand: np.ndarray | None = None
+    refined: bool = False
 
 
 @dataclass

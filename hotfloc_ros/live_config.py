@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 
+from hotfloc_core.localiser import RefineSettings
+
 log = logging.getLogger(__name__)
 
 
@@ -19,6 +21,7 @@ def apply_live_config(localiser, cfg, changed: set[str]) -> None:
     localiser.min_inliers = a.min_inliers
     localiser.min_inlier_ratio = a.min_inlier_ratio
     localiser.min_rerank_score = a.min_rerank_score
+    localiser.refine = RefineSettings.from_config(cfg.refine)
     if any(d.startswith('preprocess.') for d in changed):
         from hotfloc_core.preprocess import Preprocessor
         localiser.preprocessor = Preprocessor.from_config(cfg.preprocess)

@@ -30,6 +30,7 @@ from hotfloc_core.config import RegistrationConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.geotransformer import GeometricTransformer
+from hotfloc_core.model.icp import FAILED_COVARIANCE
 from hotfloc_core.model.lgr import (
     LGRResult,
     local_to_global,
@@ -44,9 +45,6 @@ from hotfloc_core.types import LevelFeatures, RegistrationResult
 log = logging.getLogger(__name__)
 
 __all__ = ['RegistrationHead', 'weighted_kabsch', 'local_to_global', 'log_sinkhorn']
-
-# Covariance reported when registration found fewer than 3 inliers (metres^2 / rad^2).
-FAILED_COVARIANCE = 1e6
 
 
 @dataclass
@@ -257,13 +255,14 @@ class RegistrationHead(nn.Module):
             return self._failed(n_corr)
         T = lgr.T_dst_src.cpu().numpy()
         inl = lgr.inliers.cpu().numpy()
-        cov = registration_covariance(lgr.src.cpu().numpy()[inl], lgr.dst.cpu().numpy()[inl], T)
+        src, dst = lgr.src.cpu().numpy(), lgr.dst.cpu().numpy()
+        cov = registration_covariance(src[inl], dst[inl], T)
         return RegistrationResult(T_cand_query=T, inlier_count=n_in, inlier_ratio=n_in / n_corr,
                                   correspondences=n_corr,
                                   fitness=self._fitness(query_levels[self.fine_level].xyz,
                                                         cand_levels[self.fine_level].xyz,
                                                         lgr.T_dst_src),
-                                  covariance=cov)
+                                  covariance=cov, corr_query=src, corr_cand=dst)
 
     @torch.no_grad()
     def diagnose(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],

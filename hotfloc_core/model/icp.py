@@ -1,0 +1,121 @@
+"""Point-to-point ICP on fine-level octant centroids: refines a registration head's pose.
+
+The head's pose comes from ~2 m octants matched by learned features; its rotation is often a
+few degrees off (the hypotheses come from single patches, the refinement from a 2 m inlier
+radius). ICP over the same centroids, with a shrinking match radius, pulls such near misses in
+(docs/evaluation.md "ICP refinement"): it needs no features, only the octant centroids that the
+map database already stores.
+
+Convention as in ``lgr``: ``src`` = query body-frame points, ``dst`` = candidate body-frame
+points, transforms are ``T_dst_src`` (4x4 float64) with ``dst ~= R @ src + t``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hotfloc_core.errors import InputError
+from hotfloc_core.model.covariance import registration_covariance
+from hotfloc_core.types import RegistrationResult
+
+# Covariance of a registration without usable inliers (as the head's, metres^2 / rad^2).
+FAILED_COVARIANCE = 1e6
+# Fewer matched pairs than this stop an ICP stage (the pose is kept as it is).
+MIN_PAIRS = 10
+
+
+@dataclass
+class IcpResult:
+    """T_dst_src: (4, 4) float64 refined transform. iterations: ICP steps run.
+    pairs: matched pairs at the last radius under the final transform."""
+
+    T_dst_src: np.ndarray
+    iterations: int
+    pairs: int
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(N, 3), (N, 3) paired points (float64, metres) -> (4, 4) T_dst_src, proper rotation."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.eye(3)
+    D[2, 2] = 1.0 if np.linalg.det(Vt.T @ U.T) >= 0 else -1.0
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T
+
+
+def icp_point_to_point(src: np.ndarray, dst: np.ndarray, T_init: np.ndarray,
+                       radii_m: tuple[float, ...] = (3.0, 2.0, 1.0), iterations: int = 10,
+                       dst_tree: cKDTree | None = None, tol_m: float = 0.02) -> IcpResult:
+    """Refine ``T_init`` (4, 4) by point-to-point ICP with a shrinking match radius.
+
+    src: (N, 3) query points; dst: (M, 3) candidate points (metres). For each radius in
+    ``radii_m`` run up to ``iterations`` steps (nearest dst point within the radius, Kabsch on
+    the pairs); a stage ends early when a step moves the points by less than ``tol_m``, or when
+    fewer than MIN_PAIRS pairs are within the radius. ``dst_tree``: a prebuilt cKDTree of dst.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    if src.ndim != 2 or src.shape[1] != 3 or dst.ndim != 2 or dst.shape[1] != 3:
+        raise InputError(f'icp: expected (N, 3) point sets, got {src.shape} and {dst.shape}')
+    if not (np.isfinite(src).all() and np.isfinite(dst).all() and np.isfinite(T).all()):
+        raise InputError('icp: non-finite points or initial transform')
+    tree = dst_tree if dst_tree is not None else cKDTree(dst)
+    steps, pairs = 0, 0
+    for radius in radii_m:
+        for _ in range(iterations):
+            moved = src @ T[:3, :3].T + T[:3, 3]
+            dist, j = tree.query(moved, k=1, distance_upper_bound=radius)
+            ok = np.isfinite(dist)
+            pairs = int(ok.sum())
+            if pairs < MIN_PAIRS:
+                break
+            step = kabsch(moved[ok], dst[j[ok]])
+            T = step @ T
+            steps += 1
+            shift = moved[ok] @ step[:3, :3].T + step[:3, 3] - moved[ok]
+            if float(np.sqrt((shift ** 2).sum(1).max())) < tol_m:
+                break
+    moved = src @ T[:3, :3].T + T[:3, 3]
+    dist, _ = tree.query(moved, k=1, distance_upper_bound=radii_m[-1] if radii_m else np.inf)
+    return IcpResult(T, steps, int(np.isfinite(dist).sum()))
+
+
+def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz: np.ndarray,
+                        acceptance_radius_m: float, radii_m: tuple[float, ...] = (3.0, 2.0, 1.0),
+                        iterations: int = 10, tol_m: float = 0.02) -> RegistrationResult:
+    """ICP-refined copy of a head registration, inliers and covariance recounted under it.
+
+    query_xyz / cand_xyz: (N, 3) / (M, 3) fine-level octant centroids (body frames, metres).
+    The head's correspondence set (``reg.corr_query`` / ``reg.corr_cand``) is re-scored under
+    the refined pose: inlier_count = pairs within ``acceptance_radius_m``; covariance from
+    those inliers (``registration_covariance``); fitness as the head defines it. A failed
+    registration (< 3 inliers) or one without a correspondence set is returned unchanged.
+    """
+    if reg.inlier_count < 3 or reg.corr_query is None or reg.corr_cand is None:
+        return reg
+    tree = cKDTree(np.asarray(cand_xyz, dtype=np.float64))
+    T = icp_point_to_point(query_xyz, cand_xyz, reg.T_cand_query, radii_m, iterations,
+                           dst_tree=tree, tol_m=tol_m).T_dst_src
+    src, dst = reg.corr_query, reg.corr_cand
+    inl = ((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2).sum(1) < acceptance_radius_m ** 2
+    n_in = int(inl.sum())
+    if n_in < 3:
+        return dataclasses.replace(reg, T_cand_query=T, inlier_count=n_in,
+                                   inlier_ratio=n_in / max(reg.correspondences, 1),
+                                   fitness=0.0, covariance=np.eye(6) * FAILED_COVARIANCE,
+                                   refined=True)
+    moved = np.asarray(query_xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    dist, _ = tree.query(moved, k=1, distance_upper_bound=acceptance_radius_m)
+    return dataclasses.replace(
+        reg, T_cand_query=T, inlier_count=n_in, inlier_ratio=n_in / max(reg.correspondences, 1),
+        fitness=float(np.isfinite(dist).mean()),
+        covariance=registration_covariance(src[inl], dst[inl], T), refined=True)
