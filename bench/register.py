@@ -88,8 +88,13 @@ class Outcome:
 
     def add(self, T_est: np.ndarray, T_gt: np.ndarray, clock: tuple[float, float]) -> None:
         """clock: (wall s, process CPU s) at the start of the call."""
-        self.ms.append((time.perf_counter() - clock[0]) * 1e3)
-        self.cpu_ms.append((time.process_time() - clock[1]) * 1e3)
+        self.add_elapsed(T_est, T_gt, _elapsed(clock))
+
+    def add_elapsed(self, T_est: np.ndarray, T_gt: np.ndarray,
+                    elapsed_ms: tuple[float, float]) -> None:
+        """elapsed_ms: (wall ms, process CPU ms) the method took."""
+        self.ms.append(elapsed_ms[0])
+        self.cpu_ms.append(elapsed_ms[1])
         self.rte.append(rte_m(T_est, T_gt))
         self.rre.append(rre_deg(T_est, T_gt))
 
@@ -189,6 +194,11 @@ def _clock() -> tuple[float, float]:
     return time.perf_counter(), time.process_time()
 
 
+def _elapsed(clock: tuple[float, float]) -> tuple[float, float]:
+    """(wall ms, process CPU ms) since ``clock``."""
+    return (time.perf_counter() - clock[0]) * 1e3, (time.process_time() - clock[1]) * 1e3
+
+
 def _diagnose(row: Outcome, head, q, c, T_gt: np.ndarray, ideal: bool) -> None:
     d = head.diagnose(q, c, T_gt, ideal=ideal)
     row.pir.append(d['patch_inlier_ratio'])
@@ -224,6 +234,9 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
               peers: bool, fpfh_voxel: float, kiss_voxel: float, preprocess) -> dict:
     from hotfloc_core.eval.peers.fpfh_ransac import fpfh_ransac
     from hotfloc_core.eval.peers.kiss_matcher import kiss_matcher
+    from hotfloc_core.model.icp import refine_registration
+
+    refine_cfg = HotflocConfig().refine
 
     head = net.registration
     default_mode = head.patch_mode  # the learned path runs with the configured patch mode
@@ -249,9 +262,20 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
         if learned:
             t = _clock()
             r = head.register(q_lv, c_lv)
+            head_ms = _elapsed(t)
             row = results.setdefault(f'head learned ({default_mode})', Outcome())
-            row.add(r.T_cand_query, p.T_cand_query, t)
+            row.add_elapsed(r.T_cand_query, p.T_cand_query, head_ms)
             _diagnose(row, head, q_lv, c_lv, p.T_cand_query, ideal=False)
+            # The Localiser's default: the same registration, ICP-refined on the fine level.
+            t = _clock()
+            lv = head.fine_level
+            r = refine_registration(r, q_lv[lv].xyz.numpy(), c_lv[lv].xyz.numpy(),
+                                    head.acceptance_radius_m, tuple(refine_cfg.radii_m),
+                                    refine_cfg.iterations, refine_cfg.tolerance_m)
+            icp_ms = _elapsed(t)
+            results.setdefault(f'head learned ({default_mode}) + ICP refine', Outcome()) \
+                .add_elapsed(r.T_cand_query, p.T_cand_query,
+                             tuple(a + b for a, b in zip(head_ms, icp_ms)))
         if peers:
             t = _clock()
             T, _ = fpfh_ransac(q_pts, c_pts, voxel_m=fpfh_voxel)

@@ -1,7 +1,9 @@
 """How to pick the pose among the top-N retrieved candidates: first that passes the gates vs
-the registration with most inliers. Registers each validation query against its descriptor
-top-N and prints, per policy and N, the share of queries whose chosen pose is a success
-(RTE < 2 m, RRE < 5 deg) and the top-N recall (a true match within --radius among the N).
+the registration with most inliers, with and without ICP refinement of the --refine
+registrations with most inliers (the Localiser's ``refine`` section). Registers each validation
+query against its descriptor top-N and prints, per policy and N, the share of queries whose
+chosen pose is a success (RTE < 2 m, RRE < 5 deg), the top-N recall (a true match within
+--radius among the N) and, for the default gates, the share accepted and their precision.
 
     .venv/bin/python bench/registration_selection.py weights/cpu-small.safetensors \\
         data/train/val/mixed_200{0,1,2,3} --top-n 10 --json bench_out/reg_selection.json
@@ -27,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--head', nargs='*', default=[], metavar='KEY=VALUE',
                     help='registration head settings to try (model.registration names, e.g. '
                          'num_correspondences=256)')
+    ap.add_argument('--refine', type=int, default=None,
+                    help='registrations refined by ICP (default: config refine.candidates)')
     ap.add_argument('--json', type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -37,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     from hotfloc_core.config import HotflocConfig
     from hotfloc_core.errors import HotflocError
     from hotfloc_core.geometry import rre_deg, rte_m
+    from hotfloc_core.model.icp import refine_registration
     from hotfloc_core.model.network import load_network
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.datasets import SubmapSet
@@ -44,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     cfg = HotflocConfig()
+    refine_n = cfg.refine.candidates if args.refine is None else args.refine
     net = load_network(args.weights)
     for item in args.head:
         key, value = item.split('=', 1)
@@ -55,6 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     db_desc, db_levels = encode_all(net, data, split.database, 'cpu')
     q_desc, q_levels = encode_all(net, data, split.queries, 'cpu')
     top = torch.cdist(q_desc, db_desc).topk(args.top_n, largest=False).indices.numpy()
+    def success(T, T_gt) -> bool:
+        T = np.asarray(T, dtype=np.float64)
+        return bool(rte_m(T, T_gt) < cfg.eval.success_rte_m
+                    and rre_deg(T, T_gt) < cfg.eval.success_rre_deg)
+
     rows = []
     for qi in tqdm(range(len(split.queries)), desc='register top-N'):
         q = int(split.queries[qi])
@@ -65,30 +76,54 @@ def main(argv: list[str] | None = None) -> int:
                 with torch.no_grad():
                     res = net.registration.register(q_levels[qi], db_levels[c])
             except HotflocError:
-                row.update(inliers=0, ratio=0.0, success=False)
+                row.update(inliers=0, ratio=0.0, success=False, inliers_refined=0,
+                           ratio_refined=0.0, success_refined=False)
                 rows.append(row)
                 continue
             T_gt = data.T_cand_query(cand, q)
-            T = np.asarray(res.T_cand_query, dtype=np.float64)
+            head = net.registration
+            ref = refine_registration(res, q_levels[qi][head.fine_level].xyz.numpy(),
+                                      db_levels[c][head.fine_level].xyz.numpy(),
+                                      head.acceptance_radius_m, tuple(cfg.refine.radii_m),
+                                      cfg.refine.iterations, cfg.refine.tolerance_m)
             row.update(inliers=int(res.inlier_count), ratio=float(res.inlier_ratio),
-                       success=bool(rte_m(T, T_gt) < cfg.eval.success_rte_m
-                                    and rre_deg(T, T_gt) < cfg.eval.success_rre_deg))
+                       success=success(res.T_cand_query, T_gt),
+                       inliers_refined=int(ref.inlier_count),
+                       ratio_refined=float(ref.inlier_ratio),
+                       success_refined=success(ref.T_cand_query, T_gt))
             rows.append(row)
     a = cfg.accept
     by_q = [[r for r in rows if r['query'] == qi] for qi in range(len(split.queries))]
 
-    def gate(r):
-        return r['inliers'] >= a.min_inliers and r['ratio'] >= a.min_inlier_ratio
+    def gate(r, sfx=''):
+        return r['inliers' + sfx] >= a.min_inliers and r['ratio' + sfx] >= a.min_inlier_ratio
+
+    def most(rs, sfx=''):
+        return max(rs, key=lambda r: (r['inliers' + sfx], -r['rank']))
+
+    def accepted(chosen, sfx=''):
+        ok = [r for r in chosen if gate(r, sfx)]
+        return {'accepted': len(ok) / len(chosen),
+                'precision': float(np.mean([r['success' + sfx] for r in ok])) if ok else 0.0}
 
     summary = []
     for n in sorted({1, 3, 5, args.top_n}):
         first = [next((r for r in rs[:n] if gate(r)), rs[0]) for rs in by_q]
-        most = [max(rs[:n], key=lambda r: (r['inliers'], -r['rank'])) for rs in by_q]
+        plain = [most(rs[:n]) for rs in by_q]
+        refined = [most(sorted(rs[:n], key=lambda r: (-r['inliers'], r['rank']))[:refine_n],
+                        '_refined') for rs in by_q] if refine_n else plain
         summary.append({
             'n': n, 'recall_at_n': float(np.mean([any(r['true'] for r in rs[:n]) for rs in by_q])),
             'success_first_passing': float(np.mean([r['success'] for r in first])),
-            'success_most_inliers': float(np.mean([r['success'] for r in most])),
-            'any_success': float(np.mean([any(r['success'] for r in rs[:n]) for rs in by_q]))})
+            'success_most_inliers': float(np.mean([r['success'] for r in plain])),
+            'gate_most_inliers': accepted(plain),
+            f'success_most_inliers_refine{refine_n}': float(np.mean(
+                [r['success_refined' if refine_n else 'success'] for r in refined])),
+            f'gate_most_inliers_refine{refine_n}': accepted(refined,
+                                                            '_refined' if refine_n else ''),
+            'any_success': float(np.mean([any(r['success'] for r in rs[:n]) for rs in by_q])),
+            'any_success_refined': float(np.mean([any(r['success_refined'] for r in rs[:n])
+                                                  for rs in by_q]))})
         print(json.dumps(summary[-1]), flush=True)
     if args.json:
         args.json.write_text(json.dumps({'weights': args.weights, 'head': args.head,

@@ -66,7 +66,8 @@ def result_status(result: LocalisationResult, counters: NodeCounters, hardware_i
     if reg is not None:
         pairs += [('inliers', str(reg.inlier_count)), ('inlier_ratio', f'{reg.inlier_ratio:.4f}'),
                   ('correspondences', str(reg.correspondences)),
-                  ('fitness', f'{reg.fitness:.4f}')]
+                  ('fitness', f'{reg.fitness:.4f}'),
+                  ('refined', 'true' if reg.refined else 'false')]
     pairs += counters.as_pairs() + (extra or [])
     return DiagnosticStatus(level=level, name=STATUS_NAME, message=message,
                             hardware_id=hardware_id, values=_kv(pairs))

@@ -104,6 +104,7 @@ def test_diagnostics_levels_and_values():
     assert [float(x) for x in v['rerank_scores'].split(',')] == pytest.approx([0.9, 0.7, 0.5,
                                                                               0.3])
     assert v['inliers'] == '40' and v['register_ms'] == '5.50' and v['dropped'] == '2'
+    assert v['refined'] == 'false'
     warn = diag.result_status(_result(False, np.random.default_rng(5)), counters, 'hw')
     assert warn.level == DiagnosticStatus.WARN and 'inliers 4 < 12' in warn.message
     err = diag.error_status('InputError: no z field', 7, counters, 'hw')

@@ -14,7 +14,12 @@ import torch
 
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import axis_angle_to_matrix, make_transform, rotation_z
-from hotfloc_core.localiser import Localiser, covariance_to_map, estimate_pose
+from hotfloc_core.localiser import (
+    Localiser,
+    RefineSettings,
+    covariance_to_map,
+    estimate_pose,
+)
 from hotfloc_core.types import Encoding, LevelFeatures, RegistrationResult, Submap
 
 D = 8
@@ -28,8 +33,12 @@ def levels_for(tag: int, n: int = 5) -> list[LevelFeatures]:
 
 
 class FakeRegistration:
+    fine_level = 0
+    acceptance_radius_m = 2.0
+
     def __init__(self):
         self.table: dict[int, tuple[np.ndarray, int, float]] = {}
+        self.corr: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # correspondence sets
         self.calls: list[int] = []
 
     def register(self, q_levels, c_levels) -> RegistrationResult:
@@ -39,7 +48,8 @@ class FakeRegistration:
             raise RegistrationError('no correspondences')
         T, inliers, ratio = self.table[tag]
         cov = np.diag([0.04, 0.01, 0.09, 1e-4, 2e-4, 3e-4])
-        return RegistrationResult(T, inliers, ratio, 100, ratio, cov)
+        corr_q, corr_c = self.corr.get(tag, (None, None))
+        return RegistrationResult(T, inliers, ratio, 100, ratio, cov, corr_q, corr_c)
 
 
 class FakeNetwork:
@@ -169,6 +179,42 @@ def test_most_inliers_registers_all_and_keeps_the_best_passing_one():
     assert loc.localise(submap(2.0)).matched_index == 2
     with pytest.raises(InputError, match='selection'):
         make(selection='best')
+
+
+def _corr_set(T: np.ndarray, n_in: int, n: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """n correspondences of which the first n_in agree with T (the rest 10 m off)."""
+    src = np.random.default_rng(n_in).uniform(-20, 20, (n, 3))
+    dst = src @ T[:3, :3].T + T[:3, 3]
+    dst[n_in:] += 10.0
+    return src, dst
+
+
+def test_refinement_selects_on_recounted_inliers_among_the_refined():
+    loc, net = make(max_registrations=4, selection='most_inliers',
+                    refine=RefineSettings(candidates=2))
+    T = make_transform(rotation_z(0.1), [0.5, 0.0, 0.0])
+    # LGR inlier counts say 0 > 1 > 3 > 2; recounted under the (unchanged) pose: 0 has 5.
+    net.registration.table = {0: (T, 90, 0.5), 1: (T, 80, 0.5), 3: (T, 70, 0.5),
+                              2: (T, 60, 0.5)}
+    net.registration.corr = {0: _corr_set(T, 5), 1: _corr_set(T, 40), 3: _corr_set(T, 95),
+                             2: _corr_set(T, 99)}
+    res = loc.localise(submap(2.0))      # re-ranked order 2, 0, 1, 3
+    assert net.registration.calls == [2, 0, 1, 3]
+    assert res.accepted and res.matched_index == 1 and res.registration.refined
+    assert res.registration.inlier_count == 40
+    loc.refine = RefineSettings(candidates=4)     # all refined: entry 2 (99 recounted) wins
+    assert loc.localise(submap(2.0)).matched_index == 2
+    loc.refine = RefineSettings(candidates=0)     # off: LGR counts, entry 0 (90) wins
+    res = loc.localise(submap(2.0))
+    assert res.matched_index == 0 and not res.registration.refined
+    loc.refine = RefineSettings(candidates=1)     # only entry 0 refined: 5 inliers, rejected
+    loc.min_inliers = 10
+    res = loc.localise(submap(2.0))
+    assert not res.accepted and res.matched_index == 0
+    assert 'not among the 1 refined' in res.reason and 'inliers 5 < 10' in res.reason
+    loc.selection = 'first_passing'               # each attempt refined before its gate
+    res = loc.localise(submap(2.0))
+    assert res.accepted and res.matched_index == 2 and res.registration.inlier_count == 99
 
 
 def test_registration_errors_are_reasons_not_crashes():
