@@ -68,6 +68,31 @@ def weighted_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor)
     return _kabsch_from_moments(cs, cd, H)
 
 
+def weighted_yaw_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor
+                              ) -> torch.Tensor:
+    """As ``weighted_kabsch_dense`` but the rotation is about z only (x, y, z, yaw: 4 DoF).
+
+    The closed-form 2-D Procrustes yaw of the weighted xy cross-covariance; the translation
+    maps the weighted source centroid onto the target one. For gravity-aligned-ish frames:
+    a small patch constrains yaw far better than a full 3-D rotation.
+    """
+    src = src.to(torch.float64)
+    dst = dst.to(torch.float64)
+    w = w.to(torch.float64)
+    w = w / w.sum((1, 2), keepdim=True).clamp(min=1e-300)
+    cs = (w.sum(2)[..., None] * src).sum(1)
+    cd = (w.sum(1)[..., None] * dst).sum(1)
+    H = (src - cs[:, None])[..., :2].transpose(1, 2) @ w @ (dst - cd[:, None])[..., :2]
+    yaw = torch.atan2(H[:, 0, 1] - H[:, 1, 0], H[:, 0, 0] + H[:, 1, 1])
+    c, s_ = torch.cos(yaw), torch.sin(yaw)
+    T = torch.zeros(src.shape[0], 4, 4, dtype=torch.float64, device=src.device)
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s_, s_, c
+    T[:, 2, 2] = 1.0
+    T[:, 3, 3] = 1.0
+    T[:, :3, 3] = cd - (T[:, :3, :3] @ cs[..., None])[..., 0]
+    return T
+
+
 def transform_points(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     """Apply (…, 4, 4) T to (…, N, 3) points (float64 result)."""
     T = T.to(torch.float64)
@@ -113,7 +138,7 @@ class LGRResult:
 def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
                     corr_weights: torch.Tensor, acceptance_radius_m: float,
                     correspondence_threshold: int = 3, refinement_steps: int = 5,
-                    hypothesis_chunk: int = 128) -> LGRResult:
+                    hypothesis_chunk: int = 128, hypotheses: str = 'full') -> LGRResult:
     """Local-to-global registration over B patch pairs.
 
     src_patches: (B, K, 3) query patch points; dst_patches: (B, L, 3) candidate patch points
@@ -138,7 +163,11 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
     counts = (w > 0).sum((1, 2))
     proposing = torch.nonzero(counts >= correspondence_threshold, as_tuple=True)[0]
     if proposing.numel() > 0:
-        hyps = weighted_kabsch_dense(src_patches[proposing], dst_patches[proposing], w[proposing])
+        sp, dp, wp = src_patches[proposing], dst_patches[proposing], w[proposing]
+        hyps = {'full': lambda: weighted_kabsch_dense(sp, dp, wp),
+                'yaw': lambda: weighted_yaw_kabsch_dense(sp, dp, wp),
+                'both': lambda: torch.cat([weighted_kabsch_dense(sp, dp, wp),
+                                           weighted_yaw_kabsch_dense(sp, dp, wp)])}[hypotheses]()
         best_count, T = -1, eye
         for start in range(0, hyps.shape[0], hypothesis_chunk):
             chunk = hyps[start:start + hypothesis_chunk]  # (H, 4, 4)
