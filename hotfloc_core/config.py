@@ -124,6 +124,9 @@ class RegistrationConfig:
     acceptance_radius_m: float = spec(2.0, lo=0.01, hi=50.0, unit='m')
     correspondence_threshold: int = spec(3, lo=3, hi=100)
     refinement_steps: int = spec(5, lo=1, hi=50)
+    hypotheses: str = spec('both', choices=('full', 'yaw', 'both'),
+                           doc='LGR patch hypotheses: full 6-DoF Kabsch, yaw-only (4-DoF, for '
+                               'roughly gravity-aligned clouds) or both per patch')
     fine_level: int = spec(0, lo=0, hi=8)
     matching_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
     positive_overlap: float = spec(0.1, lo=0.0, hi=1.0)

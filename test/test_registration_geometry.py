@@ -5,9 +5,21 @@ import pytest
 import torch
 
 from hotfloc_core.errors import RegistrationError
-from hotfloc_core.geometry import make_transform, random_rotation, rre_deg, rte_m
+from hotfloc_core.geometry import (
+    axis_angle_to_matrix,
+    make_transform,
+    random_rotation,
+    rotation_z,
+    rre_deg,
+    rte_m,
+)
 from hotfloc_core.model.covariance import registration_covariance
-from hotfloc_core.model.lgr import local_to_global, weighted_kabsch, weighted_kabsch_dense
+from hotfloc_core.model.lgr import (
+    local_to_global,
+    weighted_kabsch,
+    weighted_kabsch_dense,
+    weighted_yaw_kabsch_dense,
+)
 from hotfloc_core.model.sinkhorn import log_sinkhorn
 
 
@@ -110,6 +122,36 @@ def test_lgr_recovers_transform_with_half_outliers(seed):
     # the inliers found are the true inliers (outliers land far away)
     true_inlier = ~outlier.reshape(-1)
     assert res.inliers.numpy().sum() == pytest.approx(true_inlier.sum(), abs=2)
+
+
+def test_yaw_kabsch_exact_for_yaw_motions_and_yaw_only_otherwise():
+    rng = np.random.default_rng(11)
+    T = make_transform(rotation_z(2.5), [3.0, -7.0, 1.5])
+    src = rng.uniform(-10, 10, (3, 12, 3))
+    w = np.zeros((3, 12, 12))
+    w[:, np.arange(12), np.arange(12)] = rng.uniform(0.2, 1.0, (3, 12))
+    est = weighted_yaw_kabsch_dense(torch.tensor(src), torch.tensor(_apply(T, src)),
+                                    torch.tensor(w)).numpy()
+    np.testing.assert_allclose(est, np.broadcast_to(T, est.shape), atol=1e-9)
+    tilted = T @ make_transform(axis_angle_to_matrix([0.1, 0.0, 0.0]), [0, 0, 0])
+    est = weighted_yaw_kabsch_dense(torch.tensor(src), torch.tensor(_apply(tilted, src)),
+                                    torch.tensor(w)).numpy()
+    np.testing.assert_allclose(est[:, :3, 2], [[0.0, 0.0, 1.0]] * 3, atol=1e-12)  # z stays z
+    assert all(rre_deg(e, T) < 3.0 for e in est)    # the yaw is found despite the tilt
+
+
+@pytest.mark.parametrize('hypotheses', ['yaw', 'both'])
+def test_lgr_with_yaw_hypotheses_recovers_a_tilted_transform(hypotheses):
+    """A 4-DoF hypothesis seeds the 6-DoF refinement: a 4 deg tilt is still recovered."""
+    rng = np.random.default_rng(5)
+    T = make_transform(rotation_z(1.2) @ axis_angle_to_matrix([0.05, -0.04, 0.0]),
+                       [5.0, 2.0, 0.3])
+    src, dst, w, _ = _lgr_problem(rng, T, wrong_frac=0.3)
+    res = local_to_global(src, dst, w, acceptance_radius_m=1.5, refinement_steps=10,
+                          hypotheses=hypotheses)
+    assert rte_m(res.T_dst_src.numpy(), T) < 0.05 and rre_deg(res.T_dst_src.numpy(), T) < 0.2
+    with pytest.raises(ValueError, match='hypotheses'):
+        local_to_global(src, dst, w, 1.0, hypotheses='rpy')
 
 
 def test_lgr_without_correspondences_is_identity_and_empty():

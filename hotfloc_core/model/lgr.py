@@ -118,6 +118,10 @@ def squared_residuals(T: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> 
     return res[0] if single else res
 
 
+# Patch hypotheses of ``local_to_global``: full 6-DoF Kabsch, yaw-only (4-DoF), or both.
+LGR_HYPOTHESES = ('full', 'yaw', 'both')
+
+
 @dataclass
 class LGRResult:
     """Output of ``local_to_global``.
@@ -144,7 +148,8 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
     src_patches: (B, K, 3) query patch points; dst_patches: (B, L, 3) candidate patch points
     (metres, padded entries arbitrary); corr_weights: (B, K, L) confidence of each selected fine
     correspondence, 0 where not selected. Every patch with >= ``correspondence_threshold``
-    correspondences proposes a weighted-Kabsch transform; the one with most global inliers
+    correspondences proposes a weighted-Kabsch transform (``hypotheses``: 'full' 6-DoF,
+    'yaw' rotation about z only, 'both' one of each per patch); the one with most global inliers
     (residual < ``acceptance_radius_m`` over all correspondences) wins and is refined
     ``refinement_steps`` times on its inliers (weights = confidence x inlier).
     Without correspondences the result is the identity with an empty set.
@@ -162,6 +167,8 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
     tau2 = float(acceptance_radius_m) ** 2
     counts = (w > 0).sum((1, 2))
     proposing = torch.nonzero(counts >= correspondence_threshold, as_tuple=True)[0]
+    if hypotheses not in LGR_HYPOTHESES:
+        raise ValueError(f"hypotheses '{hypotheses}' is not one of {list(LGR_HYPOTHESES)}")
     if proposing.numel() > 0:
         sp, dp, wp = src_patches[proposing], dst_patches[proposing], w[proposing]
         hyps = {'full': lambda: weighted_kabsch_dense(sp, dp, wp),

@@ -32,6 +32,7 @@ from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.geotransformer import GeometricTransformer
 from hotfloc_core.model.icp import FAILED_COVARIANCE
 from hotfloc_core.model.lgr import (
+    LGR_HYPOTHESES,
     LGRResult,
     local_to_global,
     transform_points,
@@ -76,8 +77,13 @@ class RegistrationHead(nn.Module):
                  confidence_threshold: float = 0.05, mutual_topk: int = 2,
                  acceptance_radius_m: float = 1.6, correspondence_threshold: int = 3,
                  refinement_steps: int = 5, fine_level: int = 0, matching_radius_m: float = 1.6,
-                 positive_overlap: float = 0.1, num_gt_patches: int = 128) -> None:
+                 positive_overlap: float = 0.1, num_gt_patches: int = 128,
+                 hypotheses: str = 'full') -> None:
         super().__init__()
+        if hypotheses not in LGR_HYPOTHESES:
+            raise RegistrationError(f"registration.hypotheses '{hypotheses}' is not one of "
+                                    f'{list(LGR_HYPOTHESES)}')
+        self.hypotheses = hypotheses
         if len(level_dims) < 2:
             raise RegistrationError(f'registration needs >= 2 levels, got {len(level_dims)}')
         if not 0 <= fine_level < len(level_dims) - 1:
@@ -116,7 +122,7 @@ class RegistrationHead(nn.Module):
                    correspondence_threshold=cfg.correspondence_threshold,
                    refinement_steps=cfg.refinement_steps, fine_level=cfg.fine_level,
                    matching_radius_m=cfg.matching_radius_m, positive_overlap=cfg.positive_overlap,
-                   num_gt_patches=cfg.num_gt_patches)
+                   num_gt_patches=cfg.num_gt_patches, hypotheses=cfg.hypotheses)
 
     # ------------------------------------------------------------------ features
     def _check_levels(self, levels: list[LevelFeatures], name: str) -> None:
@@ -237,7 +243,7 @@ class RegistrationHead(nn.Module):
         lgr = local_to_global(gather_padded(fine_xyz_q, pq.index[idx_q]),
                               gather_padded(fine_xyz_p, pp.index[idx_p]), weights,
                               self.acceptance_radius_m, self.correspondence_threshold,
-                              self.refinement_steps)
+                              self.refinement_steps, hypotheses=self.hypotheses)
         return Matching(idx_q, idx_p, pq, pp, lgr)
 
     @torch.no_grad()
