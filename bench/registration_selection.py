@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                 'precision': float(np.mean([r['success' + sfx] for r in ok])) if ok else 0.0}
 
     summary = []
-    for n in sorted({1, 3, 5, args.top_n}):
+    for n in sorted({1, 3, 5, 10, 20, 30, args.top_n} & set(range(1, args.top_n + 1))):
         first = [next((r for r in rs[:n] if gate(r)), rs[0]) for rs in by_q]
         plain = [most(rs[:n]) for rs in by_q]
         refined = [most(sorted(rs[:n], key=lambda r: (-r['inliers'], r['rank']))[:refine_n],

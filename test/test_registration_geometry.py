@@ -285,3 +285,27 @@ def test_lgr_without_proposing_patches_falls_back_to_a_global_solve():
     res = local_to_global(src, dst, w, acceptance_radius_m=0.5, correspondence_threshold=3)
     assert res.num_hypotheses == 0 and res.weights.numel() == 80
     assert rte_m(res.T_dst_src.numpy(), T) < 0.02 and int(res.inliers.sum()) == 80
+
+
+def test_fine_correspondences_are_the_mutual_top_k_above_threshold():
+    """Against the definition, entry by entry: in the top-k of its row and of its column,
+    above gamma_z, both points real."""
+    from hotfloc_core.model.registration_matching import fine_correspondence_weights
+
+    rng = np.random.default_rng(4)
+    B, K, L, k, thr = 6, 9, 7, 2, 0.05
+    log_assign = torch.log_softmax(torch.tensor(rng.normal(0, 2, (B, K + 1, L + 1))), 2)
+    row_mask = torch.tensor(rng.uniform(size=(B, K)) > 0.2)
+    col_mask = torch.tensor(rng.uniform(size=(B, L)) > 0.2)
+    got = fine_correspondence_weights(log_assign, row_mask, col_mask, k, thr).numpy()
+    z = np.exp(log_assign.numpy()[:, :-1, :-1])
+    want = np.zeros_like(z)
+    for b in range(B):
+        for i in range(K):
+            for j in range(L):
+                in_row = j in np.argsort(-z[b, i])[:k]
+                in_col = i in np.argsort(-z[b, :, j])[:k]
+                if in_row and in_col and z[b, i, j] > thr and row_mask[b, i] and col_mask[b, j]:
+                    want[b, i, j] = z[b, i, j]
+    np.testing.assert_array_equal(got, want)
+    assert (want > 0).sum() > 10
