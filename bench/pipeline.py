@@ -136,7 +136,7 @@ def main() -> int:
 
     from hotfloc_core.config import HotflocConfig
     from hotfloc_core.database import MapDatabase
-    from hotfloc_core.localiser import Localiser
+    from hotfloc_core.localiser import Localiser, RefineSettings
     from hotfloc_core.model.network import HOTFLoc, default_weights_path, load_network
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.rerank import make_reranker
@@ -163,7 +163,8 @@ def main() -> int:
                         max_registrations=args.registrations, selection='most_inliers',
                         min_inliers=0, min_inlier_ratio=0.0,
                         candidate_cache=cfg.runtime.candidate_cache if args.candidate_cache is None
-                        else args.candidate_cache, device=args.device)
+                        else args.candidate_cache,
+                        refine=RefineSettings.from_config(cfg.refine), device=args.device)
         queries = [pre(forest(raw, 5000 + q)) for q in range(args.warmup + args.queries)]
         from hotfloc_core.types import Submap
 
