@@ -117,12 +117,13 @@ def mean_table(payloads: list[dict], radius: str) -> str:
         vals = [v for v in vals if v is not None]
         return sum(vals) / len(vals) if vals else None
 
-    lines = [f'| method | R@1 {radius} m | R@5 {radius} m | SR succ | SR all | RTE m | RRE deg | '
-             'total ms |', '|---|---|---|---|---|---|---|---|']
+    lines = [f'| method | R@1 {radius} m | R@5 {radius} m | selected {radius} m | SR succ | '
+             'SR all | RTE m | RRE deg | total ms |', '|---|---|---|---|---|---|---|---|---|']
     for label, ms in acc.items():
         r1 = avg([m['recall_at_1'].get(radius) for m in ms])
         r5 = avg([m['recall_at_5'].get(radius) for m in ms])
-        cells = [r1, r5, avg([m['success_rate_succ'] for m in ms]),
+        sel = avg([m.get('recall_at_1_selected', {}).get(radius) for m in ms])
+        cells = [r1, r5, sel, avg([m['success_rate_succ'] for m in ms]),
                  avg([m['success_rate_all'] for m in ms])]
         txt = ['-' if c is None else f'{100 * c:.1f}' for c in cells]
         for key in ('rte_m', 'rre_deg'):
@@ -162,7 +163,9 @@ def write_docs(path: Path, done: list[tuple[Benchmark, dict]], args, seconds: fl
         '(acceptance gates ignored, as in the paper; with the default `accept.selection: '
         'most_inliers` that is the most-inliers registration of the re-ranked top '
         '`accept.max_registrations`); SR succ counts queries whose top-1 is '
-        'within the largest r, SR all every evaluated query. RTE/RRE are means over all '
+        'within the largest r, SR all every evaluated query. "selected" = the map entry '
+        'the settled registration was made against lies within r (not a re-ranker recall: '
+        'the inlier count over all registered candidates chose it). RTE/RRE are means over all '
         'estimated poses. `none`/`sgv`/`msgv` share one encoding per query. Peers: '
         '`scan_context` = Scan Context + ring-key retrieval, FPFH+RANSAC on its top-1; '
         '`fpfh_ransac` / `kiss_matcher` = our retrieval and MSGV ranking, registration by open3d '

@@ -56,6 +56,17 @@ def test_recall_and_success_known_values():
     assert m['accepted_rate'] == pytest.approx(0.5)
     assert m['accepted_precision'] == pytest.approx(0.5)   # accepted: q0 ok, q2 rotated
     assert m['recall_curve']['3'] == [0.5, 0.75, 0.75, 1.0, 1.0]
+    assert m['recall_at_1_selected'] == {'3': None, '10': None}   # no matched indices
+
+
+def test_recall_of_the_selected_entry_follows_matched_index():
+    records = [rec(0.5, [3, 0], pose(0.5), True), rec(10.0, [1, 2], None, False),
+               rec(28.0, [4, 3], pose(28.0), True), rec(40.0, [4, 3], None, False)]
+    for r, matched in zip(records, [0, 2, 2, None]):   # 0.5 m, 10 m, 8 m, none
+        r.matched_index = matched
+    m = compute_metrics(records, DB_XY, [3.0, 10.0])
+    assert m['recall_at_1_selected'] == {'3': 0.25, '10': 0.75}
+    assert m['recall_at_1'] == {'3': 0.5, '10': 0.5}   # the ranking's own top-1
 
 
 def test_success_thresholds_are_strict_and_configurable():

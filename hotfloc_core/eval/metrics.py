@@ -78,6 +78,8 @@ class PerQuery:
     reg_success: np.ndarray        # (Q,) bool
     accepted: np.ndarray           # (Q,) bool
     gt_xy: np.ndarray              # (Q, 2) float64 metres
+    selected_dist_m: np.ndarray | None = None  # (Q,) 2-D distance of the matched entry (inf:
+    #                                              none); None when no record names one
 
 
 def per_query(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list[float],
@@ -93,16 +95,21 @@ def per_query(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list[float
     evaluated = np.zeros(len(records), bool)
     rte = np.full(len(records), np.inf)
     rre = np.full(len(records), np.inf)
+    selected = np.full(len(records), np.inf)
     for q, rec in enumerate(records):
         d = planar_distances(rec.T_map_gt[:2, 3], db_xy)
+        if rec.matched_index is not None:
+            selected[q] = d[int(rec.matched_index)]
         evaluated[q] = bool((d <= min(radii_m)).any())
         idx = np.asarray(rec.ranked_indices, dtype=np.int64)
         top[q, :len(idx)] = d[idx]
         rte[q], rre[q] = pose_errors(rec.T_map_est, rec.T_map_gt)
     reg_ok = (rte < success_rte_m) & (rre < success_rre_deg)
+    any_selected = any(r.matched_index is not None for r in records)
     return PerQuery(evaluated, top, rte, rre, reg_ok,
                     np.array([r.accepted for r in records], bool),
-                    np.array([r.T_map_gt[:2, 3] for r in records], np.float64))
+                    np.array([r.T_map_gt[:2, 3] for r in records], np.float64),
+                    selected if any_selected else None)
 
 
 def recall_curve(top_dist_m: np.ndarray, radius_m: float, max_n: int | None = None) -> np.ndarray:
@@ -149,7 +156,9 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
     Keys: recall_at_1, recall_at_5 ({radius_key: fraction}), success_rate_succ, success_rate_all,
     rte_m, rre_deg (means over estimated poses; None if there are none), runtime_ms
     ({stage: {mean, std}}), num_queries (evaluated); extras: num_skipped, recall_curve,
-    rte_median_m, rre_median_deg, num_estimates, accepted_rate, accepted_precision.
+    rte_median_m, rre_median_deg, num_estimates, accepted_rate, accepted_precision,
+    recall_at_1_selected ({radius_key: share of evaluated queries whose selected map entry, the
+    one the pose was registered against, lies within r}; None without matched indices).
     Fractions are in [0, 1]; None when their denominator is empty (e.g. no evaluated query).
     ``pr_success_radius_m`` defaults to the largest radius.
     """
@@ -189,4 +198,7 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
         'recall_curve': {radius_key(r): [float(v) for v in recall_curve(top, r)]
                          for r in radii} if n_eval else {},
         'pr_success_radius_m': pr_r,
+        'recall_at_1_selected': {
+            radius_key(r): float((pq.selected_dist_m[ev] <= r).mean())
+            if n_eval and pq.selected_dist_m is not None else None for r in radii},
     }
