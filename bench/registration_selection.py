@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
                          'num_correspondences=256)')
     ap.add_argument('--refine', type=int, default=None,
                     help='registrations refined by ICP (default: config refine.candidates)')
+    ap.add_argument('--refine-hypotheses', type=int, default=None,
+                    help='runner-up LGR hypotheses refined too (default: config '
+                         'refine.hypotheses)')
     ap.add_argument('--json', type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -85,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
             ref = refine_registration(res, q_levels[qi][head.fine_level].xyz.numpy(),
                                       db_levels[c][head.fine_level].xyz.numpy(),
                                       head.acceptance_radius_m, tuple(cfg.refine.radii_m),
-                                      cfg.refine.iterations, cfg.refine.tolerance_m)
+                                      cfg.refine.iterations, cfg.refine.tolerance_m,
+                                      cfg.refine.hypotheses if args.refine_hypotheses is None
+                                      else args.refine_hypotheses)
             row.update(inliers=int(res.inlier_count), ratio=float(res.inlier_ratio),
                        success=success(res.T_cand_query, T_gt),
                        inliers_refined=int(ref.inlier_count),

@@ -82,6 +82,7 @@ refine:  # ICP refinement of the best registrations on the fine-level octant cen
   radii_m: [3.0, 2.0, 1.0]  # m, range [0.05, 50.0]
   iterations: 10  # range [1, 100]
   tolerance_m: 0.02  # m, range [0.0, 1.0]
+  hypotheses: 5  # hypotheses, range [0, 8]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)
   device: cpu
   num_threads: 1  # threads, range [1, 256]

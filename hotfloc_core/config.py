@@ -188,6 +188,9 @@ class RefineConfig:
     iterations: int = spec(10, lo=1, hi=100, doc='ICP steps per radius at most')
     tolerance_m: float = spec(0.02, lo=0.0, hi=1.0, unit='m',
                               doc='a radius stage ends when no point moves more than this')
+    hypotheses: int = spec(5, lo=0, hi=8, unit='hypotheses',
+                           doc='runner-up LGR hypotheses also refined per registration (the '
+                               "most recounted inliers wins); 0 = only the head's pose")
 
     def validate(self, path: str) -> None:
         if not self.radii_m:

@@ -66,11 +66,12 @@ class RefineSettings:
     radii_m: tuple[float, ...] = (3.0, 2.0, 1.0)
     iterations: int = 10
     tolerance_m: float = 0.02
+    hypotheses: int = 0
 
     @classmethod
     def from_config(cls, cfg) -> RefineSettings:
         return cls(int(cfg.candidates), tuple(float(r) for r in cfg.radii_m),
-                   int(cfg.iterations), float(cfg.tolerance_m))
+                   int(cfg.iterations), float(cfg.tolerance_m), int(cfg.hypotheses))
 
 
 def _ms(t0: float) -> float:
@@ -330,7 +331,7 @@ class Localiser:
         return refine_registration(
             reg, q_levels[lv].xyz.detach().cpu().numpy(), levels[lv].xyz.detach().cpu().numpy(),
             head.acceptance_radius_m, self.refine.radii_m, self.refine.iterations,
-            self.refine.tolerance_m)
+            self.refine.tolerance_m, self.refine.hypotheses)
 
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""

@@ -115,6 +115,8 @@ class RegistrationResult:
         candidate body frame; M = correspondences), or None; lets a refinement recount inliers.
     refined: T_cand_query was refined by ICP (hotfloc_core.model.icp) and the inliers recounted
         under it.
+    alternatives: (A, 4, 4) float64 runner-up LGR hypotheses (T_cand_query, best first), or
+        None; a refinement may start from them too.
     """
 
     T_cand_query: np.ndarray
@@ -126,6 +128,7 @@ class RegistrationResult:
     corr_query: np.ndarray | None = None
     corr_cand: np.ndarray | None = None
     refined: bool = False
+    alternatives: np.ndarray | None = None
 
 
 @dataclass

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -83,3 +85,22 @@ def test_refine_leaves_failed_or_correspondence_free_results_alone():
     assert refine_registration(no_corr, pts, pts, 2.0) is no_corr
     failed = _registration(np.eye(4), pts[:10], pts[:10], 0)
     assert refine_registration(failed, pts, pts, 2.0) is failed
+
+
+def test_refine_recovers_from_a_runner_up_hypothesis():
+    """The head's pose is 90 deg off (no ICP basin); its second-best hypothesis is close."""
+    rng = np.random.default_rng(4)
+    cand = forest_centroids(rng)
+    T_true = make_transform(rotation_z(np.deg2rad(50.0)), [1.0, 3.0, 0.0])
+    query = (cand - T_true[:3, 3]) @ T_true[:3, :3]
+    pick = rng.choice(len(query), 150, replace=False)
+    corr_q, corr_c = query[pick], cand[pick]
+    T_wrong = make_transform(rotation_z(np.deg2rad(140.0)), [-6.0, 2.0, 0.0])
+    T_near = make_transform(rotation_z(np.deg2rad(54.0)), [1.8, 2.5, 0.0])
+    reg = dataclasses.replace(_registration(T_wrong, corr_q, corr_c, 10),
+                              alternatives=np.stack([T_wrong, T_near]))
+    alone = refine_registration(reg, query, cand, 2.0, iterations=30, tol_m=1e-6)
+    assert rte_m(alone.T_cand_query, T_true) > 2.0            # ICP from the head's pose fails
+    both = refine_registration(reg, query, cand, 2.0, iterations=30, tol_m=1e-6, hypotheses=2)
+    assert rte_m(both.T_cand_query, T_true) < 1e-3 and rre_deg(both.T_cand_query, T_true) < 1e-2
+    assert both.inlier_count == 150 > alone.inlier_count

@@ -16,6 +16,7 @@ from hotfloc_core.geometry import (
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.lgr import (
     local_to_global,
+    squared_residuals,
     weighted_kabsch,
     weighted_kabsch_dense,
     weighted_yaw_kabsch_dense,
@@ -150,6 +151,11 @@ def test_lgr_with_yaw_hypotheses_recovers_a_tilted_transform(hypotheses):
     res = local_to_global(src, dst, w, acceptance_radius_m=1.5, refinement_steps=10,
                           hypotheses=hypotheses)
     assert rte_m(res.T_dst_src.numpy(), T) < 0.05 and rre_deg(res.T_dst_src.numpy(), T) < 0.2
+    # runner-ups: at most 8, ordered by their global inlier count
+    alt = res.alternatives
+    assert 0 < len(alt) <= 8 and alt.shape[1:] == (4, 4)
+    counts = [int((squared_residuals(a, res.src, res.dst) < 1.5 ** 2).sum()) for a in alt]
+    assert counts == sorted(counts, reverse=True)
     with pytest.raises(ValueError, match='hypotheses'):
         local_to_global(src, dst, w, 1.0, hypotheses='rpy')
 

@@ -89,23 +89,43 @@ def icp_point_to_point(src: np.ndarray, dst: np.ndarray, T_init: np.ndarray,
     return IcpResult(T, steps, int(np.isfinite(dist).sum()))
 
 
+def _count_inliers(T: np.ndarray, src: np.ndarray, dst: np.ndarray, radius_m: float) -> int:
+    return int((((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2).sum(1) < radius_m ** 2).sum())
+
+
 def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz: np.ndarray,
                         acceptance_radius_m: float, radii_m: tuple[float, ...] = (3.0, 2.0, 1.0),
-                        iterations: int = 10, tol_m: float = 0.02) -> RegistrationResult:
+                        iterations: int = 10, tol_m: float = 0.02,
+                        hypotheses: int = 0) -> RegistrationResult:
     """ICP-refined copy of a head registration, inliers and covariance recounted under it.
 
     query_xyz / cand_xyz: (N, 3) / (M, 3) fine-level octant centroids (body frames, metres).
-    The head's correspondence set (``reg.corr_query`` / ``reg.corr_cand``) is re-scored under
-    the refined pose: inlier_count = pairs within ``acceptance_radius_m``; covariance from
-    those inliers (``registration_covariance``); fitness as the head defines it. A failed
-    registration (< 3 inliers) or one without a correspondence set is returned unchanged.
+    ICP starts from the head's pose and from up to ``hypotheses`` of its runner-up LGR
+    hypotheses (``reg.alternatives``); after the first (widest) ICP stage each is re-scored on
+    the head's correspondence set (``reg.corr_query`` / ``reg.corr_cand``; inliers = pairs
+    within ``acceptance_radius_m``) and only the one with most inliers (ties: the head's pose
+    first) runs the finer stages; the result is re-scored the same way. Covariance
+    from the winner's inliers (``registration_covariance``); fitness as the head defines it. A
+    failed registration (< 3 inliers) or one without a correspondence set is returned unchanged.
     """
     if reg.inlier_count < 3 or reg.corr_query is None or reg.corr_cand is None:
         return reg
     tree = cKDTree(np.asarray(cand_xyz, dtype=np.float64))
-    T = icp_point_to_point(query_xyz, cand_xyz, reg.T_cand_query, radii_m, iterations,
-                           dst_tree=tree, tol_m=tol_m).T_dst_src
     src, dst = reg.corr_query, reg.corr_cand
+    starts = [reg.T_cand_query]
+    if hypotheses > 0 and reg.alternatives is not None:
+        starts += list(reg.alternatives[:hypotheses])
+    # Every start runs the first (widest) ICP stage; only the one with most recounted inliers
+    # runs the finer stages (with one start this is the plain ICP schedule).
+    best_T, best_n = None, -1
+    for start in starts:
+        T_try = icp_point_to_point(query_xyz, cand_xyz, start, tuple(radii_m[:1]), iterations,
+                                   dst_tree=tree, tol_m=tol_m).T_dst_src
+        n_try = _count_inliers(T_try, src, dst, acceptance_radius_m)
+        if n_try > best_n:
+            best_T, best_n = T_try, n_try
+    T = icp_point_to_point(query_xyz, cand_xyz, best_T, tuple(radii_m[1:]), iterations,
+                           dst_tree=tree, tol_m=tol_m).T_dst_src
     inl = ((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2).sum(1) < acceptance_radius_m ** 2
     n_in = int(inl.sum())
     if n_in < 3:

@@ -128,7 +128,9 @@ class LGRResult:
 
     T_dst_src: (4, 4) float64. src, dst: (M, 3) float64 global correspondence set; weights (M,)
     float64 confidences; inliers (M,) bool under the final transform (residual < tau_a);
-    num_hypotheses: patches that proposed a transform.
+    num_hypotheses: patches that proposed a transform; alternatives: (A, 4, 4) float64 the
+    runner-up hypotheses by global inlier count, best first, unrefined (A <= ``alternatives``
+    of ``local_to_global``; starting points for a refinement that may recover a wrong winner).
     """
 
     T_dst_src: torch.Tensor
@@ -137,12 +139,14 @@ class LGRResult:
     weights: torch.Tensor
     inliers: torch.Tensor
     num_hypotheses: int
+    alternatives: torch.Tensor | None = None
 
 
 def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
                     corr_weights: torch.Tensor, acceptance_radius_m: float,
                     correspondence_threshold: int = 3, refinement_steps: int = 5,
-                    hypothesis_chunk: int = 128, hypotheses: str = 'full') -> LGRResult:
+                    hypothesis_chunk: int = 128, hypotheses: str = 'full',
+                    alternatives: int = 8) -> LGRResult:
     """Local-to-global registration over B patch pairs.
 
     src_patches: (B, K, 3) query patch points; dst_patches: (B, L, 3) candidate patch points
@@ -175,16 +179,15 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
                 'yaw': lambda: weighted_yaw_kabsch_dense(sp, dp, wp),
                 'both': lambda: torch.cat([weighted_kabsch_dense(sp, dp, wp),
                                            weighted_yaw_kabsch_dense(sp, dp, wp)])}[hypotheses]()
-        best_count, T = -1, eye
-        for start in range(0, hyps.shape[0], hypothesis_chunk):
-            chunk = hyps[start:start + hypothesis_chunk]  # (H, 4, 4)
-            res = squared_residuals(chunk, src, dst)  # (H, M)
-            n_in = (res < tau2).sum(1)
-            i = int(torch.argmax(n_in))
-            if int(n_in[i]) > best_count:
-                best_count, T = int(n_in[i]), chunk[i]
+        counts = torch.cat([(squared_residuals(hyps[s:s + hypothesis_chunk], src, dst)
+                             < tau2).sum(1) for s in range(0, hyps.shape[0], hypothesis_chunk)])
+        # Best first; ties keep the earlier hypothesis (torch.argmax's choice).
+        order = torch.sort(-counts, stable=True).indices
+        T = hyps[order[0]]
+        runners_up = hyps[order[1:1 + alternatives]]
     else:
         T = weighted_kabsch(src, dst, weights)
+        runners_up = torch.zeros(0, 4, 4, dtype=torch.float64, device=dev)
 
     for _ in range(refinement_steps):
         inl = squared_residuals(T, src, dst) < tau2
@@ -192,4 +195,4 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
             break
         T = weighted_kabsch(src, dst, weights * inl)
     inliers = squared_residuals(T, src, dst) < tau2
-    return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()))
+    return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()), runners_up)

@@ -268,7 +268,9 @@ class RegistrationHead(nn.Module):
                                   fitness=self._fitness(query_levels[self.fine_level].xyz,
                                                         cand_levels[self.fine_level].xyz,
                                                         lgr.T_dst_src),
-                                  covariance=cov, corr_query=src, corr_cand=dst)
+                                  covariance=cov, corr_query=src, corr_cand=dst,
+                                  alternatives=None if lgr.alternatives is None
+                                  else lgr.alternatives.cpu().numpy())
 
     @torch.no_grad()
     def diagnose(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
