@@ -89,8 +89,9 @@ def icp_point_to_point(src: np.ndarray, dst: np.ndarray, T_init: np.ndarray,
     return IcpResult(T, steps, int(np.isfinite(dist).sum()))
 
 
-def _count_inliers(T: np.ndarray, src: np.ndarray, dst: np.ndarray, radius_m: float) -> int:
-    return int((((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2).sum(1) < radius_m ** 2).sum())
+def _inlier_mask(T: np.ndarray, src: np.ndarray, dst: np.ndarray, radius_m: float) -> np.ndarray:
+    """(M,) bool: correspondence pairs within ``radius_m`` under T_dst_src."""
+    return ((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2).sum(1) < radius_m ** 2
 
 
 def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz: np.ndarray,
@@ -121,12 +122,12 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
     for start in starts:
         T_try = icp_point_to_point(query_xyz, cand_xyz, start, tuple(radii_m[:1]), iterations,
                                    dst_tree=tree, tol_m=tol_m).T_dst_src
-        n_try = _count_inliers(T_try, src, dst, acceptance_radius_m)
+        n_try = int(_inlier_mask(T_try, src, dst, acceptance_radius_m).sum())
         if n_try > best_n:
             best_T, best_n = T_try, n_try
     T = icp_point_to_point(query_xyz, cand_xyz, best_T, tuple(radii_m[1:]), iterations,
                            dst_tree=tree, tol_m=tol_m).T_dst_src
-    inl = ((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2).sum(1) < acceptance_radius_m ** 2
+    inl = _inlier_mask(T, src, dst, acceptance_radius_m)
     n_in = int(inl.sum())
     if n_in < 3:
         return dataclasses.replace(reg, T_cand_query=T, inlier_count=n_in,
