@@ -18,6 +18,12 @@ from hotfloc_core.errors import ConfigError
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / 'config' / 'default.yaml'
 
 
+POSE_SELECTIONS = ('most_inliers', 'first_passing')  # accept.selection (hotfloc_core.localiser)
+# model.registration.hypotheses (hotfloc_core.model.lgr.local_to_global): full 6-DoF Kabsch,
+# yaw-only (4-DoF), or both per patch.
+LGR_HYPOTHESES = ('full', 'yaw', 'both')
+
+
 @dataclass
 class PreprocessConfig:
     """Cleaning and downsampling of an incoming submap (body frame, metres)."""
@@ -124,7 +130,7 @@ class RegistrationConfig:
     acceptance_radius_m: float = spec(2.0, lo=0.01, hi=50.0, unit='m')
     correspondence_threshold: int = spec(3, lo=3, hi=100)
     refinement_steps: int = spec(5, lo=1, hi=50)
-    hypotheses: str = spec('both', choices=('full', 'yaw', 'both'),
+    hypotheses: str = spec('both', choices=LGR_HYPOTHESES,
                            doc='LGR patch hypotheses: full 6-DoF Kabsch, yaw-only (4-DoF, for '
                                'roughly gravity-aligned clouds) or both per patch')
     fine_level: int = spec(0, lo=0, hi=8)
@@ -154,7 +160,6 @@ class RetrievalConfig:
     ivf_nprobe: int = spec(16, lo=1, hi=4096, unit='lists')
 
 
-POSE_SELECTIONS = ('most_inliers', 'first_passing')  # accept.selection (hotfloc_core.localiser)
 
 
 @dataclass

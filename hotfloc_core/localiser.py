@@ -309,8 +309,9 @@ class Localiser:
     def _refine_most_inliers(self, query: EncodedQuery, attempts: list, reasons: list) -> list:
         """The ``refine.candidates`` attempts with most inliers, ICP-refined (rank order)."""
         best = sorted(attempts, key=_most_inliers, reverse=True)[:self.refine.candidates]
+        kept = {a[0] for a in best}
         for rank, cand, _, _ in attempts:
-            if all(b[0] != rank for b in best):
+            if rank not in kept:
                 reasons.append(f'#{rank} (map {cand.index}): not among the '
                                f'{self.refine.candidates} refined')
         refined = []

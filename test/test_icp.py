@@ -9,7 +9,7 @@ import pytest
 
 from hotfloc_core.errors import InputError
 from hotfloc_core.geometry import make_transform, rotation_z, rre_deg, rte_m
-from hotfloc_core.model.icp import icp_point_to_point, kabsch, refine_registration
+from hotfloc_core.model.icp import icp_point_to_point, refine_registration
 from hotfloc_core.types import RegistrationResult
 
 
@@ -21,13 +21,6 @@ def forest_centroids(rng, n_trees: int = 60, extent: float = 30.0) -> np.ndarray
     trunks = [np.stack([np.full(8, x), np.full(8, y), np.arange(8) * 1.9], 1)
               for x, y in rng.uniform(-extent, extent, (n_trees, 2))]
     return np.concatenate([ground, *trunks])
-
-
-def test_kabsch_exact_on_noiseless_pairs():
-    rng = np.random.default_rng(0)
-    src = rng.normal(size=(50, 3))
-    T = make_transform(rotation_z(0.7), [1.0, -2.0, 0.5])
-    np.testing.assert_allclose(kabsch(src, src @ T[:3, :3].T + T[:3, 3]), T, atol=1e-10)
 
 
 def test_icp_recovers_known_offset_from_a_near_miss():
@@ -104,3 +97,18 @@ def test_refine_recovers_from_a_runner_up_hypothesis():
     both = refine_registration(reg, query, cand, 2.0, iterations=30, tol_m=1e-6, hypotheses=2)
     assert rte_m(both.T_cand_query, T_true) < 1e-3 and rre_deg(both.T_cand_query, T_true) < 1e-2
     assert both.inlier_count == 150 > alone.inlier_count
+
+
+def test_numpy_kabsch_matches_the_torch_one():
+    import torch
+
+    from hotfloc_core.model.icp import _kabsch
+    from hotfloc_core.model.lgr import weighted_kabsch
+
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(50, 3))
+    T = make_transform(rotation_z(0.7), [1.0, -2.0, 0.5])
+    dst = src @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.05, (50, 3))
+    np.testing.assert_allclose(_kabsch(src, dst), weighted_kabsch(
+        torch.from_numpy(src), torch.from_numpy(dst)).numpy(), atol=1e-12)
+    np.testing.assert_allclose(_kabsch(src, src @ T[:3, :3].T + T[:3, 3]), T, atol=1e-10)

@@ -31,15 +31,24 @@ MIN_PAIRS = 10
 @dataclass
 class IcpResult:
     """T_dst_src: (4, 4) float64 refined transform. iterations: ICP steps run.
-    pairs: matched pairs at the last radius under the final transform."""
+    pairs: pairs matched by the last step (at its radius, before its update); 0 if none ran."""
 
     T_dst_src: np.ndarray
     iterations: int
     pairs: int
 
 
-def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(N, 3), (N, 3) paired points (float64, metres) -> (4, 4) T_dst_src, proper rotation."""
+def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(4, 4) T applied to (N, 3) points (numpy, float64)."""
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(N, 3), (N, 3) paired points (float64, metres) -> (4, 4) T_dst_src, proper rotation.
+
+    The unweighted numpy twin of ``lgr.weighted_kabsch`` (same result to 1e-15): ICP calls it
+    once per step, and the torch version costs ~2x per call (116 vs 204 us at 1800 pairs),
+    ~+40 % of a refinement with runner-up starts."""
     cs, cd = src.mean(0), dst.mean(0)
     U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
     D = np.eye(3)
@@ -72,26 +81,24 @@ def icp_point_to_point(src: np.ndarray, dst: np.ndarray, T_init: np.ndarray,
     steps, pairs = 0, 0
     for radius in radii_m:
         for _ in range(iterations):
-            moved = src @ T[:3, :3].T + T[:3, 3]
+            moved = _apply(T, src)
             dist, j = tree.query(moved, k=1, distance_upper_bound=radius)
             ok = np.isfinite(dist)
             pairs = int(ok.sum())
             if pairs < MIN_PAIRS:
                 break
-            step = kabsch(moved[ok], dst[j[ok]])
+            step = _kabsch(moved[ok], dst[j[ok]])
             T = step @ T
             steps += 1
-            shift = moved[ok] @ step[:3, :3].T + step[:3, 3] - moved[ok]
+            shift = _apply(step, moved[ok]) - moved[ok]
             if float(np.sqrt((shift ** 2).sum(1).max())) < tol_m:
                 break
-    moved = src @ T[:3, :3].T + T[:3, 3]
-    dist, _ = tree.query(moved, k=1, distance_upper_bound=radii_m[-1] if radii_m else np.inf)
-    return IcpResult(T, steps, int(np.isfinite(dist).sum()))
+    return IcpResult(T, steps, pairs)
 
 
 def _inlier_mask(T: np.ndarray, src: np.ndarray, dst: np.ndarray, radius_m: float) -> np.ndarray:
     """(M,) bool: correspondence pairs within ``radius_m`` under T_dst_src."""
-    return ((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2).sum(1) < radius_m ** 2
+    return ((_apply(T, src) - dst) ** 2).sum(1) < radius_m ** 2
 
 
 def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz: np.ndarray,
@@ -134,8 +141,8 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
                                    inlier_ratio=n_in / max(reg.correspondences, 1),
                                    fitness=0.0, covariance=np.eye(6) * FAILED_COVARIANCE,
                                    refined=True)
-    moved = np.asarray(query_xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-    dist, _ = tree.query(moved, k=1, distance_upper_bound=acceptance_radius_m)
+    dist, _ = tree.query(_apply(T, np.asarray(query_xyz, dtype=np.float64)), k=1,
+                         distance_upper_bound=acceptance_radius_m)
     return dataclasses.replace(
         reg, T_cand_query=T, inlier_count=n_in, inlier_ratio=n_in / max(reg.correspondences, 1),
         fitness=float(np.isfinite(dist).mean()),

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from hotfloc_core.config import LGR_HYPOTHESES
+
 
 def _kabsch_from_moments(src_centroid: torch.Tensor, dst_centroid: torch.Tensor,
                          cross_cov: torch.Tensor) -> torch.Tensor:
@@ -56,16 +58,21 @@ def weighted_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor)
     Returns (B, 4, 4) float64 T_dst_src. Equivalent to ``weighted_kabsch`` on the K*L flattened
     pairs but costs O(K L) instead of materialising them.
     """
+    src, dst, w, cs, cd = _dense_centroids(src, dst, w)
+    H = (src - cs[:, None]).transpose(1, 2) @ w @ (dst - cd[:, None])
+    return _kabsch_from_moments(cs, cd, H)
+
+
+def _dense_centroids(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor):
+    """float64 src (B, K, 3), dst (B, L, 3), w (B, K, L) normalised per batch, and the weighted
+    centroids cs, cd (B, 3) of the dense Kabsch variants."""
     src = src.to(torch.float64)
     dst = dst.to(torch.float64)
     w = w.to(torch.float64)
     w = w / w.sum((1, 2), keepdim=True).clamp(min=1e-300)
-    w_src = w.sum(2)  # (B, K)
-    w_dst = w.sum(1)  # (B, L)
-    cs = (w_src[..., None] * src).sum(1)
-    cd = (w_dst[..., None] * dst).sum(1)
-    H = (src - cs[:, None]).transpose(1, 2) @ w @ (dst - cd[:, None])
-    return _kabsch_from_moments(cs, cd, H)
+    cs = (w.sum(2)[..., None] * src).sum(1)
+    cd = (w.sum(1)[..., None] * dst).sum(1)
+    return src, dst, w, cs, cd
 
 
 def weighted_yaw_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor
@@ -76,12 +83,7 @@ def weighted_yaw_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Ten
     maps the weighted source centroid onto the target one. For gravity-aligned-ish frames:
     a small patch constrains yaw far better than a full 3-D rotation.
     """
-    src = src.to(torch.float64)
-    dst = dst.to(torch.float64)
-    w = w.to(torch.float64)
-    w = w / w.sum((1, 2), keepdim=True).clamp(min=1e-300)
-    cs = (w.sum(2)[..., None] * src).sum(1)
-    cd = (w.sum(1)[..., None] * dst).sum(1)
+    src, dst, w, cs, cd = _dense_centroids(src, dst, w)
     H = (src - cs[:, None])[..., :2].transpose(1, 2) @ w @ (dst - cd[:, None])[..., :2]
     yaw = torch.atan2(H[:, 0, 1] - H[:, 1, 0], H[:, 0, 0] + H[:, 1, 1])
     c, s_ = torch.cos(yaw), torch.sin(yaw)
@@ -116,10 +118,6 @@ def squared_residuals(T: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> 
         + (t ** 2).sum(1)[:, None]
     res = res.clamp(min=0.0)
     return res[0] if single else res
-
-
-# Patch hypotheses of ``local_to_global``: full 6-DoF Kabsch, yaw-only (4-DoF), or both.
-LGR_HYPOTHESES = ('full', 'yaw', 'both')
 
 
 @dataclass

@@ -26,13 +26,12 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
-from hotfloc_core.config import RegistrationConfig
+from hotfloc_core.config import LGR_HYPOTHESES, RegistrationConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.geotransformer import GeometricTransformer
 from hotfloc_core.model.icp import FAILED_COVARIANCE
 from hotfloc_core.model.lgr import (
-    LGR_HYPOTHESES,
     LGRResult,
     local_to_global,
     transform_points,

@@ -58,7 +58,7 @@ def fine_correspondence_weights(log_assign: torch.Tensor, row_mask: torch.Tensor
     # "among the top-k" = at least the k-th largest value (exact ties, which Sinkhorn outputs
     # above the threshold do not produce, would all be kept).
     sel = (la >= _kth_largest(la, kr, 2)) & (la >= _kth_largest(la, kc, 1)) \
-        & (la > math.log(threshold) if threshold > 0 else torch.ones_like(la, dtype=torch.bool)) \
+        & (la > (math.log(threshold) if threshold > 0 else -math.inf)) \
         & row_mask[:, :, None] & col_mask[:, None, :]
     out = torch.zeros(la.shape, dtype=la.dtype, device=la.device)
     out[sel] = torch.exp(la[sel])
