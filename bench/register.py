@@ -37,6 +37,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _head_settings import apply_head_settings  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from hotfloc_core.config import HotflocConfig  # noqa: E402
@@ -231,12 +232,15 @@ def octant_sizes(levels: list[LevelFeatures]) -> list[float]:
 
 
 def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], oracle_scale: float,
-              peers: bool, fpfh_voxel: float, kiss_voxel: float, preprocess) -> dict:
+              peers: bool, fpfh_voxels: tuple[float, ...], kiss_voxel: float, preprocess,
+              refine=None) -> dict:
+    """Every method on every pair. ``fpfh_voxels``: FPFH+RANSAC runs once per voxel; the
+    first is the peer's best (the row 'FPFH+RANSAC' the speed ratios use)."""
     from hotfloc_core.eval.peers.fpfh_ransac import fpfh_ransac
     from hotfloc_core.eval.peers.kiss_matcher import kiss_matcher
     from hotfloc_core.model.icp import refine_registration
 
-    refine_cfg = HotflocConfig().refine
+    refine_cfg = refine or HotflocConfig().refine
 
     head = net.registration
     default_mode = head.patch_mode  # the learned path runs with the configured patch mode
@@ -278,9 +282,11 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
                 .add_elapsed(r.T_cand_query, p.T_cand_query,
                              tuple(a + b for a, b in zip(head_ms, icp_ms)))
         if peers:
-            t = _clock()
-            T, _ = fpfh_ransac(q_pts, c_pts, voxel_m=fpfh_voxel)
-            results.setdefault('FPFH+RANSAC', Outcome()).add(T, p.T_cand_query, t)
+            for i, voxel in enumerate(fpfh_voxels):
+                t = _clock()
+                T, _ = fpfh_ransac(q_pts, c_pts, voxel_m=voxel)
+                name = 'FPFH+RANSAC' if i == 0 else f'FPFH+RANSAC ({voxel:g} m voxel)'
+                results.setdefault(name, Outcome()).add(T, p.T_cand_query, t)
             t = _clock()
             T, _ = kiss_matcher(q_pts, c_pts, voxel_m=kiss_voxel)
             results.setdefault('KISS-Matcher', Outcome()).add(T, p.T_cand_query, t)
@@ -347,13 +353,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--weights', type=Path, default=None)
     ap.add_argument('--patch-modes', default='parent,nearest')
     ap.add_argument('--oracle-scale', type=float, default=9.0)
-    ap.add_argument('--sinkhorn-iterations', type=int, default=None)
+    ap.add_argument('--head', nargs='*', default=[], metavar='KEY=VALUE',
+                    help='registration head inference settings (model.registration names, '
+                         'e.g. sinkhorn_iterations=20 spectral_top=0)')
     ap.add_argument('--finetune-steps', type=int, default=0,
                     help='head-only fine-tuning steps on separate sim pairs before evaluating '
                          'the learned path (frozen backbone)')
     ap.add_argument('--finetune-pairs', type=int, default=64)
     ap.add_argument('--save-finetuned', type=Path, default=None,
                     help='write the fine-tuned network here (safetensors)')
+    ap.add_argument('--refine-hypotheses', type=int, default=None,
+                    help='runner-up LGR hypotheses ICP also starts from (default: config '
+                         'refine.hypotheses)')
+    ap.add_argument('--fpfh-voxels', type=float, nargs='+', default=[0.8],
+                    help='FPFH+RANSAC voxels (m) on the forest pairs: the first is the '
+                         "peer's best of a sweep (the speed ratios use it); e.g. 0.8 0.4 "
+                         'adds a row at the 0.4 m input voxel the head sees')
     ap.add_argument('--no-peers', action='store_true')
     ap.add_argument('--skip-las', action='store_true')
     ap.add_argument('--skip-sim', action='store_true')
@@ -369,21 +384,23 @@ def main(argv: list[str] | None = None) -> int:
 
     weights = args.weights or (DEFAULT_WEIGHTS if DEFAULT_WEIGHTS.is_file() else None)
     cfg = HotflocConfig()
+    if args.refine_hypotheses is not None:
+        cfg.refine.hypotheses = args.refine_hypotheses
     if weights is not None:
         net = load_network(weights, 'cpu')
     else:
         torch.manual_seed(0)
         net = HOTFLoc.from_config(cfg.model)
     net.eval()
-    if args.sinkhorn_iterations:
-        net.registration.optimal_transport.iterations = args.sinkhorn_iterations
+    apply_head_settings(net.registration, args.head)
     learned = weights is not None or args.finetune_steps > 0
     if args.finetune_steps > 0:
         finetune(net, args)
     modes = args.patch_modes.split(',')
     print(f'weights: {weights or "none (random init; head uses oracle features)"}; '
-          f'threads {args.threads}; Sinkhorn its {net.registration.optimal_transport.iterations}')
-    report: dict = {'weights': str(weights) if weights else None}
+          f'threads {args.threads}; Sinkhorn its {net.registration.optimal_transport.iterations}'
+          f'; head settings {args.head or "as stored"}')
+    report: dict = {'weights': str(weights) if weights else None, 'head': args.head}
 
     if not args.skip_las:
         las_dir = find_las_dir(args.laspy)
@@ -395,7 +412,8 @@ def main(argv: list[str] | None = None) -> int:
             pairs = [las_pair(fname, world, rng) for _ in range(args.las_repeats)]
             extent = np.ptp(world, axis=0)
             res = run_pairs(pairs, net, learned, modes, args.oracle_scale, not args.no_peers,
-                            fpfh_voxel=fpfh_voxel, kiss_voxel=kiss_voxel, preprocess=pre)
+                            fpfh_voxels=(fpfh_voxel,), kiss_voxel=kiss_voxel, preprocess=pre,
+                            refine=cfg.refine)
             report['las'][fname] = res
             print_table(f'{fname} ({desc}; {len(world)} pts, extent '
                         f'{extent[0]:.0f} x {extent[1]:.0f} x {extent[2]:.0f} m)', res)
@@ -403,7 +421,8 @@ def main(argv: list[str] | None = None) -> int:
         pairs = sim_pairs(args.pairs, args.seed)
         pre = Preprocessor.from_config(cfg.preprocess)
         res = run_pairs(pairs, net, learned, modes, args.oracle_scale, not args.no_peers,
-                        fpfh_voxel=0.8, kiss_voxel=0.4, preprocess=pre)
+                        fpfh_voxels=tuple(args.fpfh_voxels), kiss_voxel=0.4, preprocess=pre,
+                        refine=cfg.refine)
         report['sim'] = res
         print_table(f'{len(pairs)} simulated forest pairs (tiny preset, cross-session)', res)
     if args.json:

@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import numpy as np
     import torch
+    from _head_settings import apply_head_settings
     from tqdm import tqdm
 
     from hotfloc_core.config import HotflocConfig
@@ -54,11 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = HotflocConfig()
     refine_n = cfg.refine.candidates if args.refine is None else args.refine
     net = load_network(args.weights)
-    for item in args.head:
-        key, value = item.split('=', 1)
-        if not hasattr(net.registration, key):
-            raise SystemExit(f'--head: the registration head has no setting {key!r}')
-        setattr(net.registration, key, type(getattr(net.registration, key))(value))
+    apply_head_settings(net.registration, args.head)
     data = SubmapSet.load(args.data, Preprocessor.from_config(cfg.preprocess), args.cache)
     split = ValidationSplit.make(data, args.radius, args.queries)
     db_desc, db_levels = encode_all(net, data, split.database, 'cpu')

@@ -2,8 +2,9 @@
 
 The registration head's inference hyper-parameters (``model.registration`` keys that no tensor
 depends on, e.g. num_correspondences, acceptance_radius_m, hypotheses) live in the weights'
-model config, so they are part of the fingerprint: maps built with the old file must be
-rebuilt. The change is recorded in the metadata (``inference_settings``: a list, newest last).
+model config. Since session 5 the fingerprint leaves them out
+(``hotfloc_core.config.REGISTRATION_INFERENCE_KEYS``), so maps stay valid; the change is
+recorded in the metadata (``inference_settings``: a list, newest last).
 
     .venv/bin/python bench/set_inference_settings.py weights/cpu-small.safetensors \\
         hypotheses=both --note 'bench/registration_selection.py --head hypotheses=both'
@@ -16,13 +17,8 @@ import json
 import sys
 from pathlib import Path
 
-# Settings no tensor depends on (changing one keeps every weight meaningful).
-INFERENCE_KEYS = ('num_correspondences', 'acceptance_radius_m', 'hypotheses',
-                  'confidence_threshold', 'mutual_topk', 'correspondence_threshold',
-                  'refinement_steps', 'sinkhorn_iterations', 'patch_mode', 'patch_size')
-
 # What a setting meant in files saved before it existed.
-ABSENT_MEANT = {'hypotheses': 'full'}
+ABSENT_MEANT = {'hypotheses': 'full', 'spectral_top': 0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from safetensors.torch import load_file
 
+    from hotfloc_core.config import REGISTRATION_INFERENCE_KEYS as INFERENCE_KEYS
     from hotfloc_core.config import model_config_from_dict
     from hotfloc_core.model.network import HOTFLoc, read_metadata, save_network
 

@@ -22,6 +22,12 @@ POSE_SELECTIONS = ('most_inliers', 'first_passing')  # accept.selection (hotfloc
 # model.registration.hypotheses (hotfloc_core.model.lgr.local_to_global): full 6-DoF Kabsch,
 # yaw-only (4-DoF), or both per patch.
 LGR_HYPOTHESES = ('full', 'yaw', 'both')
+# model.registration settings that no tensor and no map entry depends on: they may change
+# without retraining or rebuilding a map, so the model fingerprint leaves them out.
+REGISTRATION_INFERENCE_KEYS = ('num_correspondences', 'acceptance_radius_m', 'hypotheses',
+                               'spectral_top', 'confidence_threshold', 'mutual_topk',
+                               'correspondence_threshold', 'refinement_steps',
+                               'sinkhorn_iterations', 'patch_mode', 'patch_size')
 
 
 @dataclass
@@ -133,6 +139,10 @@ class RegistrationConfig:
     hypotheses: str = spec('both', choices=LGR_HYPOTHESES,
                            doc='LGR patch hypotheses: full 6-DoF Kabsch, yaw-only (4-DoF, for '
                                'roughly gravity-aligned clouds) or both per patch')
+    spectral_top: int = spec(50, lo=0, hi=4096, unit='correspondences',
+                             doc='LGR also tries Kabsch on the most length-consistent '
+                                 'correspondences of the whole set (leading eigenvector of their '
+                                 'consistency matrix); 0 = patch hypotheses only')
     fine_level: int = spec(0, lo=0, hi=8)
     matching_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
     positive_overlap: float = spec(0.1, lo=0.0, hi=1.0)

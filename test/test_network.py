@@ -97,6 +97,32 @@ def test_fingerprint_tracks_weights_and_config(net):
     assert net.fingerprint() == fp
 
 
+def test_fingerprint_ignores_registration_inference_settings_only(net, tmp_path):
+    """Maps stay valid when an inference setting changes (no tensor or map entry depends on
+    it); any other config change is a different model. The stored file still round-trips."""
+    import dataclasses
+
+    from hotfloc_core.config import REGISTRATION_INFERENCE_KEYS
+
+    def variant(**reg) -> HOTFLoc:
+        cfg = small_cfg()
+        cfg.registration = dataclasses.replace(cfg.registration, **reg)
+        other = HOTFLoc.from_config(cfg)
+        other.load_state_dict(net.state_dict())
+        return other
+
+    fp = net.fingerprint()
+    tuned = variant(spectral_top=7, num_correspondences=64, hypotheses='yaw',
+                    acceptance_radius_m=1.0)
+    assert tuned.fingerprint() == fp
+    assert {'spectral_top', 'num_correspondences', 'hypotheses'} <= set(
+        REGISTRATION_INFERENCE_KEYS)
+    assert variant(sigma_d_m=3.0).fingerprint() != fp
+    save_network(tuned, tmp_path / 'tuned.safetensors')
+    loaded = load_network(tmp_path / 'tuned.safetensors')
+    assert loaded.registration.spectral_top == 7 and loaded.fingerprint() == fp
+
+
 def test_load_errors(net, tmp_path, monkeypatch):
     with pytest.raises(ModelError, match='not found'):
         load_network(tmp_path / 'missing.safetensors')

@@ -16,6 +16,7 @@ from hotfloc_core.geometry import (
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.lgr import (
     local_to_global,
+    spectral_hypotheses,
     squared_residuals,
     weighted_kabsch,
     weighted_kabsch_dense,
@@ -158,6 +159,71 @@ def test_lgr_with_yaw_hypotheses_recovers_a_tilted_transform(hypotheses):
     assert counts == sorted(counts, reverse=True)
     with pytest.raises(ValueError, match='hypotheses'):
         local_to_global(src, dst, w, 1.0, hypotheses='rpy')
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_spectral_hypothesis_finds_the_transform_among_92_percent_outliers(seed):
+    rng = np.random.default_rng(seed)
+    T = _random_T(rng)
+    src = rng.uniform(-25, 25, (1000, 3))
+    dst = _apply(T, src) + rng.normal(0, 0.05, src.shape)
+    outlier = rng.uniform(size=1000) > 0.08
+    dst[outlier] = rng.uniform(-25, 25, (outlier.sum(), 3)) + T[:3, 3]
+    hyps = spectral_hypotheses(torch.tensor(src), torch.tensor(dst), 1.0, 20, 'both').numpy()
+    assert hyps.shape == (2, 4, 4)                  # one 6-DoF, one yaw-only
+    assert rte_m(hyps[0], T) < 0.05 and rre_deg(hyps[0], T) < 0.2
+    assert spectral_hypotheses(torch.tensor(src[:2]), torch.tensor(dst[:2]), 1.0, 20).shape == \
+        (0, 4, 4)
+
+
+def test_spectral_hypothesis_caps_the_matrix_at_the_strongest_correspondences(monkeypatch):
+    import hotfloc_core.model.lgr as lgr
+
+    rng = np.random.default_rng(3)
+    T = _random_T(rng)
+    src = rng.uniform(-25, 25, (400, 3))
+    dst = _apply(T, src)
+    dst[:300] = rng.uniform(-25, 25, (300, 3))         # the first 300 are outliers...
+    w = np.r_[np.full(300, 0.1), np.ones(100)]         # ...with weak weights
+    monkeypatch.setattr(lgr, 'SPECTRAL_MAX_CORRESPONDENCES', 100)
+    est = spectral_hypotheses(torch.tensor(src), torch.tensor(dst), 1.0, 20, 'full',
+                              torch.tensor(w))[0].numpy()
+    assert rte_m(est, T) < 1e-4 and rre_deg(est, T) < 1e-4   # only the 100 inliers were kept
+    unweighted = spectral_hypotheses(torch.tensor(src), torch.tensor(dst), 1.0, 20)[0].numpy()
+    assert rte_m(unweighted, T) > 1.0                   # the first 100: all outliers
+
+
+def _scattered_inlier_patches(seed):
+    """64 patches of 6 correspondences (patch extent ~2 m) under a tilted transform; in every
+    patch ~80 % of the matches are off by ~3 m: no patch alone gives a good Kabsch, but the
+    ~70 correct matches are consistent across patches."""
+    rng = np.random.default_rng(seed)
+    T = make_transform(rotation_z(rng.uniform(0, 2 * np.pi))
+                       @ axis_angle_to_matrix([0.03, -0.02, 0.0]), rng.uniform(-10, 10, 3))
+    src = rng.uniform(-20, 20, (64, 1, 3)) + rng.normal(0, 1.0, (64, 6, 3))
+    dst = _apply(T, src) + rng.normal(0, 0.05, src.shape)
+    bad = rng.uniform(size=(64, 6)) > 0.2
+    dst[bad] += rng.normal(0, 3.0, (bad.sum(), 3))
+    w = np.zeros((64, 6, 6))
+    w[:, np.arange(6), np.arange(6)] = 1.0
+    return T, torch.tensor(src), torch.tensor(dst), torch.tensor(w), int((~bad).sum())
+
+
+def test_lgr_spectral_hypothesis_recovers_what_patch_hypotheses_miss():
+    patch_only_ok = []
+    for seed in range(6):
+        T, src, dst, w, n_true = _scattered_inlier_patches(seed)
+        ok = []
+        for top in (0, 20):
+            res = local_to_global(src, dst, w, 0.5, refinement_steps=5, hypotheses='both',
+                                  spectral_top=top)
+            est = res.T_dst_src.numpy()
+            ok.append(rte_m(est, T) < 0.05 and rre_deg(est, T) < 0.2)
+            if top:
+                assert abs(int(res.inliers.sum()) - n_true) <= 3
+        assert ok[1], f'seed {seed}: the spectral hypothesis did not win'
+        patch_only_ok.append(ok[0])
+    assert not all(patch_only_ok)       # the problem is hard for patch hypotheses alone
 
 
 def test_lgr_without_correspondences_is_identity_and_empty():

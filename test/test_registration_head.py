@@ -58,7 +58,11 @@ def test_learned_path_runs_on_random_weights():
     head = _head()
     head.train()
     res = head.register(q, c)
-    assert head.training  # register restores the mode
+    assert head.training and all(m.training for m in head.modules())  # mode restored
+    head.eval()
+    again = head.register(q, c)
+    assert not any(m.training for m in head.modules())
+    np.testing.assert_array_equal(again.T_cand_query, res.T_cand_query)  # no dropout either way
     assert res.T_cand_query.shape == (4, 4) and np.isfinite(res.T_cand_query).all()
     assert np.linalg.eigvalsh(res.covariance).min() > 0
     assert res.correspondences >= res.inlier_count >= 0
@@ -86,10 +90,11 @@ def test_query_side_memo_matches_fresh_computation_and_expires_with_training():
 
 
 def test_from_config_maps_fields():
-    cfg = RegistrationConfig(patch_mode='nearest', patch_size=32, num_correspondences=16)
+    cfg = RegistrationConfig(patch_mode='nearest', patch_size=32, num_correspondences=16,
+                             spectral_top=9)
     head = RegistrationHead.from_config(cfg, [16, 24, 40])
     assert head.patch_mode == 'nearest' and head.patch_size == 32
-    assert head.num_correspondences == 16
+    assert head.num_correspondences == 16 and head.spectral_top == 9
     assert head.coarse_decoder[0].in_features == 40 and head.fine_decoder[0].in_features == 16
 
 

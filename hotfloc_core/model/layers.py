@@ -6,9 +6,28 @@ Token tensors are (P, C) float32 rows in a level's padded window layout (see
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+
+@contextmanager
+def eval_mode(module: nn.Module) -> Iterator[None]:
+    """Run the block with ``module`` in eval mode and restore its training flag afterwards.
+
+    A module already in eval mode is left alone: ``Module.eval()`` / ``train()`` walk every
+    submodule, ~0.5 ms each on the registration head, twice per registration."""
+    if not module.training:
+        yield
+        return
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(True)
 
 
 def init_linear(module: nn.Module) -> None:

@@ -12,6 +12,12 @@ from dataclasses import dataclass
 import torch
 
 from hotfloc_core.config import LGR_HYPOTHESES
+from hotfloc_core.rerank.spectral import consistency_matrix, leading_eigenvector
+
+# Power-iteration steps of the spectral hypothesis (as SGV's default; the cluster is stable).
+SPECTRAL_ITERATIONS = 10
+# Correspondences in the spectral hypothesis' (M, M) matrix at most (2000: 16 MB float32).
+SPECTRAL_MAX_CORRESPONDENCES = 2000
 
 
 def _kabsch_from_moments(src_centroid: torch.Tensor, dst_centroid: torch.Tensor,
@@ -120,6 +126,39 @@ def squared_residuals(T: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> 
     return res[0] if single else res
 
 
+def spectral_hypotheses(src: torch.Tensor, dst: torch.Tensor, sigma_m: float, top: int,
+                        hypotheses: str = 'full',
+                        weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Hypotheses from the most length-consistent cluster of the whole correspondence set.
+
+    src, dst: (M, 3) paired points (metres). The leading eigenvector of the pairwise
+    length-consistency matrix (``rerank.spectral.consistency_matrix``, sigma ``sigma_m``) ranks
+    the correspondences; Kabsch on its ``top`` strongest gives one transform per
+    ``hypotheses`` kind ('full', 'yaw' or both). Patch hypotheses see one patch's
+    correspondences; this one sees the global geometry, which the correct ones share and the
+    wrong ones do not. More than SPECTRAL_MAX_CORRESPONDENCES pairs: only that many with the
+    largest ``weights`` (M,) (the first ones without weights) enter the (M, M) matrix.
+    Returns (H, 4, 4) float64 (H = 0 when M < 3 or top < 3).
+    """
+    if int(src.shape[0]) > SPECTRAL_MAX_CORRESPONDENCES:
+        keep = (torch.topk(weights, SPECTRAL_MAX_CORRESPONDENCES).indices if weights is not None
+                else torch.arange(SPECTRAL_MAX_CORRESPONDENCES, device=src.device))
+        src, dst = src[keep], dst[keep]
+    n = int(src.shape[0])
+    if n < 3 or top < 3:
+        return torch.zeros(0, 4, 4, dtype=torch.float64, device=src.device)
+    q, p = src.to(torch.float32)[None], dst.to(torch.float32)[None]
+    valid = torch.ones(1, n, dtype=torch.bool, device=src.device)
+    v = leading_eigenvector(consistency_matrix(q, p, sigma_m, valid), valid,
+                            SPECTRAL_ITERATIONS)[0]
+    sel = torch.topk(v, min(top, n)).indices
+    s, d = src[sel][None], dst[sel][None]
+    pairing = torch.eye(len(sel), dtype=torch.float64, device=src.device)[None]  # i <-> i
+    kinds = {'full': [weighted_kabsch_dense], 'yaw': [weighted_yaw_kabsch_dense],
+             'both': [weighted_kabsch_dense, weighted_yaw_kabsch_dense]}[hypotheses]
+    return torch.cat([kabsch(s, d, pairing) for kabsch in kinds])
+
+
 @dataclass
 class LGRResult:
     """Output of ``local_to_global``.
@@ -144,7 +183,7 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
                     corr_weights: torch.Tensor, acceptance_radius_m: float,
                     correspondence_threshold: int = 3, refinement_steps: int = 5,
                     hypothesis_chunk: int = 128, hypotheses: str = 'full',
-                    alternatives: int = 8) -> LGRResult:
+                    alternatives: int = 8, spectral_top: int = 0) -> LGRResult:
     """Local-to-global registration over B patch pairs.
 
     src_patches: (B, K, 3) query patch points; dst_patches: (B, L, 3) candidate patch points
@@ -154,6 +193,8 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
     'yaw' rotation about z only, 'both' one of each per patch); the one with most global inliers
     (residual < ``acceptance_radius_m`` over all correspondences) wins and is refined
     ``refinement_steps`` times on its inliers (weights = confidence x inlier).
+    ``spectral_top`` > 0 adds the ``spectral_hypotheses`` of the whole set (its ``top``
+    most consistent correspondences, sigma = ``acceptance_radius_m``) to the competition.
     Without correspondences the result is the identity with an empty set.
     """
     dev = src_patches.device
@@ -177,6 +218,9 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
                 'yaw': lambda: weighted_yaw_kabsch_dense(sp, dp, wp),
                 'both': lambda: torch.cat([weighted_kabsch_dense(sp, dp, wp),
                                            weighted_yaw_kabsch_dense(sp, dp, wp)])}[hypotheses]()
+        if spectral_top > 0:
+            hyps = torch.cat([hyps, spectral_hypotheses(src, dst, acceptance_radius_m,
+                                                        spectral_top, hypotheses, weights)])
         counts = torch.cat([(squared_residuals(hyps[s:s + hypothesis_chunk], src, dst)
                              < tau2).sum(1) for s in range(0, hyps.shape[0], hypothesis_chunk)])
         # Best first; ties keep the earlier hypothesis (torch.argmax's choice).

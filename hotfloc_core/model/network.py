@@ -20,9 +20,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from hotfloc_core.config import ModelConfig, model_config_from_dict
+from hotfloc_core.config import REGISTRATION_INFERENCE_KEYS, ModelConfig, model_config_from_dict
 from hotfloc_core.errors import ConfigError, HotflocError, ModelError
 from hotfloc_core.model.backbone import HOTFormerBackbone
+from hotfloc_core.model.layers import eval_mode
 from hotfloc_core.model.pooling import PyramidAttnPool
 from hotfloc_core.types import Encoding, LevelFeatures
 
@@ -80,20 +81,21 @@ class HOTFLoc(nn.Module):
 
     def encode(self, clouds: list[Tensor | np.ndarray]) -> Encoding:
         """Batched inference (eval mode, no autograd) -> Encoding (B = len(clouds))."""
-        was_training = self.training
-        self.eval()
-        try:
-            with torch.inference_mode():
-                return self.forward(clouds)
-        finally:
-            self.train(was_training)
+        with eval_mode(self), torch.inference_mode():
+            return self.forward(clouds)
 
     def config_json(self) -> str:
         return json.dumps(dataclasses.asdict(self.model_cfg), sort_keys=True)
 
     def fingerprint(self) -> str:
-        """sha256 over the model config JSON and every tensor of the state dict (name + bytes)."""
-        h = hashlib.sha256(self.config_json().encode())
+        """sha256 over the model config JSON and every tensor of the state dict (name + bytes).
+
+        The registration head's inference settings (``REGISTRATION_INFERENCE_KEYS``) are left
+        out: no tensor and no map entry depends on them, so changing one keeps maps valid."""
+        cfg = dataclasses.asdict(self.model_cfg)
+        for key in REGISTRATION_INFERENCE_KEYS:
+            cfg['registration'].pop(key, None)
+        h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for name, t in sorted(self.state_dict().items()):
             h.update(name.encode())
             h.update(str(tuple(t.shape)).encode())

@@ -31,6 +31,7 @@ from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.geotransformer import GeometricTransformer
 from hotfloc_core.model.icp import FAILED_COVARIANCE
+from hotfloc_core.model.layers import eval_mode
 from hotfloc_core.model.lgr import (
     LGRResult,
     local_to_global,
@@ -77,12 +78,13 @@ class RegistrationHead(nn.Module):
                  acceptance_radius_m: float = 1.6, correspondence_threshold: int = 3,
                  refinement_steps: int = 5, fine_level: int = 0, matching_radius_m: float = 1.6,
                  positive_overlap: float = 0.1, num_gt_patches: int = 128,
-                 hypotheses: str = 'full') -> None:
+                 hypotheses: str = 'full', spectral_top: int = 0) -> None:
         super().__init__()
         if hypotheses not in LGR_HYPOTHESES:
             raise RegistrationError(f"registration.hypotheses '{hypotheses}' is not one of "
                                     f'{list(LGR_HYPOTHESES)}')
         self.hypotheses = hypotheses
+        self.spectral_top = int(spectral_top)
         if len(level_dims) < 2:
             raise RegistrationError(f'registration needs >= 2 levels, got {len(level_dims)}')
         if not 0 <= fine_level < len(level_dims) - 1:
@@ -121,7 +123,8 @@ class RegistrationHead(nn.Module):
                    correspondence_threshold=cfg.correspondence_threshold,
                    refinement_steps=cfg.refinement_steps, fine_level=cfg.fine_level,
                    matching_radius_m=cfg.matching_radius_m, positive_overlap=cfg.positive_overlap,
-                   num_gt_patches=cfg.num_gt_patches, hypotheses=cfg.hypotheses)
+                   num_gt_patches=cfg.num_gt_patches, hypotheses=cfg.hypotheses,
+                   spectral_top=cfg.spectral_top)
 
     # ------------------------------------------------------------------ features
     def _check_levels(self, levels: list[LevelFeatures], name: str) -> None:
@@ -166,14 +169,10 @@ class RegistrationHead(nn.Module):
         (geometric embedding + leading self blocks), 'fine': fine features, 'patches'}. Pass it
         as ``cand_prepared`` to reuse a map entry's preparation across queries."""
         self._check_levels(levels, 'cloud')
-        was_training = self.training
-        self.eval()
-        try:
+        with eval_mode(self):
             c, f = levels[-1], levels[self.fine_level]
             return {'prefix': self.transformer.prefix(c.xyz, self.coarse_decoder(c.feats)),
                     'fine': self.fine_decoder(f.feats), 'patches': self.patches(levels)}
-        finally:
-            self.train(was_training)
 
     def _query_context(self, query_levels: list[LevelFeatures]) -> dict:
         """``prepare(query_levels)``, kept for the last query: registering one query against k
@@ -213,13 +212,9 @@ class RegistrationHead(nn.Module):
         self._check_levels(cand_levels, 'candidate')
         if not ideal and cand_prepared is None:     # once: decode and the patches share it
             cand_prepared = self.prepare(cand_levels)
-        was_training = self.training
-        self.eval()
-        try:
+        with eval_mode(self):
             coarse_q, coarse_p, fine_q, fine_p = self.decode(query_levels, cand_levels, ideal,
                                                              cand_prepared)
-        finally:
-            self.train(was_training)
         if ideal:
             pq, pp = self.patches(query_levels), self.patches(cand_levels)
         else:
@@ -242,7 +237,8 @@ class RegistrationHead(nn.Module):
         lgr = local_to_global(gather_padded(fine_xyz_q, pq.index[idx_q]),
                               gather_padded(fine_xyz_p, pp.index[idx_p]), weights,
                               self.acceptance_radius_m, self.correspondence_threshold,
-                              self.refinement_steps, hypotheses=self.hypotheses)
+                              self.refinement_steps, hypotheses=self.hypotheses,
+                              spectral_top=self.spectral_top)
         return Matching(idx_q, idx_p, pq, pp, lgr)
 
     @torch.no_grad()
