@@ -18,6 +18,8 @@ Resumable: worlds, and maps / result JSONs made with the same weights, under --o
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import hashlib
 import json
 import os
 import platform
@@ -94,13 +96,16 @@ def run_benchmark(b: Benchmark, out: Path, args) -> dict:
         hotfloc(['build-map', str(source), '-o', str(map_dir), '--overwrite',
                  '--no-progress'] + common)
     result = out / 'results' / f'{slug(b.name)}.json'
-    if args.fresh or _stale(result, 'model_fingerprint', args.fingerprint):
+    settings = result.with_suffix('.settings')  # what else the result depends on
+    if args.fresh or _stale(result, 'model_fingerprint', args.fingerprint) or \
+            not settings.is_file() or settings.read_text() != args.settings_key:
         extra = ['--limit', str(args.limit)] if args.limit else []
         extra += ['--every', str(args.every)] if args.every > 1 else []
         extra += [] if args.no_peers else ['--peers', 'all', '--map-source', str(source)]
         hotfloc(['evaluate', str(session(world, 1)), '--map', str(map_dir), '--reranker', 'all',
                  '--radii', b.radii, '--json', str(result), '--report',
                  str(out / 'reports' / slug(b.name)), '--no-progress'] + common + extra)
+        settings.write_text(args.settings_key)
     return json.loads(result.read_text())
 
 
@@ -228,7 +233,14 @@ def main() -> int:
     args.weights = str(weights)
     from hotfloc_core.model.network import load_network
 
-    args.fingerprint = load_network(weights).fingerprint()  # maps/results of other weights: redo
+    net = load_network(weights)
+    args.fingerprint = net.fingerprint()  # maps/results of other weights: redo
+    # The fingerprint leaves the head's inference settings out (maps do not depend on them);
+    # results do, and on the config file and the code's defaults: a change of any redoes them.
+    from hotfloc_core.config import load_config
+
+    cfg_text = json.dumps(dataclasses.asdict(load_config(args.config)), sort_keys=True)
+    args.settings_key = hashlib.sha256((net.config_json() + cfg_text).encode()).hexdigest()
     benches = QUICK if args.quick else FULL
     if args.quick and args.submaps == 40:
         args.submaps = 8

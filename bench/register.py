@@ -13,6 +13,9 @@ Sinkhorn, LGR) on real level structure, not learned matching. With trained weigh
 (``weights/cpu-small.safetensors`` or ``--weights``) the learned path is reported too.
 Head ms = ``register`` alone (features precomputed, as in the paper's t_metloc); peers' ms
 include their FPFH / voxel features. CPU ms = process CPU time (robust on a shared machine).
+Pair-step CPU ms leaves out the per-cloud work on both sides (the head's preparation of each
+cloud, FPFH of each cloud), which a map computes once per entry: RANSAC vs the head's matching,
+Sinkhorn and LGR (+ ICP).
 PIR = share of superpoint matches whose patches overlap, IR = share of fine correspondences
 within acceptance_radius_m under the ground truth (head rows only).
 
@@ -86,6 +89,8 @@ class Outcome:
     cpu_ms: list[float] = field(default_factory=list)
     pir: list[float] = field(default_factory=list)
     ir: list[float] = field(default_factory=list)
+    # CPU ms of the per-pair step alone, per-cloud work (features, head preparation) excluded
+    pair_cpu_ms: list[float] = field(default_factory=list)
 
     def add(self, T_est: np.ndarray, T_gt: np.ndarray, clock: tuple[float, float]) -> None:
         """clock: (wall s, process CPU s) at the start of the call."""
@@ -106,7 +111,9 @@ class Outcome:
                 'rre_mean_deg': float(rre.mean()), 'rre_median_deg': float(np.median(rre)),
                 'ms_mean': float(np.mean(self.ms)), 'cpu_ms_mean': float(np.mean(self.cpu_ms)),
                 'pir': float(np.mean(self.pir)) if self.pir else None,
-                'ir': float(np.mean(self.ir)) if self.ir else None}
+                'ir': float(np.mean(self.ir)) if self.ir else None,
+                'pair_cpu_ms_mean': float(np.mean(self.pair_cpu_ms)) if self.pair_cpu_ms
+                else None}
 
 
 # ---------------------------------------------------------------------------------- data
@@ -264,11 +271,19 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
             _diagnose(row, head, q_or, c_or, p.T_cand_query, ideal=True)
         head.patch_mode = default_mode
         if learned:
+            # per-cloud preparation (decoders, geometric embedding, leading self blocks,
+            # patches) timed apart from the pair step; the sum is one cold registration
             t = _clock()
-            r = head.register(q_lv, c_lv)
-            head_ms = _elapsed(t)
+            head._query_context(q_lv)   # the memo register() uses for the query
+            prepared = head.prepare(c_lv)
+            prep_ms = _elapsed(t)
+            t = _clock()
+            r = head.register(q_lv, c_lv, cand_prepared=prepared)
+            pair_ms = _elapsed(t)
+            head_ms = tuple(a + b for a, b in zip(prep_ms, pair_ms))
             row = results.setdefault(f'head learned ({default_mode})', Outcome())
             row.add_elapsed(r.T_cand_query, p.T_cand_query, head_ms)
+            row.pair_cpu_ms.append(pair_ms[1])
             _diagnose(row, head, q_lv, c_lv, p.T_cand_query, ideal=False)
             # The Localiser's default: the same registration, ICP-refined on the fine level.
             t = _clock()
@@ -278,15 +293,18 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
                                     refine_cfg.iterations, refine_cfg.tolerance_m,
                                     refine_cfg.hypotheses)
             icp_ms = _elapsed(t)
-            results.setdefault(f'head learned ({default_mode}) + ICP refine', Outcome()) \
-                .add_elapsed(r.T_cand_query, p.T_cand_query,
-                             tuple(a + b for a, b in zip(head_ms, icp_ms)))
+            row = results.setdefault(f'head learned ({default_mode}) + ICP refine', Outcome())
+            row.add_elapsed(r.T_cand_query, p.T_cand_query,
+                            tuple(a + b for a, b in zip(head_ms, icp_ms)))
+            row.pair_cpu_ms.append(pair_ms[1] + icp_ms[1])
         if peers:
             for i, voxel in enumerate(fpfh_voxels):
                 t = _clock()
-                T, _ = fpfh_ransac(q_pts, c_pts, voxel_m=voxel)
+                T, info = fpfh_ransac(q_pts, c_pts, voxel_m=voxel)
                 name = 'FPFH+RANSAC' if i == 0 else f'FPFH+RANSAC ({voxel:g} m voxel)'
-                results.setdefault(name, Outcome()).add(T, p.T_cand_query, t)
+                row = results.setdefault(name, Outcome())
+                row.add(T, p.T_cand_query, t)
+                row.pair_cpu_ms.append(info['ransac_cpu_ms'])
             t = _clock()
             T, _ = kiss_matcher(q_pts, c_pts, voxel_m=kiss_voxel)
             results.setdefault('KISS-Matcher', Outcome()).add(T, p.T_cand_query, t)
@@ -302,23 +320,26 @@ def _fmt(x: float | None) -> str:
 def print_table(title: str, res: dict) -> None:
     print(f'\n### {title}\n')
     print('| method | pairs | success (2 m / 5 deg) | RTE mean / median m | '
-          'RRE mean / median deg | CPU ms | wall ms | PIR | IR |')
-    print('|---|---|---|---|---|---|---|---|---|')
+          'RRE mean / median deg | CPU ms | pair-step CPU ms | wall ms | PIR | IR |')
+    print('|---|---|---|---|---|---|---|---|---|---|')
     for k, v in res.items():
         if k.startswith('_'):
             continue
+        pair = v.get('pair_cpu_ms_mean')
         print(f"| {k} | {v['pairs']} | {v['success']:.2f} | {v['rte_mean_m']:.3f} / "
               f"{v['rte_median_m']:.3f} | {v['rre_mean_deg']:.2f} / {v['rre_median_deg']:.2f} | "
-              f"{v['cpu_ms_mean']:.0f} | {v['ms_mean']:.0f} | {_fmt(v['pir'])} | "
-              f"{_fmt(v['ir'])} |")
+              f"{v['cpu_ms_mean']:.0f} | {'-' if pair is None else f'{pair:.0f}'} | "
+              f"{v['ms_mean']:.0f} | {_fmt(v['pir'])} | {_fmt(v['ir'])} |")
     if 'FPFH+RANSAC' in res:
-        head_keys = [k for k in res if k.startswith('head')]
-        for k in head_keys:
-            peer = res['FPFH+RANSAC']['cpu_ms_mean']
-            ratio = peer / max(res[k]['cpu_ms_mean'], 1e-9)
-            full = peer / (res[k]['cpu_ms_mean'] + 2 * res['_encode_cpu_ms_per_cloud'])
+        peer = res['FPFH+RANSAC']
+        for k in [k for k in res if k.startswith('head learned')]:
+            ratio = peer['cpu_ms_mean'] / max(res[k]['cpu_ms_mean'], 1e-9)
+            full = peer['cpu_ms_mean'] / (res[k]['cpu_ms_mean']
+                                          + 2 * res['_encode_cpu_ms_per_cloud'])
+            pair = peer['pair_cpu_ms_mean'] / max(res[k]['pair_cpu_ms_mean'], 1e-9)
             print(f'\nCPU-time ratio FPFH+RANSAC / {k}: {ratio:.1f}x (head alone), '
-                  f'{full:.1f}x (head + encoding both clouds)')
+                  f'{full:.1f}x (head + encoding both clouds), {pair:.1f}x (pair step: '
+                  'RANSAC vs the head with both clouds prepared, as with a map cache)')
     print(f"\nencode CPU ms per cloud: {res['_encode_cpu_ms_per_cloud']:.0f}")
 
 

@@ -89,6 +89,7 @@ def test_fpfh_ransac_recovers_transform(pair):
     T, info = fpfh_ransac(b, a, voxel_m=0.5, max_iterations=50_000)
     assert rte_m(T, T_a_b) < 0.5 and rre_deg(T, T_a_b) < 2.0
     assert info['fitness'] > 0.2 and info['correspondences'] > 10
+    assert info['features_cpu_ms'] > 0 and info['ransac_cpu_ms'] > 0   # the split timings
 
 
 def test_kiss_matcher_recovers_transform(pair):

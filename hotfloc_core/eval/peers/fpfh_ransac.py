@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from hotfloc_core.errors import InputError
@@ -27,7 +29,9 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, voxel_m: float = 0.8,
                 seed: int = 0) -> tuple[np.ndarray, dict]:
     """Register (N, 3) ``source`` onto (M, 3) ``target`` (metres).
 
-    Returns (T_target_source (4, 4) float64, info {'fitness', 'inlier_rmse', 'correspondences'}).
+    Returns (T_target_source (4, 4) float64, info {'fitness', 'inlier_rmse', 'correspondences',
+    'features_cpu_ms' (voxel grid, normals and FPFH of both clouds), 'ransac_cpu_ms'}) with
+    process CPU times (open3d runs both on every core).
     """
     if o3d is None:
         raise InputError('open3d is not installed; the fpfh_ransac peer needs it')
@@ -36,8 +40,10 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, voxel_m: float = 0.8,
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # no stdout warnings
     o3d.utility.random.seed(int(seed))
     reg = o3d.pipelines.registration
+    t0 = time.process_time()
     src, src_f = _cloud(source, voxel_m)
     tgt, tgt_f = _cloud(target, voxel_m)
+    t1 = time.process_time()
     dist = 1.5 * voxel_m
     result = reg.registration_ransac_based_on_feature_matching(
         src, tgt, src_f, tgt_f, True, dist,
@@ -46,5 +52,6 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, voxel_m: float = 0.8,
          reg.CorrespondenceCheckerBasedOnDistance(dist)],
         reg.RANSACConvergenceCriteria(max_iterations, confidence))
     info = {'fitness': float(result.fitness), 'inlier_rmse': float(result.inlier_rmse),
-            'correspondences': int(len(result.correspondence_set))}
+            'correspondences': int(len(result.correspondence_set)),
+            'features_cpu_ms': (t1 - t0) * 1e3, 'ransac_cpu_ms': (time.process_time() - t1) * 1e3}
     return np.asarray(result.transformation, dtype=np.float64).copy(), info
