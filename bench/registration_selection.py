@@ -34,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--refine-hypotheses', type=int, default=None,
                     help='runner-up LGR hypotheses refined too (default: config '
                          'refine.hypotheses)')
+    ap.add_argument('--screen-points', type=int, default=None,
+                    help='query points of the first ICP stage (default: config '
+                         'refine.screen_points; 0 = all)')
     ap.add_argument('--json', type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -87,7 +90,9 @@ def main(argv: list[str] | None = None) -> int:
                                       head.acceptance_radius_m, tuple(cfg.refine.radii_m),
                                       cfg.refine.iterations, cfg.refine.tolerance_m,
                                       cfg.refine.hypotheses if args.refine_hypotheses is None
-                                      else args.refine_hypotheses)
+                                      else args.refine_hypotheses,
+                                      cfg.refine.screen_points if args.screen_points is None
+                                      else args.screen_points)
             row.update(inliers=int(res.inlier_count), ratio=float(res.inlier_ratio),
                        success=success(res.T_cand_query, T_gt),
                        inliers_refined=int(ref.inlier_count),

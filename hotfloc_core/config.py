@@ -206,6 +206,9 @@ class RefineConfig:
     hypotheses: int = spec(5, lo=0, hi=8, unit='hypotheses',
                            doc='runner-up LGR hypotheses also refined per registration (the '
                                "most recounted inliers wins); 0 = only the head's pose")
+    screen_points: int = spec(512, lo=0, hi=1_000_000, unit='points',
+                              doc='query points of the first ICP stage, which only picks the '
+                                  'start among the hypotheses; 0 = all')
 
     def validate(self, path: str) -> None:
         if not self.radii_m:

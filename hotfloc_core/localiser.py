@@ -67,11 +67,13 @@ class RefineSettings:
     iterations: int = 10
     tolerance_m: float = 0.02
     hypotheses: int = 0
+    screen_points: int = 0
 
     @classmethod
     def from_config(cls, cfg) -> RefineSettings:
         return cls(int(cfg.candidates), tuple(float(r) for r in cfg.radii_m),
-                   int(cfg.iterations), float(cfg.tolerance_m), int(cfg.hypotheses))
+                   int(cfg.iterations), float(cfg.tolerance_m), int(cfg.hypotheses),
+                   int(cfg.screen_points))
 
 
 def _ms(t0: float) -> float:
@@ -332,7 +334,7 @@ class Localiser:
         return refine_registration(
             reg, q_levels[lv].xyz.detach().cpu().numpy(), levels[lv].xyz.detach().cpu().numpy(),
             head.acceptance_radius_m, self.refine.radii_m, self.refine.iterations,
-            self.refine.tolerance_m, self.refine.hypotheses)
+            self.refine.tolerance_m, self.refine.hypotheses, self.refine.screen_points)
 
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""

@@ -80,7 +80,7 @@ def test_refine_leaves_failed_or_correspondence_free_results_alone():
     assert refine_registration(failed, pts, pts, 2.0) is failed
 
 
-def test_refine_recovers_from_a_runner_up_hypothesis():
+def test_refine_recovers_from_a_runner_up_hypothesis(monkeypatch):
     """The head's pose is 90 deg off (no ICP basin); its second-best hypothesis is close."""
     rng = np.random.default_rng(4)
     cand = forest_centroids(rng)
@@ -97,6 +97,19 @@ def test_refine_recovers_from_a_runner_up_hypothesis():
     both = refine_registration(reg, query, cand, 2.0, iterations=30, tol_m=1e-6, hypotheses=2)
     assert rte_m(both.T_cand_query, T_true) < 1e-3 and rre_deg(both.T_cand_query, T_true) < 1e-2
     assert both.inlier_count == 150 > alone.inlier_count
+    # screening the starts on a tenth of the query points picks the same start; the full
+    # stages after it give the same pose
+    import hotfloc_core.model.icp as icp_mod
+
+    sizes = []
+    real = icp_mod.icp_point_to_point
+    monkeypatch.setattr(icp_mod, 'icp_point_to_point',
+                        lambda src, *a, **k: sizes.append(len(src)) or real(src, *a, **k))
+    screened = refine_registration(reg, query, cand, 2.0, iterations=30, tol_m=1e-6,
+                                   hypotheses=2, screen_points=len(query) // 10)
+    assert sizes == [len(query) // 10] * 3 + [len(query)]   # 3 starts screened, 1 finished
+    np.testing.assert_allclose(screened.T_cand_query, both.T_cand_query, atol=1e-6)
+    assert screened.inlier_count == 150
 
 
 def test_numpy_kabsch_matches_the_torch_one():
