@@ -113,7 +113,7 @@ class Outcome:
                 'pir': float(np.mean(self.pir)) if self.pir else None,
                 'ir': float(np.mean(self.ir)) if self.ir else None,
                 'pair_cpu_ms_mean': float(np.mean(self.pair_cpu_ms)) if self.pair_cpu_ms
-                else None}
+                else None, 'rte_m': [float(x) for x in rte], 'rre_deg': [float(x) for x in rre]}
 
 
 # ---------------------------------------------------------------------------------- data
@@ -343,6 +343,43 @@ def print_table(title: str, res: dict) -> None:
     print(f"\nencode CPU ms per cloud: {res['_encode_cpu_ms_per_cloud']:.0f}")
 
 
+def write_plot(res: dict, title: str, path: Path, rte_ok: float = 2.0,
+               rre_ok: float = 5.0) -> None:
+    """PNG: success vs CPU ms per method (left), per-pair RTE / RRE scatter (right)."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    rows = {k: v for k, v in res.items() if not k.startswith('_')}
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.8))
+    for i, (name, v) in enumerate(rows.items()):
+        colour = f'C{i}'
+        ax.scatter(v['cpu_ms_mean'], v['success'], s=60, c=colour)
+        ax.annotate(name, (v['cpu_ms_mean'], v['success']), fontsize=7,
+                    xytext=(5, 3 - 9 * (i % 2)), textcoords='offset points')
+        bx.scatter(np.maximum(v['rte_m'], 1e-3), np.maximum(v['rre_deg'], 1e-3), s=14,
+                   c=colour, label=name, alpha=0.75)
+    ax.set_xscale('log')
+    ax.set_xlabel('CPU ms per pair (log; head rows exclude the backbone encoding)')
+    ax.set_ylabel(f'success (RTE < {rte_ok:g} m, RRE < {rre_ok:g} deg)')
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    bx.set_xscale('log')
+    bx.set_yscale('log')
+    bx.axvline(rte_ok, c='0.5', ls='--', lw=0.8)
+    bx.axhline(rre_ok, c='0.5', ls='--', lw=0.8)
+    bx.set_xlabel('RTE (m, log)')
+    bx.set_ylabel('RRE (deg, log)')
+    bx.legend(fontsize=7, loc='upper left')
+    bx.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def finetune(net, args) -> None:
     """Head-only fine-tuning on sim pairs from other worlds than the evaluation pairs."""
     from hotfloc_core.model.registration_finetune import cache_pairs, finetune_registration_head
@@ -396,6 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--threads', type=int, default=1)
     ap.add_argument('--json', type=Path, default=None)
+    ap.add_argument('--plot', type=Path, default=None,
+                    help='PNG of the forest pairs: success vs CPU ms, per-pair errors')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
@@ -445,7 +484,11 @@ def main(argv: list[str] | None = None) -> int:
                         fpfh_voxels=tuple(args.fpfh_voxels), kiss_voxel=0.4, preprocess=pre,
                         refine=cfg.refine)
         report['sim'] = res
-        print_table(f'{len(pairs)} simulated forest pairs (tiny preset, cross-session)', res)
+        title = f'{len(pairs)} simulated forest pairs (tiny preset, cross-session)'
+        print_table(title, res)
+        if args.plot:
+            write_plot(res, title, args.plot)
+            print(f'\nplot written to {args.plot}')
     if args.json:
         args.json.write_text(json.dumps(report, indent=2))
     return 0
