@@ -16,8 +16,11 @@ from hotfloc_core.rerank.spectral import consistency_matrix, leading_eigenvector
 
 # Power-iteration steps of the spectral hypothesis (as SGV's default; the cluster is stable).
 SPECTRAL_ITERATIONS = 10
-# Correspondences in the spectral hypothesis' (M, M) matrix at most (2000: 16 MB float32).
-SPECTRAL_MAX_CORRESPONDENCES = 2000
+# Correspondences in the spectral hypothesis' (M, M) matrix at most, the strongest by weight:
+# validation had 1100-1500 per registration, dense held-out forests ~2000; 800 and 2000 gave
+# the same results within one query (docs/evaluation.md "Spectral hypothesis"); the dense
+# forests' spectral step went from 11 to 4 ms per registration.
+SPECTRAL_MAX_CORRESPONDENCES = 800
 
 
 def _kabsch_from_moments(src_centroid: torch.Tensor, dst_centroid: torch.Tensor,
