@@ -8,8 +8,9 @@ are 70 m squares every 50 m, so every ground position lies within 36 m of a tile
 paper's 10 m radius would skip most queries). Every benchmark evaluates all
 three re-rankers (sharing one encoding per query) and the peers, on the same queries.
 
-Resumable: worlds, and maps / result JSONs made with the same weights, under --out are reused
-(--fresh redoes everything).
+Resumable: worlds, maps made with the same weights (fingerprint) and result JSONs made with the
+same weights, model config, config tree and hotfloc_core / hotfloc_ros sources (a `.settings`
+sidecar) under --out are reused (--fresh redoes everything).
 
     .venv/bin/python bench/heldout.py                    # full benchmark -> docs/evaluation.md
     .venv/bin/python bench/heldout.py --quick --docs /tmp/eval.md    # minutes-sized smoke run
@@ -236,11 +237,16 @@ def main() -> int:
     net = load_network(weights)
     args.fingerprint = net.fingerprint()  # maps/results of other weights: redo
     # The fingerprint leaves the head's inference settings out (maps do not depend on them);
-    # results do, and on the config file and the code's defaults: a change of any redoes them.
+    # results do, and on the config tree and the code itself (constants such as the spectral
+    # matrix cap): a change of any of these redoes them.
     from hotfloc_core.config import load_config
 
     cfg_text = json.dumps(dataclasses.asdict(load_config(args.config)), sort_keys=True)
-    args.settings_key = hashlib.sha256((net.config_json() + cfg_text).encode()).hexdigest()
+    key = hashlib.sha256((net.config_json() + cfg_text).encode())
+    for src in sorted((REPO / 'hotfloc_core').rglob('*.py')) + \
+            sorted((REPO / 'hotfloc_ros').rglob('*.py')):
+        key.update(src.read_bytes())
+    args.settings_key = key.hexdigest()
     benches = QUICK if args.quick else FULL
     if args.quick and args.submaps == 40:
         args.submaps = 8
