@@ -89,6 +89,33 @@ def test_query_side_memo_matches_fresh_computation_and_expires_with_training():
     np.testing.assert_array_equal(after.T_cand_query, want.T_cand_query)
 
 
+def test_bucketed_fine_weights_equal_the_padded_computation():
+    """Grouping patch pairs by size and cutting the padding changes nothing but the cost."""
+    from hotfloc_core.model.registration_matching import (
+        coarse_matches,
+        fine_correspondence_weights,
+    )
+
+    torch.manual_seed(3)
+    q, c, _ = oracle_pair(2)
+    head = _head(patch_size=64)
+    head.eval()
+    with torch.no_grad():
+        cq, cp, fq, fp = head.decode(q, c)
+        pq, pp = head.patches(q), head.patches(c)
+        iq, ip, _ = coarse_matches(cq, cp, pq.valid, pp.valid, 64)
+        args = (fq, fp, pq.index[iq], pq.mask[iq], pp.index[ip], pp.mask[ip])
+        sizes = torch.maximum(args[3].sum(1), args[5].sum(1))
+        buckets = (int(sizes.min()) + 1, int(sizes.median()))
+        assert len({int((sizes <= b).sum()) for b in buckets}) == 2   # >= 2 non-empty groups
+        padded = fine_correspondence_weights(head.patch_assignment(*args), args[3], args[5],
+                                             head.mutual_topk, head.confidence_threshold)
+        bucketed = head.fine_weights(*args, buckets=buckets)
+    assert bucketed.shape == padded.shape and bool((padded > 0).any())
+    torch.testing.assert_close(bucketed, padded.float(), atol=1e-5, rtol=1e-4)
+    assert torch.equal(bucketed > 0, padded > 0)
+
+
 def test_from_config_maps_fields():
     cfg = RegistrationConfig(patch_mode='nearest', patch_size=32, num_correspondences=16,
                              spectral_top=9)

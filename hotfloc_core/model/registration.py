@@ -43,6 +43,9 @@ from hotfloc_core.model.registration_patches import Patches, build_patches, gath
 from hotfloc_core.model.sinkhorn import LearnableSinkhorn, log_sinkhorn
 from hotfloc_core.types import LevelFeatures, RegistrationResult
 
+# Patch-pair groups of ``fine_weights`` by the larger patch's member count (the rest: above).
+PATCH_BUCKETS = (12, 24)
+
 log = logging.getLogger(__name__)
 
 __all__ = ['RegistrationHead', 'weighted_kabsch', 'local_to_global', 'log_sinkhorn']
@@ -203,6 +206,38 @@ class RegistrationHead(nn.Module):
         scores = f_q @ f_p.transpose(1, 2) / math.sqrt(f_q.shape[-1])
         return self.optimal_transport(scores, mask_q, mask_p)
 
+    def fine_weights(self, fine_q: torch.Tensor, fine_p: torch.Tensor, index_q: torch.Tensor,
+                     mask_q: torch.Tensor, index_p: torch.Tensor, mask_p: torch.Tensor,
+                     buckets: tuple[int, ...] | None = None) -> torch.Tensor:
+        """Selected fine correspondence weights (B, K, L) of B patch pairs (inference).
+
+        Sinkhorn and the mutual top-k selection of each pair see only its real members (a
+        prefix of each row of ``index`` / ``mask``), so the pairs are grouped by their larger
+        patch (at most ``buckets[0]`` members, ``buckets[1]``, ..., the rest; default
+        PATCH_BUCKETS) and each group runs
+        on tensors cut to its own widest patches: the same weights (to float32 rounding and
+        the per-group convergence stop of the Sinkhorn scaling) for a fraction of the padded
+        (K + 1) x (L + 1) work, patches being mostly far below the widest one.
+        """
+        buckets = PATCH_BUCKETS if buckets is None else buckets
+        count_q, count_p = mask_q.sum(1), mask_p.sum(1)
+        size = torch.maximum(count_q, count_p)
+        out = torch.zeros(mask_q.shape + mask_p.shape[1:], dtype=torch.float32,
+                          device=fine_q.device)
+        lo = 0
+        for hi in (*buckets, max(mask_q.shape[1], mask_p.shape[1])):
+            sel = torch.nonzero((size > lo) & (size <= hi), as_tuple=True)[0]
+            lo = max(lo, hi)
+            if sel.numel() == 0:
+                continue
+            kw, lw = int(count_q[sel].max()), int(count_p[sel].max())
+            mq, mp = mask_q[sel, :kw], mask_p[sel, :lw]
+            log_assign = self.patch_assignment(fine_q, fine_p, index_q[sel, :kw], mq,
+                                               index_p[sel, :lw], mp)
+            out[sel, :kw, :lw] = fine_correspondence_weights(
+                log_assign, mq, mp, self.mutual_topk, self.confidence_threshold).float()
+        return out
+
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def match(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
@@ -230,10 +265,8 @@ class RegistrationHead(nn.Module):
                                   torch.zeros(0, pp.index.shape[1], 3, device=fine_q.device),
                                   empty, self.acceptance_radius_m)
             return Matching(idx_q, idx_p, pq, pp, lgr)
-        log_assign = self.patch_assignment(fine_q, fine_p, pq.index[idx_q], pq.mask[idx_q],
-                                           pp.index[idx_p], pp.mask[idx_p])
-        weights = fine_correspondence_weights(log_assign, pq.mask[idx_q], pp.mask[idx_p],
-                                              self.mutual_topk, self.confidence_threshold)
+        weights = self.fine_weights(fine_q, fine_p, pq.index[idx_q], pq.mask[idx_q],
+                                    pp.index[idx_p], pp.mask[idx_p])
         lgr = local_to_global(gather_padded(fine_xyz_q, pq.index[idx_q]),
                               gather_padded(fine_xyz_p, pp.index[idx_p]), weights,
                               self.acceptance_radius_m, self.correspondence_threshold,
