@@ -57,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     cfg = HotflocConfig()
     refine_n = cfg.refine.candidates if args.refine is None else args.refine
+    if args.refine_hypotheses is not None:
+        cfg.refine.hypotheses = args.refine_hypotheses
+    if args.screen_points is not None:
+        cfg.refine.screen_points = args.screen_points
     net = load_network(args.weights)
     apply_head_settings(net.registration, args.head)
     data = SubmapSet.load(args.data, Preprocessor.from_config(cfg.preprocess), args.cache)
@@ -89,10 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                                       db_levels[c][head.fine_level].xyz.numpy(),
                                       head.acceptance_radius_m, tuple(cfg.refine.radii_m),
                                       cfg.refine.iterations, cfg.refine.tolerance_m,
-                                      cfg.refine.hypotheses if args.refine_hypotheses is None
-                                      else args.refine_hypotheses,
-                                      cfg.refine.screen_points if args.screen_points is None
-                                      else args.screen_points)
+                                      cfg.refine.hypotheses, cfg.refine.screen_points)
             row.update(inliers=int(res.inlier_count), ratio=float(res.inlier_ratio),
                        success=success(res.T_cand_query, T_gt),
                        inliers_refined=int(ref.inlier_count),

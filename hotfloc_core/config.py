@@ -170,8 +170,6 @@ class RetrievalConfig:
     ivf_nprobe: int = spec(16, lo=1, hi=4096, unit='lists')
 
 
-
-
 @dataclass
 class AcceptConfig:
     """Gates a registration must pass for the pose to be published."""

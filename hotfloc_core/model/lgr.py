@@ -129,6 +129,18 @@ def squared_residuals(T: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> 
     return res[0] if single else res
 
 
+def dense_hypotheses(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor,
+                     hypotheses: str) -> torch.Tensor:
+    """The ``hypotheses`` kind's dense Kabsch transforms of B weighted point-set pairs.
+
+    src (B, K, 3), dst (B, L, 3), w (B, K, L) as ``weighted_kabsch_dense``. Returns (B, 4, 4)
+    float64 for 'full' (6-DoF) or 'yaw' (4-DoF), (2B, 4, 4) for 'both' (full ones first).
+    """
+    solvers = {'full': (weighted_kabsch_dense,), 'yaw': (weighted_yaw_kabsch_dense,),
+               'both': (weighted_kabsch_dense, weighted_yaw_kabsch_dense)}[hypotheses]
+    return torch.cat([solve(src, dst, w) for solve in solvers])
+
+
 def spectral_hypotheses(src: torch.Tensor, dst: torch.Tensor, sigma_m: float, top: int,
                         hypotheses: str = 'full',
                         weights: torch.Tensor | None = None) -> torch.Tensor:
@@ -155,11 +167,8 @@ def spectral_hypotheses(src: torch.Tensor, dst: torch.Tensor, sigma_m: float, to
     v = leading_eigenvector(consistency_matrix(q, p, sigma_m, valid), valid,
                             SPECTRAL_ITERATIONS)[0]
     sel = torch.topk(v, min(top, n)).indices
-    s, d = src[sel][None], dst[sel][None]
     pairing = torch.eye(len(sel), dtype=torch.float64, device=src.device)[None]  # i <-> i
-    kinds = {'full': [weighted_kabsch_dense], 'yaw': [weighted_yaw_kabsch_dense],
-             'both': [weighted_kabsch_dense, weighted_yaw_kabsch_dense]}[hypotheses]
-    return torch.cat([kabsch(s, d, pairing) for kabsch in kinds])
+    return dense_hypotheses(src[sel][None], dst[sel][None], pairing, hypotheses)
 
 
 @dataclass
@@ -216,11 +225,8 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
     if hypotheses not in LGR_HYPOTHESES:
         raise ValueError(f"hypotheses '{hypotheses}' is not one of {list(LGR_HYPOTHESES)}")
     if proposing.numel() > 0:
-        sp, dp, wp = src_patches[proposing], dst_patches[proposing], w[proposing]
-        hyps = {'full': lambda: weighted_kabsch_dense(sp, dp, wp),
-                'yaw': lambda: weighted_yaw_kabsch_dense(sp, dp, wp),
-                'both': lambda: torch.cat([weighted_kabsch_dense(sp, dp, wp),
-                                           weighted_yaw_kabsch_dense(sp, dp, wp)])}[hypotheses]()
+        hyps = dense_hypotheses(src_patches[proposing], dst_patches[proposing], w[proposing],
+                                hypotheses)
         if spectral_top > 0:
             hyps = torch.cat([hyps, spectral_hypotheses(src, dst, acceptance_radius_m,
                                                         spectral_top, hypotheses, weights)])

@@ -214,15 +214,15 @@ class RegistrationHead(nn.Module):
         Sinkhorn and the mutual top-k selection of each pair see only its real members (a
         prefix of each row of ``index`` / ``mask``), so the pairs are grouped by their larger
         patch (at most ``buckets[0]`` members, ``buckets[1]``, ..., the rest; default
-        PATCH_BUCKETS) and each group runs
-        on tensors cut to its own widest patches: the same weights (to float32 rounding and
-        the per-group convergence stop of the Sinkhorn scaling) for a fraction of the padded
-        (K + 1) x (L + 1) work, patches being mostly far below the widest one.
+        PATCH_BUCKETS) and each group runs on tensors cut to its own widest patches: the same
+        weights (to float32 rounding and the per-group convergence stop of the Sinkhorn
+        scaling) for a fraction of the padded (K + 1) x (L + 1) work, patches being mostly far
+        below the widest one. The weights have the fine features' dtype.
         """
         buckets = PATCH_BUCKETS if buckets is None else buckets
         count_q, count_p = mask_q.sum(1), mask_p.sum(1)
         size = torch.maximum(count_q, count_p)
-        out = torch.zeros(mask_q.shape + mask_p.shape[1:], dtype=torch.float32,
+        out = torch.zeros(mask_q.shape + mask_p.shape[1:], dtype=fine_q.dtype,
                           device=fine_q.device)
         lo = 0
         for hi in (*buckets, max(mask_q.shape[1], mask_p.shape[1])):
@@ -235,7 +235,7 @@ class RegistrationHead(nn.Module):
             log_assign = self.patch_assignment(fine_q, fine_p, index_q[sel, :kw], mq,
                                                index_p[sel, :lw], mp)
             out[sel, :kw, :lw] = fine_correspondence_weights(
-                log_assign, mq, mp, self.mutual_topk, self.confidence_threshold).float()
+                log_assign, mq, mp, self.mutual_topk, self.confidence_threshold)
         return out
 
     # ------------------------------------------------------------------ inference
