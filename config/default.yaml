@@ -26,6 +26,14 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     pooled_tokens: [48, 16]  # tokens, range [1, 1024]
     global_dim: 256  # range [16, 4096]
     mixer_depth: 4  # range [0, 16]
+  polar:  # Polar bird's-eye-view branch: the yaw-invariant global descriptor (model/polar.py).
+    enabled: true
+    rings: 32  # range [4, 512]
+    sectors: 64  # range [8, 1024]
+    max_radius_m: 30.0  # m, range [1.0, 500.0]
+    channels: [16, 32, 64, 128]  # range [4, 1024]
+    harmonics: 2  # range [0, 64]
+    global_dim: 256  # range [16, 4096]
   msgv:  # Learnable multi-scale geometric verification (levels ordered fine -> coarse).
     num_correspondences: [256, 128, 64]  # range [4, 4096]
     sigma_d_m: [5.0, 5.0, 5.0]  # m, range [0.01, 100.0]
@@ -164,3 +172,20 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
     occlusion_prob: 0.5  # range [0.0, 1.0]
     occlusion_min_deg: 10.0  # deg, range [0.0, 180.0]
     occlusion_max_deg: 45.0  # deg, range [0.0, 180.0]
+  polar:  # Polar descriptor stage (train/polar_trainer.py), first when steps > 0: model.polar only.
+    steps: 0  # steps, range [0, 10000000]
+    init_from: ''
+    worlds_per_batch: 8  # worlds, range [1, 1024]
+    anchors_per_world: 16  # anchors, range [1, 1024]
+    lr: 0.002  # range [1e-07, 1.0]
+    weight_decay: 0.0001  # range [0.0, 1.0]
+    warmup_steps: 50  # steps, range [0, 1000000]
+    lr_milestones: [0.6, 0.85]  # range [0.0, 1.0]
+    lr_gamma: 0.2  # range [0.0001, 1.0]
+    temperature: 0.1  # range [0.001, 10.0]
+    positive_radius_m: 3.0  # m, range [0.1, 500.0]
+    negative_radius_m: 6.0  # m, range [0.1, 5000.0]
+    occlusion_prob: 0.5  # range [0.0, 1.0]
+    occlusion_max_deg: 60.0  # deg, range [0.0, 360.0]
+    val_every: 250  # steps, range [1, 1000000]
+    train_val_worlds: 4  # worlds, range [0, 10000]

@@ -77,6 +77,21 @@ class PoolingConfig:
 
 
 @dataclass
+class PolarConfig:
+    """Polar bird's-eye-view branch: the yaw-invariant global descriptor (model/polar.py)."""
+
+    enabled: bool = spec(True, doc='global descriptor from the polar branch; false = pyramid '
+                                   'attention pooling of the octree features')
+    rings: int = spec(32, lo=4, hi=512)
+    sectors: int = spec(64, lo=8, hi=1024)
+    max_radius_m: float = spec(30.0, lo=1.0, hi=500.0, unit='m')
+    channels: list[int] = spec([16, 32, 64, 128], lo=4, hi=1024,
+                               doc='CNN stage widths (2x2 max-pool between stages)')
+    harmonics: int = spec(2, lo=0, hi=64, doc='azimuth Fourier magnitudes pooled per ring')
+    global_dim: int = spec(256, lo=16, hi=4096)
+
+
+@dataclass
 class MSGVConfig:
     """Learnable multi-scale geometric verification (levels ordered fine -> coarse).
 
@@ -156,6 +171,7 @@ class ModelConfig:
     name: str = spec('cpu-small')
     backbone: BackboneConfig = section(BackboneConfig)
     pooling: PoolingConfig = section(PoolingConfig)
+    polar: PolarConfig = section(PolarConfig)
     msgv: MSGVConfig = section(MSGVConfig)
     registration: RegistrationConfig = section(RegistrationConfig)
 
@@ -299,6 +315,34 @@ class TrainStageConfig:
 
 
 @dataclass
+class TrainPolarConfig:
+    """Polar descriptor stage (train/polar_trainer.py), first when steps > 0: model.polar only.
+
+    Contrastive on cached BEV images, many worlds per batch."""
+
+    steps: int = spec(0, lo=0, hi=10_000_000, unit='steps', doc='0 = no polar stage')
+    init_from: str = spec('', doc='weights file giving every other part of the network '
+                                  '(backbone, heads); empty = their fresh initialisation')
+    worlds_per_batch: int = spec(8, lo=1, hi=1024, unit='worlds')
+    anchors_per_world: int = spec(16, lo=1, hi=1024, unit='anchors',
+                                  doc='each anchor comes with one positive: batch = 2 x worlds '
+                                      'x anchors BEV images')
+    lr: float = spec(2e-3, lo=1e-7, hi=1.0)
+    weight_decay: float = spec(1e-4, lo=0.0, hi=1.0)
+    warmup_steps: int = spec(50, lo=0, hi=1_000_000, unit='steps')
+    lr_milestones: list[float] = spec([0.6, 0.85], lo=0.0, hi=1.0)
+    lr_gamma: float = spec(0.2, lo=1e-4, hi=1.0)
+    temperature: float = spec(0.1, lo=1e-3, hi=10.0)
+    positive_radius_m: float = spec(3.0, lo=0.1, hi=500.0, unit='m')
+    negative_radius_m: float = spec(6.0, lo=0.1, hi=5000.0, unit='m')
+    occlusion_prob: float = spec(0.5, lo=0.0, hi=1.0, doc='chance of blanking a sector span')
+    occlusion_max_deg: float = spec(60.0, lo=0.0, hi=360.0, unit='deg')
+    val_every: int = spec(250, lo=1, hi=1_000_000, unit='steps')
+    train_val_worlds: int = spec(4, lo=0, hi=10_000, unit='worlds',
+                                 doc='training worlds also scored at validation (memorisation)')
+
+
+@dataclass
 class TrainConfig:
     """`hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 joint), losses."""
 
@@ -336,6 +380,7 @@ class TrainConfig:
     stage1: TrainStageConfig = section(TrainStageConfig)
     stage2: TrainStageConfig = section(TrainStageConfig)
     augment: TrainAugmentConfig = section(TrainAugmentConfig)
+    polar: TrainPolarConfig = section(TrainPolarConfig)
 
 
 @dataclass

@@ -24,6 +24,7 @@ def small_cfg() -> ModelConfig:
     cfg.backbone.num_blocks = [2, 2]
     cfg.backbone.patch_size = 8
     cfg.pooling.mixer_depth = 1
+    cfg.polar.enabled = False     # the paper's descriptor; test_polar.py covers the polar one
     return cfg
 
 

@@ -15,7 +15,8 @@ from hotfloc_core.train.trainer import Trainer, stage_lr
 def tiny_config(runs, cache, stage1_steps=2, stage2_steps=2) -> HotflocConfig:
     return load_config(None, {
         'preprocess': {'voxel_size_m': 0.4, 'crop_radius_m': 15.0, 'max_points': 1200},
-        'model': {'backbone': {'drop_path': 0.0}},
+        # the joint stages train the paper's descriptor (pyramid pooling of octree features)
+        'model': {'backbone': {'drop_path': 0.0}, 'polar': {'enabled': False}},
         'train': {
             'data': [str(r) for r in runs], 'val_data': [str(runs[0])], 'cache_dir': str(cache),
             'max_points': 600, 'num_threads': 1, 'positive_radius_m': 5.0,

@@ -41,7 +41,8 @@ def build_payload(run: EvalRun, *, radii_m: list[float], map_path: str, queries:
                      'success_rte_m': success_rte_m, 'success_rre_deg': success_rre_deg,
                      'pr_success_radius_m': pr_success_radius_m or max(radii_m),
                      'distance': '2-D (map x/y)',
-                     'peers_register_ranking_of': run.pair_method},
+                     'peers_register_ranking_of': run.pair_method,
+                     'peer_settings': dict(run.peer_settings)},
         'num_inputs': run.num_inputs, 'input_errors': run.input_errors,
         'results': results,
         'per_query': per_query_rows(run, success_rte_m, success_rre_deg),
@@ -160,6 +161,7 @@ def write_markdown(payload: dict, path: str | Path, plots: list[Path] | None = N
         f"queries whose top-1 is within {radius_key(pr['pr_success_radius_m'])} m, SR all over "
         'all queries. RTE/RRE are means over all estimated poses. Peers fpfh_ransac and '
         f"kiss_matcher register exactly the pairs ranked by `{pr['peers_register_ranking_of']}`.",
+        *[f'- peer {k}: {v}' for k, v in pr.get('peer_settings', {}).items()],
         '', '## Results (percent)', '', results_table(payload), '',
         '## Runtime (ms, mean ± std per query)', '', runtime_table(payload), '',
         '## Gates', '', '| method | accepted | precision of accepted |', '|---|---|---|',

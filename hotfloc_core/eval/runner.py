@@ -35,7 +35,8 @@ class PeerOptions:
     sc_rings: int = 20
     sc_sectors: int = 60
     sc_max_radius_m: float = 30.0
-    sc_candidates: int = 10
+    sc_candidates: int = 50          # ring-key candidates, only on maps above sc_exhaustive_max
+    sc_exhaustive_max: int = 2000    # entries: smaller maps are searched exhaustively
 
 
 @dataclass
@@ -47,6 +48,7 @@ class EvalRun:
     num_inputs: int = 0
     input_errors: list[str] = field(default_factory=list)
     pair_method: str | None = None
+    peer_settings: dict[str, str] = field(default_factory=dict)
 
 
 def _ms(t0: float) -> float:
@@ -70,7 +72,18 @@ class _Peers:
             ids = sorted(map_clouds)
             self.sc_ids = np.array(ids, np.int64)
             self.sc_index = ScanContextIndex(np.stack([self._sc(map_clouds[i]) for i in ids]),
-                                             opts.sc_candidates)
+                                             opts.sc_candidates, opts.sc_exhaustive_max)
+
+    def settings(self) -> dict[str, str]:
+        """{peer: one line of its settings} for the report."""
+        o = self.opts
+        out = {'fpfh_ransac': f'FPFH + RANSAC, voxel {o.fpfh_voxel_m:g} m, '
+                              f'{o.fpfh_iterations} iterations',
+               'kiss_matcher': f'KISS-Matcher, voxel {o.kiss_voxel_m:g} m'}
+        if self.sc_index is not None:
+            out['scan_context'] = self.sc_index.settings() + \
+                ', FPFH + RANSAC on its top-1'
+        return {k: v for k, v in out.items() if k in self.names}
 
     def _sc(self, points: np.ndarray) -> np.ndarray:
         from hotfloc_core.eval.peers.scan_context import scan_context
@@ -148,7 +161,8 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
         if peers else None
     methods = list(rerankers) + peers
     records: dict[str, list[QueryRecord]] = {m: [] for m in methods}
-    run = EvalRun(records, map_xy(db), pair_method=pair_method if peers else None)
+    run = EvalRun(records, map_xy(db), pair_method=pair_method if peers else None,
+                  peer_settings=peer_runner.settings() if peer_runner else {})
     bar = tqdm(queries, total=limit or total, desc='evaluate', unit='query',
                disable=not progress)
     for n, (submap, T_gt) in enumerate(bar):

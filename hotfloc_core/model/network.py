@@ -1,8 +1,10 @@
-"""HOTFLoc: backbone + pyramid pooling (+ MSGV and registration heads); weights I/O.
+"""HOTFLoc: backbone + global descriptor (+ MSGV and registration heads); weights I/O.
 
 ``HOTFLoc.encode(clouds)`` turns a list of preprocessed clouds ((N_i, 3) float32 metres, body
 frame) into an ``Encoding``: S LevelFeatures fine -> coarse (octant centroids in metres, features,
-parent links, batch ids) and a (B, 256) unit-norm global descriptor.
+parent links, batch ids) and a (B, 256) unit-norm global descriptor. The descriptor comes from the
+yaw-invariant polar BEV branch (``model.polar.enabled``, the shipped cpu-small model) or from the
+paper's pyramid attention pooling of the octree features.
 
 Weights are safetensors files; the metadata holds the model config JSON (``model_config``), the
 fingerprint (``fingerprint``) and whatever the caller adds. Never pickle.
@@ -24,6 +26,7 @@ from hotfloc_core.config import REGISTRATION_INFERENCE_KEYS, ModelConfig, model_
 from hotfloc_core.errors import ConfigError, HotflocError, ModelError
 from hotfloc_core.model.backbone import HOTFormerBackbone
 from hotfloc_core.model.layers import eval_mode
+from hotfloc_core.model.polar import PolarDescriptor
 from hotfloc_core.model.pooling import PyramidAttnPool
 from hotfloc_core.types import Encoding, LevelFeatures
 
@@ -34,14 +37,19 @@ PACKAGE = 'hotfloc_ros'
 
 
 class HOTFLoc(nn.Module):
-    """The whole network. Attributes: backbone, pooling, msgv, registration, level_dims."""
+    """The whole network. Attributes: backbone, pooling or polar (whichever makes the global
+    descriptor; the other is None), msgv, registration, level_dims."""
 
-    def __init__(self, backbone: HOTFormerBackbone, pooling: PyramidAttnPool,
+    def __init__(self, backbone: HOTFormerBackbone, pooling: PyramidAttnPool | None,
                  msgv: nn.Module | None = None, registration: nn.Module | None = None,
-                 model_cfg: ModelConfig | None = None) -> None:
+                 model_cfg: ModelConfig | None = None,
+                 polar: PolarDescriptor | None = None) -> None:
         super().__init__()
+        if (pooling is None) == (polar is None):
+            raise ConfigError('model: exactly one of pooling and polar makes the descriptor')
         self.backbone = backbone
         self.pooling = pooling
+        self.polar = polar
         self.msgv = msgv
         self.registration = registration
         self.model_cfg = model_cfg if model_cfg is not None else ModelConfig()
@@ -52,7 +60,11 @@ class HOTFLoc(nn.Module):
         """Build from a ``ModelConfig``; ``heads=False`` skips the MSGV / registration heads."""
         backbone = HOTFormerBackbone.from_config(model_cfg.backbone)
         level_dims = list(backbone.channels)
-        pooling = PyramidAttnPool.from_config(model_cfg.pooling, level_dims)
+        pooling = polar = None
+        if model_cfg.polar.enabled:
+            polar = PolarDescriptor.from_config(model_cfg.polar)
+        else:
+            pooling = PyramidAttnPool.from_config(model_cfg.pooling, level_dims)
         msgv = registration = None
         if heads:
             from hotfloc_core.model.msgv import MSGV
@@ -60,7 +72,7 @@ class HOTFLoc(nn.Module):
 
             msgv = MSGV.from_config(model_cfg.msgv, level_dims)
             registration = RegistrationHead.from_config(model_cfg.registration, level_dims)
-        return cls(backbone, pooling, msgv, registration, model_cfg)
+        return cls(backbone, pooling, msgv, registration, model_cfg, polar)
 
     @property
     def device(self) -> torch.device:
@@ -71,8 +83,11 @@ class HOTFLoc(nn.Module):
         device = self.device
         clouds = [torch.as_tensor(c, dtype=torch.float32).to(device) for c in clouds]
         out = self.backbone(clouds)
-        batches = [lv.batch for lv in out.levels]
-        global_desc = self.pooling(out.feats, batches, out.octree.batch_size)
+        if self.polar is not None:
+            global_desc = self.polar(clouds)
+        else:
+            batches = [lv.batch for lv in out.levels]
+            global_desc = self.pooling(out.feats, batches, out.octree.batch_size)
         levels = []
         for s, (lv, f) in enumerate(zip(out.levels, out.feats)):
             parent = lv.parent if s + 1 < len(out.levels) else torch.full_like(lv.parent, -1)
@@ -95,6 +110,8 @@ class HOTFLoc(nn.Module):
         cfg = dataclasses.asdict(self.model_cfg)
         for key in REGISTRATION_INFERENCE_KEYS:
             cfg['registration'].pop(key, None)
+        if not cfg['polar']['enabled']:     # no tensor depends on it: pooling models keep
+            cfg.pop('polar')                # the fingerprint they had before the branch
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for name, t in sorted(self.state_dict().items()):
             h.update(name.encode())
@@ -159,7 +176,10 @@ def load_network(path: str | Path | None = None, device: str | torch.device = 'c
     if 'model_config' not in meta:
         raise ModelError(f'{path}: no model_config in the metadata (not a hotfloc weights file)')
     try:
-        cfg = model_config_from_dict(json.loads(meta['model_config']))
+        stored = json.loads(meta['model_config'])
+        # Weights saved before the polar branch existed make their descriptor by pooling.
+        stored.setdefault('polar', {'enabled': False})
+        cfg = model_config_from_dict(stored)
     except (json.JSONDecodeError, ConfigError) as exc:
         raise ModelError(f'{path}: invalid model_config in the metadata: {exc}') from exc
     try:
@@ -171,7 +191,8 @@ def load_network(path: str | Path | None = None, device: str | torch.device = 'c
     except HotflocError as exc:
         raise ModelError(f'{path}: cannot build the stored model config: {exc}') from exc
     if not heads:
-        state = {k: v for k, v in state.items() if k.startswith(('backbone.', 'pooling.'))}
+        keep = ('backbone.', 'pooling.', 'polar.')
+        state = {k: v for k, v in state.items() if k.startswith(keep)}
     missing, unexpected = _compare_keys(net, state)
     if missing or unexpected:
         raise ModelError(f'{path}: weights do not match the model config '

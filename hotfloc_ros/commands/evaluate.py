@@ -147,6 +147,8 @@ def run(args: argparse.Namespace) -> int:
         model_fingerprint=localiser.network.fingerprint(),
         extra={'via_ros': bool(args.via_ros)})
     print(results_table(payload))
+    for name, text in run_data.peer_settings.items():
+        print(f'peer {name}: {text}')
     if args.json:
         write_json(payload, args.json)
         log.info('metrics JSON written to %s', args.json)

@@ -1,4 +1,7 @@
-"""`hotfloc train CONFIG [--resume] [--out DIR]`: two-stage training from a YAML config."""
+"""`hotfloc train CONFIG [--resume] [--out DIR]`: training from a YAML config.
+
+With ``train.polar.steps`` > 0 the polar descriptor stage runs first (train/polar_trainer.py);
+then the two joint stages (stage 1 PR, stage 2 joint) run when they have epochs."""
 
 from __future__ import annotations
 
@@ -39,7 +42,20 @@ def run(args: argparse.Namespace) -> int:
     overrides = {'train': {'device': args.device}} if args.device else None
     cfg = load_config(args.config, overrides)
     out = Path(args.out or cfg.train.out_dir)
-    trainer = Trainer(cfg, out)
+    net = None
+    if cfg.train.polar.steps > 0:
+        net, done = _run_polar(cfg, out, args)
+        joint = cfg.train.stage1.epochs + cfg.train.stage2.epochs
+        if not done or joint == 0:
+            if args.export and done:
+                dest = Path(args.export)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(out / 'polar_final.safetensors', dest)
+                log.info('exported %s -> %s', out / 'polar_final.safetensors', dest)
+            print(f'hotfloc train: run folder {out} (polar stage '
+                  f'{"finished" if done else "stopped, resume with --resume"})')
+            return 0
+    trainer = Trainer(cfg, out, net=net)
     if args.resume and trainer.checkpoint_path.is_file():
         trainer.resume()
     elif args.init_from:
@@ -60,3 +76,56 @@ def run(args: argparse.Namespace) -> int:
     print(f'hotfloc train: run folder {out} (stage {trainer.progress.stage}, '
           f'global step {trainer.progress.global_step})')
     return 0
+
+
+def _run_polar(cfg, out: Path, args: argparse.Namespace):
+    """The polar descriptor stage; returns (network, finished)."""
+    import torch
+
+    from hotfloc_core.preprocess import Preprocessor
+    from hotfloc_core.train.polar_data import BevSet
+    from hotfloc_core.train.polar_trainer import PolarTrainer
+
+    net = polar_start_network(cfg)
+    pre = Preprocessor.from_config(cfg.preprocess)
+    torch.set_num_threads(cfg.train.num_threads)
+    if not cfg.train.data:
+        from hotfloc_core.errors import ConfigError
+        raise ConfigError('train.data: no training data paths given')
+    train = BevSet.load(cfg.train.data, pre, cfg.model.polar, cfg.train.cache_dir)
+    val = BevSet.load(cfg.train.val_data, pre, cfg.model.polar, cfg.train.cache_dir) \
+        if cfg.train.val_data else None
+    trainer = PolarTrainer(cfg, out, net, train, val)
+    if args.resume:
+        trainer.resume()
+    if trainer.step >= cfg.train.polar.steps:
+        return trainer.net, (out / 'polar_final.safetensors').is_file()
+    if args.max_minutes is None or args.max_minutes > 0:
+        stop = {'now': False}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.update(now=True))
+        trainer.fit(args.max_minutes, stop=lambda: stop['now'])
+    return trainer.net, trainer.step >= cfg.train.polar.steps
+
+
+def polar_start_network(cfg):
+    """The network the polar stage starts from: ``train.polar.init_from``'s model (config and
+    tensors) with ``model.polar`` from ``cfg`` and the polar branch freshly initialised from
+    ``train.seed``, or a fresh ``cfg.model`` network when init_from is empty."""
+    import dataclasses
+
+    import torch
+
+    from hotfloc_core.model.network import HOTFLoc, load_network
+    from hotfloc_core.train.checkpoint import load_matching_state
+
+    torch.manual_seed(cfg.train.seed)
+    init = cfg.train.polar.init_from
+    if not init:
+        return HOTFLoc.from_config(cfg.model)
+    source = load_network(init)
+    model_cfg = dataclasses.replace(source.model_cfg, polar=cfg.model.polar)
+    net = HOTFLoc.from_config(model_cfg)
+    state = {k: v for k, v in source.state_dict().items() if not k.startswith('polar.')}
+    load_matching_state(net, state, init)
+    return net

@@ -2,9 +2,11 @@
 
 A descriptor is (num_rings, num_sectors) float32: the maximum point height (z, metres, above the
 lowest point of the cloud) in each ring x sector bin of the body-frame x/y plane; empty bins are 0.
-The ring key (num_rings,) is the per-ring mean, invariant to yaw. Retrieval takes the
-``num_candidates`` nearest ring keys and ranks them by the column-shift-invariant Scan Context
-distance (1 - mean column cosine similarity over the best sector shift).
+The ring key (num_rings,) is the per-ring mean, invariant to yaw. Retrieval ranks map entries by
+the column-shift-invariant Scan Context distance (1 - mean column cosine similarity over the best
+sector shift): every entry of a map with at most ``exhaustive_max`` entries (the strong form; the
+ring-key pre-filter is what makes the usual Scan Context weak), else the ``num_candidates``
+nearest ring keys.
 """
 
 from __future__ import annotations
@@ -64,13 +66,31 @@ def sc_distance(query: np.ndarray, cands: np.ndarray) -> tuple[np.ndarray, np.nd
     return 1.0 - sim[np.arange(len(c)), best], best.astype(np.int64)
 
 
-class ScanContextIndex:
-    """Scan Context database: ring-key nearest neighbours, then Scan Context distance ranking."""
+SC_EXHAUSTIVE_MAX = 2000    # entries: maps up to this size are compared exhaustively
+SC_MIN_CANDIDATES = 50      # ring-key candidates at least, on larger maps
 
-    def __init__(self, descriptors: np.ndarray, num_candidates: int = 10) -> None:
+
+class ScanContextIndex:
+    """Scan Context database: Scan Context distance ranking over every entry, or over the
+    ring-key nearest neighbours when the map has more than ``exhaustive_max`` entries."""
+
+    def __init__(self, descriptors: np.ndarray, num_candidates: int = SC_MIN_CANDIDATES,
+                 exhaustive_max: int = SC_EXHAUSTIVE_MAX) -> None:
         self.descriptors = np.asarray(descriptors, dtype=np.float32)   # (M, R, S)
         self.keys = ring_key(self.descriptors)                         # (M, R)
         self.num_candidates = int(num_candidates)
+        self.exhaustive_max = int(exhaustive_max)
+
+    @property
+    def exhaustive(self) -> bool:
+        return len(self) <= self.exhaustive_max
+
+    def settings(self) -> str:
+        """One line naming how this index searches (printed in evaluation reports)."""
+        how = 'exhaustive' if self.exhaustive else \
+            f'ring-key pre-filter to {self.num_candidates} candidates'
+        r, s = self.descriptors.shape[1:] if self.descriptors.ndim == 3 else (0, 0)
+        return f'Scan Context {r} rings x {s} sectors, {how} over {len(self)} map entries'
 
     def __len__(self) -> int:
         return len(self.descriptors)
@@ -79,9 +99,12 @@ class ScanContextIndex:
         """-> (indices (k',) int64 best first, distances (k',) float64); k' <= k."""
         if len(self) == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        n = min(max(self.num_candidates, k), len(self))
-        d_key = np.linalg.norm(self.keys - ring_key(desc)[None], axis=1)
-        pre = np.argsort(d_key, kind='stable')[:n]
+        if self.exhaustive:
+            pre = np.arange(len(self))
+        else:
+            n = min(max(self.num_candidates, k), len(self))
+            d_key = np.linalg.norm(self.keys - ring_key(desc)[None], axis=1)
+            pre = np.argsort(d_key, kind='stable')[:n]
         dist, _ = sc_distance(desc, self.descriptors[pre])
         order = np.argsort(dist, kind='stable')[:k]
         return pre[order].astype(np.int64), dist[order]

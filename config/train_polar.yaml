@@ -1,0 +1,31 @@
+# Recipe of the polar descriptor in weights/cpu-small.safetensors (see weights/MODEL_CARD.md).
+# Data: .venv/bin/python bench/make_training_data.py data/train --train-seeds 1000-1399 \
+#           --val-seeds 2000-2003
+# Run:  .venv/bin/hotfloc train config/train_polar.yaml --resume \
+#           --export weights/cpu-small.safetensors
+# Trains only model.polar (the yaw-invariant global descriptor) on cached polar BEV images; the
+# octree backbone, MSGV and registration head are taken from train.polar.init_from unchanged.
+train:
+  data: [data/train/train]
+  val_data: [data/train/val/mixed_2000, data/train/val/mixed_2001, data/train/val/mixed_2002,
+             data/train/val/mixed_2003]
+  cache_dir: cache/train
+  out_dir: runs/polar
+  seed: 11
+  num_threads: 2
+  checkpoint_every_s: 120.0
+  val_radius_m: 3.0
+  stage1: {epochs: 0}
+  stage2: {epochs: 0}
+  polar:
+    steps: 1200
+    init_from: weights/cpu-small.safetensors
+    worlds_per_batch: 8
+    anchors_per_world: 16
+    lr: 0.002
+    warmup_steps: 50
+    lr_milestones: [0.6, 0.85]
+    temperature: 0.1
+    positive_radius_m: 3.0
+    negative_radius_m: 6.0
+    val_every: 100

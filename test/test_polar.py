@@ -1,0 +1,204 @@
+"""Polar BEV branch: binning, yaw invariance by construction, the contrastive stage."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hotfloc_core.config import HotflocConfig, ModelConfig
+from hotfloc_core.model.network import HOTFLoc, load_network, read_metadata, save_network
+from hotfloc_core.model.polar import BEV_CHANNELS, PolarDescriptor, polar_bev
+from hotfloc_core.train.polar_data import BevSet, cross_session_split
+from hotfloc_core.train.polar_trainer import PolarTrainer, contrastive_loss
+
+torch.set_num_threads(1)
+
+
+def _forest(seed: int, n_trees: int = 60, radius: float = 28.0) -> np.ndarray:
+    """A body-frame toy forest: ground plane + vertical trunks of random heights (metres)."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-radius, radius, (4000, 2)), rng.normal(-1.8, 0.05, 4000)]
+    trees = []
+    for _ in range(n_trees):
+        x, y = rng.uniform(-radius, radius, 2)
+        h = rng.uniform(3, 18)
+        z = rng.uniform(-1.8, h, 120)
+        trees.append(np.c_[x + rng.normal(0, 0.1, 120), y + rng.normal(0, 0.1, 120), z])
+    return np.concatenate([ground] + trees).astype(np.float32)
+
+
+def _yaw(points: np.ndarray, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return (points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32).T)
+
+
+def test_bev_bins_a_known_point():
+    # one point at r = 10 m, azimuth +90 deg: ring 10 * 32 / 30 = 10, sector (pi/2 + pi) / (2 pi)
+    # * 64 = 48; the occupancy channel (last) is 1 there and 0 elsewhere
+    bev = polar_bev(torch.tensor([[0.0, 10.0, 0.5]]), 32, 64, 30.0)
+    assert bev.shape == (BEV_CHANNELS, 32, 64)
+    occ = bev[-1]
+    assert occ[10, 48] == 1 and occ.sum() == 1
+    assert bev[0, 10, 48] == pytest.approx(math.log(2.0))
+    # points beyond max_radius_m and non-finite points are dropped
+    empty = polar_bev(torch.tensor([[40.0, 0.0, 0.0], [float('nan'), 1.0, 0.0]]), 32, 64, 30.0)
+    assert float(empty.abs().sum()) == 0.0
+
+
+def test_bev_yaw_of_one_sector_is_a_circular_shift():
+    pts = _forest(0)
+    S = 64
+    # rotate by exactly one sector: content moves one sector up (mod S); bins near sector
+    # boundaries may flip, so compare the occupancy of all but a few bins
+    a = polar_bev(torch.from_numpy(pts), 32, S, 30.0)
+    b = polar_bev(torch.from_numpy(_yaw(pts, 2 * math.pi / S)), 32, S, 30.0)
+    agree = (torch.roll(a, 1, -1)[-1] == b[-1]).float().mean()
+    assert agree > 0.97
+    assert (a[-1] == b[-1]).float().mean() < agree     # it really moved
+
+
+def test_descriptor_is_exactly_invariant_to_stride_multiple_shifts():
+    torch.manual_seed(0)
+    net = PolarDescriptor(32, 64, 30.0, (8, 16, 32, 32), 2, 64).eval()
+    bev = polar_bev(torch.from_numpy(_forest(1)), 32, 64, 30.0)[None]
+    with torch.no_grad():
+        d = net.forward_bev(bev)
+        for shift in (8, 24, 40):            # multiples of 2^(stages - 1) = 8 sectors
+            torch.testing.assert_close(net.forward_bev(torch.roll(bev, shift, -1)), d,
+                                       atol=1e-5, rtol=0)
+    assert d.shape == (1, 64)
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(1))
+
+
+def test_shipped_descriptor_recognises_a_rotated_place_among_others():
+    """The shipped polar weights: any yaw of a place is still nearest to that place."""
+    net = load_network()
+    assert net.polar is not None, 'the shipped model makes its descriptor with the polar branch'
+    places = [torch.from_numpy(_forest(s)) for s in range(6)]
+    rng = np.random.default_rng(3)
+    turned = [torch.from_numpy(_yaw(p.numpy(), float(rng.uniform(-math.pi, math.pi))))
+              for p in places]
+    with torch.no_grad():
+        db = net.polar(places)
+        q = net.polar(turned)
+    sim = q @ db.T
+    assert (sim.argmax(1) == torch.arange(6)).all()
+    assert float(sim.diagonal().min()) > 0.9
+
+
+def test_contrastive_loss_prefers_close_positives():
+    g = torch.Generator().manual_seed(0)
+    desc = torch.nn.functional.normalize(torch.randn(6, 8, generator=g), dim=1)
+    pos = torch.zeros(6, 6, dtype=torch.bool)
+    pos[0, 1] = pos[1, 0] = True
+    neg = ~torch.eye(6, dtype=torch.bool) & ~pos
+    loss = contrastive_loss(desc, pos, neg, 0.1)
+    # by hand: -log(e^{s01/t} / (e^{s01/t} + sum_n e^{s0n/t})), averaged over (0,1) and (1,0)
+    s = desc @ desc.T / 0.1
+    by_hand = []
+    for i, p in ((0, 1), (1, 0)):
+        n = neg[i]
+        by_hand.append(-(s[i, p] - torch.logsumexp(torch.cat([s[i, p:p + 1], s[i][n]]), 0)))
+    torch.testing.assert_close(loss, torch.stack(by_hand).mean())
+    closer = desc.clone()
+    closer[1] = desc[0]
+    assert contrastive_loss(closer, pos, neg, 0.1) < loss
+
+
+def _toy_bevset(n_worlds: int, seed: int) -> BevSet:
+    """Worlds of 2 sessions along a line (a place every 4 m; session 1 offset 1 m), BEVs from
+    toy forests cropped around each place."""
+    rng = np.random.default_rng(seed)
+    bevs, poses, world, session = [], [], [], []
+    for w in range(n_worlds):
+        forest = _forest(100 * seed + w, n_trees=400, radius=80.0)
+        for s in range(2):
+            for k in range(10):
+                T = np.eye(4)
+                T[:3, 3] = [-36.0 + 8.0 * k + s, 0.0, 0.0]
+                yaw = float(rng.uniform(-math.pi, math.pi))
+                local = _yaw(forest - T[:3, 3].astype(np.float32), yaw)
+                T[:3, :3] = np.array([[math.cos(-yaw), -math.sin(-yaw), 0],
+                                      [math.sin(-yaw), math.cos(-yaw), 0], [0, 0, 1]])
+                bevs.append(polar_bev(torch.from_numpy(local), 16, 32, 30.0))
+                poses.append(T)
+                world.append(w)
+                session.append(2 * w + s)
+    return BevSet(torch.stack(bevs).half(), np.stack(poses), np.asarray(world),
+                  np.asarray(session))
+
+
+def _polar_cfg(tmp_path, steps: int) -> HotflocConfig:
+    cfg = HotflocConfig()
+    cfg.model.polar.rings, cfg.model.polar.sectors = 16, 32
+    cfg.model.polar.channels = [8, 16, 16]
+    cfg.model.polar.global_dim = 32
+    cfg.model.polar.harmonics = 1
+    cfg.train.polar.steps = steps
+    cfg.train.polar.worlds_per_batch = 2
+    cfg.train.polar.anchors_per_world = 6
+    cfg.train.polar.warmup_steps = 2
+    cfg.train.polar.val_every = 1000
+    cfg.train.polar.train_val_worlds = 0
+    cfg.train.seed = 5
+    cfg.train.out_dir = str(tmp_path)
+    return cfg
+
+
+def _polar_net(cfg) -> HOTFLoc:
+    cfg.model.backbone.channels = [8, 16, 8]
+    cfg.model.backbone.num_heads = [2, 2, 2]
+    cfg.model.backbone.num_blocks = [1, 1]
+    cfg.model.backbone.patch_size = 8
+    torch.manual_seed(0)
+    return HOTFLoc.from_config(cfg.model, heads=False)
+
+
+def test_polar_stage_learns_and_resumes_exactly(tmp_path):
+    train, val = _toy_bevset(3, 0), _toy_bevset(2, 1)
+    db, q = cross_session_split(val, 3.0)
+    assert len(db) == 20 and len(q) == 20
+    cfg = _polar_cfg(tmp_path / 'a', 40)
+    trainer = PolarTrainer(cfg, tmp_path / 'a', _polar_net(cfg), train, val)
+    before = trainer.validate()
+    losses = [trainer.train_step()['loss'] for _ in range(40)]
+    after = trainer.validate()
+    assert np.mean(losses[-8:]) < np.mean(losses[:8]) - 0.1
+    assert after['val_recall_at_1'] >= before['val_recall_at_1']
+    # resume: a checkpoint after 5 steps continues with the identical next step
+    cfg_b = _polar_cfg(tmp_path / 'b', 40)
+    first = PolarTrainer(cfg_b, tmp_path / 'b', _polar_net(cfg_b), train, val)
+    for _ in range(5):
+        first.train_step()
+    first.save()
+    expected = first.train_step()['loss']
+    again = PolarTrainer(cfg_b, tmp_path / 'b', _polar_net(cfg_b), train, val)
+    assert again.resume() and again.step == 5
+    assert again.train_step()['loss'] == pytest.approx(expected, rel=1e-6)
+
+
+def test_weights_from_before_the_polar_branch_load_as_pooling_models(tmp_path):
+    cfg = ModelConfig()
+    cfg.polar.enabled = False
+    cfg.backbone.channels = [8, 16, 8]
+    cfg.backbone.num_heads = [2, 2, 2]
+    cfg.backbone.num_blocks = [1, 1]
+    cfg.backbone.patch_size = 8
+    cfg.pooling.mixer_depth = 1
+    torch.manual_seed(0)
+    net = HOTFLoc.from_config(cfg, heads=False)
+    path = tmp_path / 'old.safetensors'
+    save_network(net, path)
+    # rewrite the metadata as an older release wrote it: no 'polar' section
+    from safetensors.torch import load_file, save_file
+    meta = read_metadata(path)
+    stored = __import__('json').loads(meta['model_config'])
+    del stored['polar']
+    meta['model_config'] = __import__('json').dumps(stored)
+    save_file(load_file(str(path)), str(path), metadata=meta)
+    back = load_network(path, heads=False)
+    assert back.polar is None and back.pooling is not None
+    assert back.fingerprint() == net.fingerprint() == meta['fingerprint']
