@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('data', nargs='+', help='validation worlds (simulator runs)')
     ap.add_argument('--radius', type=float, default=3.0)
     ap.add_argument('--top-k', type=int, default=20, help='candidates the re-rankers see')
-    ap.add_argument('--rerankers', default='none,sgv,msgv')
+    ap.add_argument('--rerankers', default='none,sgv,polar,msgv')
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--cache', default='cache/train')
     ap.add_argument('--no-scan-context', action='store_true')
@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     from hotfloc_core.model.network import load_network
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.rerank import make_reranker
+    from hotfloc_core.rerank.polar import PolarMaps
     from hotfloc_core.train.datasets import SubmapSet
     from hotfloc_core.train.validation import ValidationSplit
 
@@ -68,16 +69,17 @@ def main(argv: list[str] | None = None) -> int:
                  'database': len(db), 'queries': len(qs), 'radius_m': args.radius}
 
     def encode(indices, desc):
-        descs, levels = [], []
+        descs, levels, maps = [], [], []
         t0 = time.perf_counter()
         for i in tqdm(indices, desc=desc, leave=False):
             enc = net.encode([torch.from_numpy(data.points[i])])
             descs.append(enc.global_desc[0].numpy())
             levels.append(enc.cloud(0))
-        return np.stack(descs), levels, (time.perf_counter() - t0) * 1e3 / len(indices)
+            maps.append(None if enc.polar_maps is None else enc.polar_maps[0])
+        return np.stack(descs), levels, maps, (time.perf_counter() - t0) * 1e3 / len(indices)
 
-    d_db, l_db, _ = encode(db, 'encode database')
-    d_q, l_q, ms = encode(qs, 'encode queries')
+    d_db, l_db, m_db, _ = encode(db, 'encode database')
+    d_q, l_q, m_q, ms = encode(qs, 'encode queries')
     out['encode_ms'] = ms
     sim = d_q @ d_db.T
     k = min(args.top_k, len(db))
@@ -85,9 +87,15 @@ def main(argv: list[str] | None = None) -> int:
     rows = {'descriptor': recall_rows(top, dist, args.radius)}
     for name in [n for n in args.rerankers.split(',') if n]:
         rr = make_reranker(name, net, cfg)
+
+        def polar(q, rr=rr):
+            if not getattr(rr, 'needs_polar', False):
+                return {}
+            return {'polar': PolarMaps(m_q[q], torch.stack([m_db[c] for c in top[q]]))}
+
         t0 = time.perf_counter()
         ranked = np.stack([top[q][rr.rerank(l_q[q], [l_db[c] for c in top[q]],
-                                             sim[q, top[q]])[0]]
+                                             sim[q, top[q]], **polar(q))[0]]
                            for q in tqdm(range(len(qs)), desc=name, leave=False)])
         rows[f'rerank {name}'] = recall_rows(ranked, dist, args.radius)
         rows[f'rerank {name}']['ms_per_query'] = (time.perf_counter() - t0) * 1e3 / len(qs)

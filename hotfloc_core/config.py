@@ -89,6 +89,8 @@ class PolarConfig:
                                doc='CNN stage widths (2x2 max-pool between stages)')
     harmonics: int = spec(2, lo=0, hi=64, doc='azimuth Fourier magnitudes pooled per ring')
     global_dim: int = spec(256, lo=16, hi=4096)
+    align_stages: int = spec(2, lo=1, hi=16, doc='CNN stages before the feature map that map '
+                                                 'entries store for the polar re-ranker')
 
 
 @dataclass
@@ -387,7 +389,7 @@ class TrainConfig:
 class HotflocConfig:
     """Root of the config tree (config/default.yaml)."""
 
-    reranker: str = spec('msgv', choices=('msgv', 'sgv', 'none'))
+    reranker: str = spec('msgv', choices=('msgv', 'sgv', 'polar', 'none'))
     preprocess: PreprocessConfig = section(PreprocessConfig)
     model: ModelConfig = section(ModelConfig)
     sgv: SGVConfig = section(SGVConfig)

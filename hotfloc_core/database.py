@@ -45,6 +45,8 @@ class MapDatabase:
         self._arrays = arrays
         self.level_dims: list[int] = [int(d) for d in manifest['level_dims']]
         self.descriptor_dim = int(manifest['descriptor_dim'])
+        shape = manifest.get('polar_map_shape')
+        self.polar_map_shape: tuple[int, ...] | None = tuple(shape) if shape else None
         self.index_kind = 'flat'
         self._index = self._build_index(index, ivf_threshold, nprobe)
 
@@ -162,6 +164,14 @@ class MapDatabase:
             out.append(LevelFeatures(xyz, feats, parent, batch).to(device))
         return out
 
+    def polar_maps(self, indices: Any) -> np.ndarray | None:
+        """(k, C, R, S) float32 polar feature maps of entries ``indices``; None when the map was
+        built by a network without the polar branch."""
+        if self.polar_map_shape is None:
+            return None
+        idx = [self._check_index(i) for i in np.asarray(indices, dtype=np.int64).reshape(-1)]
+        return np.asarray(self._arrays['polar_map'][idx], dtype=np.float32)
+
     def search(self, desc: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-k entries by inner product with (D,) or (Q, D) descriptors.
 
@@ -231,7 +241,8 @@ def read_manifest(path: Path) -> dict[str, Any]:
 def _open_arrays(path: Path, manifest: dict[str, Any]) -> dict[str, np.ndarray]:
     try:
         m = int(manifest['entries'])
-        specs = all_array_specs(manifest['descriptor_dim'], manifest['level_dims'])
+        specs = all_array_specs(manifest['descriptor_dim'], manifest['level_dims'],
+                                manifest.get('polar_map_shape'))
         metas = manifest['arrays']
         level_points = [int(k) for k in manifest['level_points']]
     except (KeyError, TypeError, ValueError) as exc:

@@ -39,9 +39,14 @@ def level_array_specs(s: int, dim: int) -> dict[str, tuple[str, tuple[int, ...]]
     }
 
 
-def all_array_specs(descriptor_dim: int, level_dims: list[int]
+def all_array_specs(descriptor_dim: int, level_dims: list[int],
+                    polar_map_shape: list[int] | tuple[int, ...] | None = None
                     ) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Every array of a map; ``polar_map`` (float16 (C, R, S) per entry: the polar branch's
+    feature map for the yaw-aligned re-ranker) only for networks with the polar branch."""
     specs = {'global_desc': ('<f4', (int(descriptor_dim),)), **BASE_ARRAYS}
+    if polar_map_shape:
+        specs['polar_map'] = ('<f2', tuple(int(d) for d in polar_map_shape))
     for s, d in enumerate(level_dims):
         specs.update(level_array_specs(s, int(d)))
     return specs

@@ -81,6 +81,7 @@ class MapDatabaseWriter:
         self.level_dims = [int(d) for d in level_dims]
         self.sources = [str(source)]
         self.descriptor_dim: int | None = None
+        self.polar_map_shape: tuple[int, ...] | None = None
         self._streams: dict[str, ArrayStream] = {}
         self._level_counts = [0] * len(self.level_dims)
         self._done = False
@@ -118,15 +119,18 @@ class MapDatabaseWriter:
     def _stream(self, name: str) -> ArrayStream:
         if name not in self._streams:
             assert self.descriptor_dim is not None
-            dtype, row = all_array_specs(self.descriptor_dim, self.level_dims)[name]
+            dtype, row = self._specs()[name]
             self._streams[name] = ArrayStream(self.tmp / f'{name}.npy', dtype, row)
             if name.endswith('_offsets'):
                 self._streams[name].write(np.zeros(1, dtype=np.int64))
         return self._streams[name]
 
+    def _specs(self) -> dict:
+        return all_array_specs(self.descriptor_dim, self.level_dims, self.polar_map_shape)
+
     def _open_streams(self) -> None:
         assert self.descriptor_dim is not None
-        for name in all_array_specs(self.descriptor_dim, self.level_dims):
+        for name in self._specs():
             self._stream(name)
 
     def _copy_existing(self) -> None:
@@ -137,6 +141,7 @@ class MapDatabaseWriter:
                 raise MapDatabaseError(f'{self.path}: level dims {old.level_dims} differ from '
                                        f'the network ({self.level_dims}); cannot append')
             self.descriptor_dim = old.descriptor_dim
+            self.polar_map_shape = old.polar_map_shape
             self.sources = list(old.manifest.get('source', [])) + self.sources
             self._open_streams()
             for name, stream in self._streams.items():
@@ -148,21 +153,33 @@ class MapDatabaseWriter:
             self._level_counts = [int(old.array(f'level{s}_offsets')[-1])
                                   for s in range(len(self.level_dims))]
 
-    def add(self, levels: list, global_desc: Any, T_map_body: np.ndarray, stamp_ns: int) -> int:
+    def add(self, levels: list, global_desc: Any, T_map_body: np.ndarray, stamp_ns: int,
+            polar_map: Any = None) -> int:
         """Append one cloud; returns its entry index.
 
         levels: LevelFeatures of this cloud alone, fine -> coarse (parents local to the cloud).
         global_desc: (D,) float32 unit-norm descriptor. T_map_body: (4, 4) float64.
+        polar_map: (C, R, S) polar feature map (networks with the polar branch), else None;
+        every entry of a map has one or none.
         """
         if self._done:
             raise MapDatabaseError('writer already committed or aborted')
         desc = _np(global_desc).astype(np.float32).reshape(-1)
         T = np.asarray(T_map_body, dtype=np.float64)
         arrays = self._validate(levels, desc, T)
+        pmap = None if polar_map is None else _np(polar_map).astype(np.float32)
         if self.descriptor_dim is None:
             self.descriptor_dim = int(desc.shape[0])
+            self.polar_map_shape = None if pmap is None else tuple(pmap.shape)
             self._open_streams()
+        if (pmap is None) != (self.polar_map_shape is None) or (
+                pmap is not None and (tuple(pmap.shape) != self.polar_map_shape
+                                      or not np.isfinite(pmap).all())):
+            raise MapDatabaseError(f'polar map {None if pmap is None else pmap.shape} does not '
+                                   f'match the map ({self.polar_map_shape}) or is not finite')
         try:
+            if pmap is not None:
+                self._stream('polar_map').write(pmap.astype(np.float16)[None])
             self._stream('global_desc').write(desc[None])
             self._stream('poses').write(T[None])
             self._stream('stamps').write(np.array([int(stamp_ns)], dtype=np.int64))
@@ -243,6 +260,8 @@ class MapDatabaseWriter:
             'descriptor_dim': self.descriptor_dim, 'level_dims': self.level_dims,
             'level_points': self._level_counts, 'arrays': arrays,
         }
+        if self.polar_map_shape is not None:
+            manifest['polar_map_shape'] = list(self.polar_map_shape)
         manifest['manifest_sha256'] = manifest_digest(manifest)
         return manifest
 

@@ -36,6 +36,7 @@ class EncodedQuery:
     global_desc: (D,) float32 unit-norm global descriptor (numpy, CPU).
     timings_ms: {'preprocess': ms, 'encode': ms}.
     points: (M, 3) float32 preprocessed body-frame points when asked for (``keep_points``).
+    polar_map: (C, R, S) float32 polar feature map (networks with the polar branch), else None.
     """
 
     stamp_ns: int
@@ -44,6 +45,7 @@ class EncodedQuery:
     num_points: int
     timings_ms: dict[str, float]
     points: np.ndarray | None = None
+    polar_map: torch.Tensor | None = None
 
 
 def covariance_to_map(cov_cand: np.ndarray, T_map_cand: np.ndarray) -> np.ndarray:
@@ -128,7 +130,7 @@ class Localiser:
         from hotfloc_core.database import MapDatabase
         from hotfloc_core.model.network import load_network
         from hotfloc_core.preprocess import Preprocessor
-        from hotfloc_core.rerank import make_reranker
+        from hotfloc_core.rerank import RERANKER_NAMES, make_reranker
 
         dev = device or cfg.runtime.device
         if str(dev) == 'cpu':
@@ -137,7 +139,9 @@ class Localiser:
         network.eval()
         database = MapDatabase.from_config(map_path, cfg.retrieval,
                                            expected_fingerprint=network.fingerprint())
-        names = rerankers or ('none', 'sgv', 'msgv')
+        names = rerankers or RERANKER_NAMES
+        if network.polar is None:   # 'polar' only where asked for alone (then a clear error)
+            names = tuple(n for n in names if n != 'polar') or names
         built = {n: make_reranker(n, network, cfg) for n in dict.fromkeys((*names, cfg.reranker))}
         a = cfg.accept
         return cls(network, database, built, Preprocessor.from_config(cfg.preprocess),
@@ -175,10 +179,11 @@ class Localiser:
             enc = self.network.encode([cloud])
             levels = enc.cloud(0)
             desc = enc.global_desc[0].detach().float().cpu().numpy()
+            polar_map = None if enc.polar_maps is None else enc.polar_maps[0].float().cpu()
         t_enc = _ms(t1)
         return EncodedQuery(int(submap.stamp_ns), levels, desc, int(len(points)),
                             {'preprocess': t_pre, 'encode': t_enc},
-                            points if keep_points else None)
+                            points if keep_points else None, polar_map)
 
     def localise(self, submap: Submap, reranker: str | None = None) -> LocalisationResult:
         """Run the whole pipeline on one submap (body frame). Never publishes an ungated pose."""
@@ -213,7 +218,7 @@ class Localiser:
             timings['retrieve'] = _ms(t)
 
             t = time.perf_counter()
-            order, rr_scores = self._rerank(name, query.levels, cand_levels, scores)
+            order, rr_scores = self._rerank(name, query, cand_levels, scores, indices, db)
             timings['rerank'] = _ms(t)
 
             candidates = [
@@ -231,12 +236,21 @@ class Localiser:
         result.timings_ms = timings
         return result
 
-    def _rerank(self, name: str, q_levels, cand_levels, scores: np.ndarray):
+    def _rerank(self, name: str, query: EncodedQuery, cand_levels, scores: np.ndarray,
+                indices: np.ndarray, db):
         """-> (order (k,) int64 positions into the retrieval list, best first; scores (k,)
         float64 per retrieval position, or None for 'none')."""
         if len(cand_levels) == 0:
             return np.zeros(0, np.int64), None
-        order, rr_scores = self.rerankers[name].rerank(q_levels, cand_levels, scores)
+        reranker = self.rerankers[name]
+        extra = {}
+        if getattr(reranker, 'needs_polar', False):
+            from hotfloc_core.rerank.polar import PolarMaps
+
+            maps = db.polar_maps(indices) if hasattr(db, 'polar_maps') else None
+            extra['polar'] = None if maps is None or query.polar_map is None else \
+                PolarMaps(query.polar_map, torch.from_numpy(maps))
+        order, rr_scores = reranker.rerank(query.levels, cand_levels, scores, **extra)
         order = np.asarray(order, dtype=np.int64).reshape(-1)
         if name == 'none':
             return order, None

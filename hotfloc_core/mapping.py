@@ -114,6 +114,7 @@ def _encode_and_add(writer: MapDatabaseWriter, encoder: Callable,
         raise MapDatabaseError(f'encoder returned {enc.batch_size} descriptors for '
                                f'{len(batch)} clouds')
     desc = enc.global_desc.detach().cpu()
+    maps = None if enc.polar_maps is None else enc.polar_maps.detach().cpu()
     for b, (_, T, stamp) in enumerate(batch):
         levels = [lv.to('cpu') for lv in enc.cloud(b)]
-        writer.add(levels, desc[b], T, stamp)
+        writer.add(levels, desc[b], T, stamp, None if maps is None else maps[b])

@@ -58,10 +58,14 @@ class Encoding:
 
     levels: S LevelFeatures ordered fine -> coarse (levels[0] finest, levels[-1] coarsest).
     global_desc: (B, D) float32, L2-normalised global descriptors (D = 256 by default).
+    polar_maps: (B, C_a, R_a, S_a) float32 polar-branch feature maps (rings x sectors around
+        the sensor, sector 0 at azimuth -pi) for the yaw-aligned ``polar`` re-ranker; None for
+        a model without the polar branch.
     """
 
     levels: list[LevelFeatures]
     global_desc: torch.Tensor
+    polar_maps: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:

@@ -202,3 +202,60 @@ def test_weights_from_before_the_polar_branch_load_as_pooling_models(tmp_path):
     back = load_network(path, heads=False)
     assert back.polar is None and back.pooling is not None
     assert back.fingerprint() == net.fingerprint() == meta['fingerprint']
+
+
+def test_map_stores_polar_maps_and_append_keeps_them(tmp_path):
+    from map_fakes import FINGERPRINT, LEVEL_DIMS, fake_encode, random_cloud
+
+    from hotfloc_core.database import MapDatabase
+    from hotfloc_core.database_writer import MapDatabaseWriter
+    from hotfloc_core.errors import MapDatabaseError
+
+    rng = np.random.default_rng(0)
+    maps = rng.random((5, 4, 8, 16)).astype(np.float32)
+    path = tmp_path / 'map'
+
+    def add(writer, k):
+        enc = fake_encode([torch.from_numpy(random_cloud(rng))])
+        writer.add(enc.cloud(0), enc.global_desc[0], np.eye(4), k, maps[k])
+
+    with MapDatabaseWriter(path, FINGERPRINT, LEVEL_DIMS, 'test') as w:
+        for k in range(3):
+            add(w, k)
+    with MapDatabaseWriter(path, FINGERPRINT, LEVEL_DIMS, 'more', append=True) as w:
+        for k in range(3, 5):
+            add(w, k)
+        enc = fake_encode([torch.from_numpy(random_cloud(rng))])
+        with pytest.raises(MapDatabaseError, match='polar map'):
+            w.add(enc.cloud(0), enc.global_desc[0], np.eye(4), 9, None)
+    with MapDatabase.open(path, verify=True) as db:
+        assert db.polar_map_shape == (4, 8, 16) and len(db) == 5
+        np.testing.assert_allclose(db.polar_maps([4, 0]), maps[[4, 0]], atol=1e-3)
+    # a map without polar maps says so instead of inventing them
+    with MapDatabaseWriter(tmp_path / 'plain', FINGERPRINT, LEVEL_DIMS, 'test') as w:
+        enc = fake_encode([torch.from_numpy(random_cloud(rng))])
+        w.add(enc.cloud(0), enc.global_desc[0], np.eye(4), 0)
+    with MapDatabase.open(tmp_path / 'plain') as db:
+        assert db.polar_maps([0]) is None
+
+
+def test_polar_reranker_puts_the_turned_place_first():
+    from hotfloc_core.errors import ModelError
+    from hotfloc_core.rerank import make_reranker
+    from hotfloc_core.rerank.polar import PolarMaps
+
+    torch.manual_seed(0)
+    net = PolarDescriptor(32, 64, 30.0, (8, 16, 32), 1, 32, align_stages=2).eval()
+    places = [polar_bev(torch.from_numpy(_forest(s)), 32, 64, 30.0) for s in range(5)]
+    with torch.no_grad():
+        maps, _ = net.maps_and_descriptors(torch.stack(places))
+    query = torch.roll(maps[3], 11, -1)            # place 3 seen with another heading
+    shell = type('Net', (), {'polar': net})()
+    rr = make_reranker('polar', shell, HotflocConfig())
+    order, scores = rr.rerank([], [[]] * 5, np.linspace(1, 0.5, 5), polar=PolarMaps(query, maps))
+    assert order[0] == 3 and scores[3] == pytest.approx(1.0, abs=1e-5)
+    assert np.all(scores[[0, 1, 2, 4]] < scores[3] - 0.05)
+    with pytest.raises(ModelError, match='polar'):
+        rr.rerank([], [[]] * 5, np.ones(5))
+    with pytest.raises(ModelError, match='polar branch'):
+        make_reranker('polar', type('Net', (), {'polar': None})(), HotflocConfig())

@@ -94,10 +94,10 @@ def write_json(payload: dict, path: str | Path) -> Path:
 
 
 def method_rows(payload: dict) -> list[tuple[str, dict]]:
-    """(label, metrics) rows: re-rankers in none/sgv/msgv order, then peers."""
+    """(label, metrics) rows: re-rankers in none/sgv/polar/msgv order, then peers."""
     res = payload['results']
-    rows = [(m, res[m]) for m in ('none', 'sgv', 'msgv') if m in res]
-    rows += [(m, v) for m, v in res.items() if m not in ('none', 'sgv', 'msgv', 'peers')]
+    rows = [(m, res[m]) for m in ('none', 'sgv', 'polar', 'msgv') if m in res]
+    rows += [(m, v) for m, v in res.items() if m not in ('none', 'sgv', 'polar', 'msgv', 'peers')]
     rows += [(f'peer: {m}', v) for m, v in res.get('peers', {}).items()]
     return rows
 

@@ -22,7 +22,7 @@ from hotfloc_core.types import Submap
 
 log = logging.getLogger(__name__)
 
-RERANKERS = ('none', 'sgv', 'msgv')
+RERANKERS = ('none', 'sgv', 'polar', 'msgv')   # 'all'; polar where the network has it
 
 
 @dataclass

@@ -83,8 +83,9 @@ class HOTFLoc(nn.Module):
         device = self.device
         clouds = [torch.as_tensor(c, dtype=torch.float32).to(device) for c in clouds]
         out = self.backbone(clouds)
+        polar_maps = None
         if self.polar is not None:
-            global_desc = self.polar(clouds)
+            polar_maps, global_desc = self.polar.maps_and_descriptors(self.polar.bev(clouds))
         else:
             batches = [lv.batch for lv in out.levels]
             global_desc = self.pooling(out.feats, batches, out.octree.batch_size)
@@ -92,7 +93,7 @@ class HOTFLoc(nn.Module):
         for s, (lv, f) in enumerate(zip(out.levels, out.feats)):
             parent = lv.parent if s + 1 < len(out.levels) else torch.full_like(lv.parent, -1)
             levels.append(LevelFeatures(lv.centroid_m, f, parent, lv.batch))
-        return Encoding(levels, global_desc)
+        return Encoding(levels, global_desc, polar_maps)
 
     def encode(self, clouds: list[Tensor | np.ndarray]) -> Encoding:
         """Batched inference (eval mode, no autograd) -> Encoding (B = len(clouds))."""

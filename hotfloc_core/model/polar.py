@@ -11,7 +11,9 @@ invariant to yaw by construction rather than by augmentation.
 
 ``PolarDescriptor.forward(clouds) -> (B, D)`` unit-norm descriptors; ``bev(clouds)`` and
 ``forward_bev(bev)`` split the fixed binning from the learned part (training caches the
-binning).
+binning). ``maps_and_descriptors(bev)`` also returns the CNN's feature map after
+``align_stages`` stages, (B, C_a, R_a, S_a): map databases store it per entry, and the ``polar``
+re-ranker compares it yaw-aligned (``aligned_similarity``).
 """
 
 from __future__ import annotations
@@ -93,8 +95,8 @@ class PolarDescriptor(nn.Module):
     """
 
     def __init__(self, rings: int = 32, sectors: int = 64, max_radius_m: float = 30.0,
-                 channels: tuple[int, ...] = (32, 64, 128), harmonics: int = 2,
-                 global_dim: int = 256) -> None:
+                 channels: tuple[int, ...] = (16, 32, 64, 128), harmonics: int = 2,
+                 global_dim: int = 256, align_stages: int = 2) -> None:
         super().__init__()
         down = 2 ** (len(channels) - 1)
         if rings % down or sectors % down:
@@ -103,7 +105,13 @@ class PolarDescriptor(nn.Module):
         if harmonics >= sectors // down // 2:
             raise ConfigError(f'model.polar.harmonics: {harmonics} >= half the pooled sectors '
                               f'({sectors // down // 2})')
+        if not 1 <= align_stages <= len(channels):
+            raise ConfigError(f'model.polar.align_stages: {align_stages} not in '
+                              f'[1, {len(channels)}]')
         self.rings, self.sectors, self.max_radius_m = rings, sectors, float(max_radius_m)
+        self.align_stages = align_stages
+        self.align_shape = (channels[align_stages - 1], rings // 2 ** (align_stages - 1),
+                            sectors // 2 ** (align_stages - 1))
         self.harmonics = harmonics
         layers: list[nn.Module] = []
         c_prev = BEV_CHANNELS
@@ -120,7 +128,7 @@ class PolarDescriptor(nn.Module):
     @classmethod
     def from_config(cls, cfg) -> PolarDescriptor:
         return cls(cfg.rings, cfg.sectors, cfg.max_radius_m, tuple(cfg.channels),
-                   cfg.harmonics, cfg.global_dim)
+                   cfg.harmonics, cfg.global_dim, cfg.align_stages)
 
     def bev(self, clouds: list[Tensor]) -> Tensor:
         """Clouds ((N_i, 3) float32 metres, body frame) -> (B, BEV_CHANNELS, rings, sectors)."""
@@ -128,9 +136,8 @@ class PolarDescriptor(nn.Module):
         return torch.stack([polar_bev(c.detach().float().cpu(), self.rings, self.sectors,
                                       self.max_radius_m) for c in clouds]).to(device)
 
-    def pooled(self, bev: Tensor) -> Tensor:
-        """(B, C, R, S) BEV -> (B, C' * R' * (2 + harmonics)) sector-invariant features."""
-        fmap = self.cnn(bev)                                        # (B, C', R', S')
+    def pooled(self, fmap: Tensor) -> Tensor:
+        """(B, C', R', S') last CNN map -> (B, C' * R' * (2 + harmonics)) invariant features."""
         parts = [fmap.mean(-1), fmap.amax(-1)]                      # (B, C', R') each
         if self.harmonics:
             spec = torch.fft.rfft(fmap, dim=-1)[..., 1:1 + self.harmonics].abs()
@@ -139,7 +146,14 @@ class PolarDescriptor(nn.Module):
 
     def forward_bev(self, bev: Tensor) -> Tensor:
         """(B, C, R, S) BEV -> (B, global_dim) float32 unit-norm descriptors."""
-        return F.normalize(self.head(self.pooled(bev)), dim=1)
+        return self.maps_and_descriptors(bev)[1]
+
+    def maps_and_descriptors(self, bev: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, C, R, S) BEV -> (alignment maps (B, *align_shape), descriptors (B, D))."""
+        cut = 3 * self.align_stages - 1     # stage s = [pool] + 2 convs; no pool before stage 1
+        maps = self.cnn[:cut](bev)
+        desc = F.normalize(self.head(self.pooled(self.cnn[cut:](maps))), dim=1)
+        return maps, desc
 
     def forward(self, clouds: list[Tensor]) -> Tensor:
         return self.forward_bev(self.bev(clouds))

@@ -1,10 +1,11 @@
 """The re-ranker interface and its factory (`make_reranker`), plus `none` and `msgv` re-rankers.
 
 A re-ranker takes the query's levels, the k retrieved candidates' levels and their retrieval
-scores, and returns ``(order, scores)``: ``order`` (k,) int64 indices into the candidate list,
-best first; ``scores`` (k,) float64 where ``scores[i]`` belongs to candidate ``i`` (input order),
-so ``scores[order]`` is non-increasing. Ties keep the higher retrieval score first, then the
-input order.
+scores (and, when its ``needs_polar`` attribute is true, ``polar=PolarMaps``: the query's and
+candidates' polar feature maps), and returns ``(order, scores)``: ``order`` (k,) int64 indices
+into the candidate list, best first; ``scores`` (k,) float64 where ``scores[i]`` belongs to
+candidate ``i`` (input order), so ``scores[order]`` is non-increasing. Ties keep the higher
+retrieval score first, then the input order.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from hotfloc_core.types import LevelFeatures
 
 log = logging.getLogger(__name__)
 
-RERANKER_NAMES = ('msgv', 'sgv', 'none')
+RERANKER_NAMES = ('msgv', 'sgv', 'polar', 'none')
 
 
 class Reranker(Protocol):
@@ -102,11 +103,19 @@ def _module_device(module: torch.nn.Module, levels: list[LevelFeatures]) -> torc
 
 
 def make_reranker(name: str, network: Any, cfg: HotflocConfig) -> Reranker:
-    """Build the re-ranker ``name`` ('msgv' | 'sgv' | 'none'); network needs ``.msgv`` for msgv."""
+    """Build the re-ranker ``name`` ('msgv' | 'sgv' | 'polar' | 'none'); network needs ``.msgv``
+    for msgv and the polar branch for polar."""
     from hotfloc_core.rerank.sgv import SGVReranker
 
     if name == 'none':
         return NoReranker()
+    if name == 'polar':
+        from hotfloc_core.rerank.polar import PolarReranker
+
+        if getattr(network, 'polar', None) is None:
+            raise ModelError("reranker 'polar' needs a network with the polar branch "
+                             '(model.polar.enabled)')
+        return PolarReranker()
     if name == 'sgv':
         return SGVReranker.from_config(cfg.sgv, device=cfg.runtime.device)
     if name == 'msgv':

@@ -9,7 +9,7 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-RERANKER_CHOICES = ('msgv', 'sgv', 'none', 'all')
+RERANKER_CHOICES = ('msgv', 'sgv', 'polar', 'none', 'all')
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -122,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         localiser = Localiser.from_config(cfg, args.map, args.weights, device=args.device,
                                           rerankers=tuple(rerankers))
+        rerankers = [r for r in rerankers if r in localiser.rerankers]   # 'all': what it has
         map_clouds = None
         if peers:
             sources = [args.map_source] if args.map_source else \
