@@ -111,6 +111,9 @@ class MSGVConfig:
     use_spectral_score: bool = spec(True)
     output_mlp_ratio: float = spec(0.5, lo=0.05, hi=4.0)
     candidate_chunk: int = spec(4, lo=1, hi=1000, unit='candidates')
+    polar_fusion: bool = spec(True, doc='the fitness also weighs the yaw-aligned polar map '
+                                        'similarity and the retrieval score (learned fusion; '
+                                        'needs model.polar)')
 
     def validate(self, path: str) -> None:
         if len(self.sigma_d_m) != len(self.num_correspondences):
@@ -342,6 +345,9 @@ class TrainPolarConfig:
     val_every: int = spec(250, lo=1, hi=1_000_000, unit='steps')
     train_val_worlds: int = spec(4, lo=0, hi=10_000, unit='worlds',
                                  doc='training worlds also scored at validation (memorisation)')
+    fusion_data: list[str] = spec([], doc="worlds (not in data) on which MSGV's polar fusion "
+                                          'is fitted after the last step; empty = not fitted')
+    fusion_top_k: int = spec(20, lo=2, hi=1000, unit='candidates')
 
 
 @dataclass

@@ -259,3 +259,29 @@ def test_polar_reranker_puts_the_turned_place_first():
         rr.rerank([], [[]] * 5, np.ones(5))
     with pytest.raises(ModelError, match='polar branch'):
         make_reranker('polar', type('Net', (), {'polar': None})(), HotflocConfig())
+
+
+def test_fusion_fit_learns_which_score_to_trust():
+    """Lists where only the polar similarity marks the true candidate: the fitted fusion
+    ranks by it (the initial one does already) and never below the best single score."""
+    from hotfloc_core.model.msgv import PolarFusion
+    from hotfloc_core.train.fusion import FusionLists, fit_fusion, recall_at_1
+
+    rng = np.random.default_rng(0)
+    q, k = 200, 10
+    labels = np.zeros((q, k), bool)
+    labels[np.arange(q), rng.integers(0, k, q)] = True
+    polar = rng.uniform(0.5, 0.8, (q, k)) + 0.15 * labels      # informative
+    msgv = rng.normal(0, 3, (q, k))                             # noise
+    retrieval = rng.uniform(0.6, 0.9, (q, k)) + 0.02 * labels  # weakly informative
+    feats = torch.from_numpy(np.stack([msgv, polar, retrieval], -1)).float()
+    lists = FusionLists(feats, torch.from_numpy(labels))
+    fusion = PolarFusion()
+    out = fit_fusion(fusion, lists)
+    assert out['recall_at_1_fused'] >= out['recall_at_1_polar_alone'] - 0.01
+    assert out['recall_at_1_polar_alone'] > out['recall_at_1_msgv_alone'] + 0.3
+    w = fusion.linear.weight.detach()[0]
+    assert abs(float(w[0])) < 0.2 * float(w[1])                # noise weighted down
+    with torch.no_grad():
+        assert recall_at_1(fusion.linear(feats)[..., 0], lists.labels) == \
+            pytest.approx(out['recall_at_1_fused'])

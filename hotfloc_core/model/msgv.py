@@ -102,6 +102,30 @@ class MeanSpectralScoreHead(nn.Module):
         return torch.logit(score.clamp(1e-6, 1.0 - 1e-6))
 
 
+class PolarFusion(nn.Module):
+    """Fused re-rank logit of (MSGV logit, yaw-aligned polar similarity, retrieval score).
+
+    One linear layer, initialised to rank by the polar similarity alone (10 * sim - 5); the
+    polar stage of `hotfloc train` fits it on training-world retrieval lists
+    (train/fusion.py), so MSGV keeps its geometric evidence where it adds to the polar one.
+    """
+
+    INPUTS = ('msgv_logit', 'polar_similarity', 'retrieval_score')
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.linear = nn.Linear(len(self.INPUTS), 1)
+        with torch.no_grad():
+            self.linear.weight.copy_(torch.tensor([[0.0, 10.0, 0.0]]))
+            self.linear.bias.fill_(-5.0)
+
+    def forward(self, msgv_logit: torch.Tensor, polar_sim: torch.Tensor,
+                retrieval: torch.Tensor) -> torch.Tensor:
+        """(k,) each -> (k,) fused logits."""
+        x = torch.stack([msgv_logit.float(), polar_sim.float(), retrieval.float()], 1)
+        return self.linear(x)[:, 0]
+
+
 class MSGV(nn.Module):
     """Multi-scale geometric verification: fitness (k,) of k candidates against one query."""
 
@@ -109,7 +133,8 @@ class MSGV(nn.Module):
                  sigma_d_m: list[float], feat_dim: int = 32, power_iterations: int = 5,
                  max_points_per_level: int = 512, soft_matching: bool = True,
                  use_spectral_score: bool = True, output_mlp_ratio: float = 0.5,
-                 candidate_chunk: int = 4, feat_mlp_ratio: float = 1.0):
+                 candidate_chunk: int = 4, feat_mlp_ratio: float = 1.0,
+                 polar_fusion: bool = False):
         super().__init__()
         if len(sigma_d_m) != len(num_correspondences):
             raise ModelError(f'MSGV: {len(sigma_d_m)} sigma_d_m for '
@@ -131,13 +156,16 @@ class MSGV(nn.Module):
         hidden = max(1, int(round(in_dim * output_mlp_ratio)))
         self.head: nn.Module = FitnessMLP(in_dim, hidden,
                                           self.num_levels if use_spectral_score else 0)
+        self.fusion = PolarFusion() if polar_fusion else None
 
     @classmethod
-    def from_config(cls, cfg: MSGVConfig, level_dims: list[int]) -> MSGV:
+    def from_config(cls, cfg: MSGVConfig, level_dims: list[int], polar: bool = False) -> MSGV:
+        """``polar``: the network has the polar branch (``cfg.polar_fusion`` then applies)."""
+        polar_fusion = bool(cfg.polar_fusion and polar)
         return cls(level_dims, cfg.num_correspondences, cfg.sigma_d_m, cfg.feat_dim,
                    cfg.power_iterations, cfg.max_points_per_level, cfg.soft_matching,
                    cfg.use_spectral_score, cfg.output_mlp_ratio, cfg.candidate_chunk,
-                   cfg.feat_mlp_ratio)
+                   cfg.feat_mlp_ratio, polar_fusion)
 
     @classmethod
     def fixed_identity(cls, num_correspondences: list[int], sigma_d_m: list[float],

@@ -70,7 +70,7 @@ class HOTFLoc(nn.Module):
             from hotfloc_core.model.msgv import MSGV
             from hotfloc_core.model.registration import RegistrationHead
 
-            msgv = MSGV.from_config(model_cfg.msgv, level_dims)
+            msgv = MSGV.from_config(model_cfg.msgv, level_dims, polar=polar is not None)
             registration = RegistrationHead.from_config(model_cfg.registration, level_dims)
         return cls(backbone, pooling, msgv, registration, model_cfg, polar)
 
@@ -111,8 +111,9 @@ class HOTFLoc(nn.Module):
         cfg = dataclasses.asdict(self.model_cfg)
         for key in REGISTRATION_INFERENCE_KEYS:
             cfg['registration'].pop(key, None)
-        if not cfg['polar']['enabled']:     # no tensor depends on it: pooling models keep
+        if not cfg['polar']['enabled']:     # no tensor depends on them: pooling models keep
             cfg.pop('polar')                # the fingerprint they had before the branch
+            cfg['msgv'].pop('polar_fusion', None)
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for name, t in sorted(self.state_dict().items()):
             h.update(name.encode())

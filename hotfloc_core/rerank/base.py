@@ -76,16 +76,21 @@ class NoReranker:
 
 
 class MSGVReranker:
-    """Re-ranks by the MSGV fitness beta in [0, 1] (no gradients, on the module's device)."""
+    """Re-ranks by the MSGV fitness beta in [0, 1] (no gradients, on the module's device).
+
+    With the polar fusion (``model.msgv.polar_fusion``, networks with the polar branch) beta is
+    the sigmoid of the learned fusion of MSGV's logit, the yaw-aligned polar similarity and the
+    retrieval score (``model.msgv.PolarFusion``)."""
 
     name = 'msgv'
 
     def __init__(self, msgv: torch.nn.Module):
         self.msgv = msgv
+        self.needs_polar = getattr(msgv, 'fusion', None) is not None
 
     def rerank(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]],
-               retrieval_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+               retrieval_scores: np.ndarray, polar=None) -> tuple[np.ndarray, np.ndarray]:
         retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
         if len(retrieval) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
@@ -93,8 +98,15 @@ class MSGVReranker:
         query = [lv.to(device) for lv in query_levels]
         cands = [[lv.to(device) for lv in c] for c in candidate_levels_list]
         with torch.no_grad():
-            scores = finite_scores(self.msgv(query, cands).double().cpu().numpy(), self.name)
-        return order_by_score(scores, retrieval), scores
+            logits = self.msgv.logits(query, cands)
+            if self.needs_polar:
+                from hotfloc_core.rerank.polar import polar_scores
+
+                sim = torch.from_numpy(polar_scores(polar, self.name)).to(logits.device)
+                logits = self.msgv.fusion(logits, sim, torch.from_numpy(retrieval).to(sim))
+            logits = finite_scores(logits.double().cpu().numpy(), self.name)
+        # Order by the logits: a saturated sigmoid would tie confident candidates.
+        return order_by_score(logits, retrieval), 0.5 * (1.0 + np.tanh(0.5 * logits))
 
 
 def _module_device(module: torch.nn.Module, levels: list[LevelFeatures]) -> torch.device:

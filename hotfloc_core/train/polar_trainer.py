@@ -11,6 +11,8 @@ Resumable: ``OUT/polar_checkpoint.safetensors`` (polar weights, Adam, RNGs, step
 every ``train.checkpoint_every_s``; ``OUT/polar_log.csv`` (every step, with samples/s) and
 ``OUT/polar_val_log.csv`` (R@1 / R@5 on the validation worlds and on training worlds);
 ``OUT/polar_final.safetensors`` and ``OUT/polar_best.safetensors`` (inference format).
+After the last step MSGV's polar fusion is fitted on ``train.polar.fusion_data`` (worlds the
+descriptor did not train on; train/fusion.py) before the final export.
 """
 
 from __future__ import annotations
@@ -64,8 +66,8 @@ def recall(desc_db: torch.Tensor, desc_q: torch.Tensor, dist: np.ndarray, radius
 class PolarTrainer:
     """Owns ``net`` (a HOTFLoc with a polar branch), its BEV data, Adam over ``net.polar``."""
 
-    def __init__(self, cfg, out_dir: str | Path, net, train: BevSet, val: BevSet | None
-                 ) -> None:
+    def __init__(self, cfg, out_dir: str | Path, net, train: BevSet, val: BevSet | None,
+                 fusion_data=None) -> None:
         if getattr(net, 'polar', None) is None:
             raise ConfigError('train.polar.steps > 0 needs model.polar.enabled: true')
         self.cfg, self.pc, self.tc = cfg, cfg.train.polar, cfg.train
@@ -73,6 +75,8 @@ class PolarTrainer:
         self.out.mkdir(parents=True, exist_ok=True)
         self.net, self.polar = net, net.polar
         self.train, self.val = train, val
+        self.fusion_data = fusion_data      # SubmapSet or None
+        self.fusion_result: dict | None = None
         self.rng = np.random.default_rng(self.tc.seed)
         self.step = 0
         self.elapsed_s = 0.0
@@ -196,7 +200,20 @@ class PolarTrainer:
                 break
         bar.close()
         if self.step >= self.pc.steps:
+            self.fit_fusion()
             self.export(self.out / 'polar_final.safetensors')
+
+    def fit_fusion(self) -> None:
+        """Fit MSGV's polar fusion on ``fusion_data`` (no-op without data or fusion)."""
+        fusion = getattr(getattr(self.net, 'msgv', None), 'fusion', None)
+        if self.fusion_data is None or fusion is None:
+            return
+        from hotfloc_core.train.fusion import fit_fusion, fusion_lists
+
+        lists = fusion_lists(self.net, self.fusion_data, self.pc.fusion_top_k,
+                             self.tc.val_radius_m)
+        self.fusion_result = fit_fusion(fusion, lists)
+        tqdm.write(f'polar fusion fitted: {self.fusion_result}')
 
     def _end_of_block(self) -> None:
         row = self.validate()
@@ -238,7 +255,8 @@ class PolarTrainer:
         save_network(self.net, path, {
             'stage': 'polar', 'global_step': str(self.step), 'train_seed': str(self.tc.seed),
             'val_metrics': json.dumps(metrics or self.validate()),
-            'polar_train': json.dumps(to_dict(self.pc))})
+            'polar_train': json.dumps(to_dict(self.pc)),
+            'polar_fusion': json.dumps(self.fusion_result or {})})
 
 
 def _subset(data: BevSet, idx: np.ndarray) -> BevSet:

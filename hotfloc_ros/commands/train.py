@@ -95,7 +95,11 @@ def _run_polar(cfg, out: Path, args: argparse.Namespace):
     train = BevSet.load(cfg.train.data, pre, cfg.model.polar, cfg.train.cache_dir)
     val = BevSet.load(cfg.train.val_data, pre, cfg.model.polar, cfg.train.cache_dir) \
         if cfg.train.val_data else None
-    trainer = PolarTrainer(cfg, out, net, train, val)
+    fusion = None
+    if cfg.train.polar.fusion_data:
+        from hotfloc_core.train.datasets import SubmapSet
+        fusion = SubmapSet.load(cfg.train.polar.fusion_data, pre, cfg.train.cache_dir)
+    trainer = PolarTrainer(cfg, out, net, train, val, fusion)
     if args.resume:
         trainer.resume()
     if trainer.step >= cfg.train.polar.steps:
