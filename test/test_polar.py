@@ -148,13 +148,13 @@ def _polar_cfg(tmp_path, steps: int) -> HotflocConfig:
     return cfg
 
 
-def _polar_net(cfg) -> HOTFLoc:
+def _polar_net(cfg, heads: bool = False) -> HOTFLoc:
     cfg.model.backbone.channels = [8, 16, 8]
     cfg.model.backbone.num_heads = [2, 2, 2]
     cfg.model.backbone.num_blocks = [1, 1]
     cfg.model.backbone.patch_size = 8
     torch.manual_seed(0)
-    return HOTFLoc.from_config(cfg.model, heads=False)
+    return HOTFLoc.from_config(cfg.model, heads=heads)
 
 
 def test_polar_stage_learns_and_resumes_exactly(tmp_path):
@@ -285,3 +285,50 @@ def test_fusion_fit_learns_which_score_to_trust():
     with torch.no_grad():
         assert recall_at_1(fusion.linear(feats)[..., 0], lists.labels) == \
             pytest.approx(out['recall_at_1_fused'])
+
+
+def test_hotfloc_train_polar_stage_end_to_end(tmp_path):
+    """`hotfloc train` with train.polar: stops on --max-minutes with a checkpoint, --resume
+    finishes, the fusion is fitted on its own worlds and the export is a loadable model whose
+    backbone is init_from's and whose polar branch and fusion were trained."""
+    import yaml
+    from train_helpers import make_run
+
+    from hotfloc_ros.cli import main as cli_main
+
+    runs = [make_run(tmp_path / f'run{s}', seed=30 + s, n_per_session=10) for s in range(3)]
+    cfg = _polar_cfg(tmp_path, 0)
+    cfg.model.polar.max_radius_m = 15.0
+    init = _polar_net(cfg, heads=True)
+    init_path = tmp_path / 'init.safetensors'
+    save_network(init, init_path)
+    config = {
+        'preprocess': {'crop_radius_m': 15.0, 'max_points': 2000},
+        'model': {'backbone': {'channels': [8, 16, 8], 'num_heads': [2, 2, 2],
+                               'num_blocks': [1, 1], 'patch_size': 8},
+                  'polar': {'rings': 16, 'sectors': 32, 'max_radius_m': 15.0,
+                            'channels': [8, 16, 16], 'global_dim': 32, 'harmonics': 1}},
+        'train': {'data': [str(runs[0]), str(runs[1])], 'val_data': [str(runs[0])],
+                  'cache_dir': str(tmp_path / 'cache'), 'out_dir': str(tmp_path / 'out'),
+                  'num_threads': 1, 'seed': 3, 'stage1': {'epochs': 0},
+                  'stage2': {'epochs': 0},
+                  'polar': {'steps': 6, 'init_from': str(init_path), 'worlds_per_batch': 2,
+                            'anchors_per_world': 4, 'val_every': 3, 'train_val_worlds': 1,
+                            'fusion_data': [str(runs[2])], 'fusion_top_k': 5}}}
+    path = tmp_path / 'cfg.yaml'
+    path.write_text(yaml.safe_dump(config))
+    weights = tmp_path / 'w.safetensors'
+    assert cli_main(['train', str(path), '--max-minutes', '0']) == 0   # builds caches only
+    assert not weights.exists()
+    assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
+    net = load_network(weights)
+    assert net.polar is not None and net.msgv.fusion is not None
+    meta = read_metadata(weights)
+    assert meta['stage'] == 'polar' and meta['global_step'] == '6'
+    assert __import__('json').loads(meta['polar_fusion'])['lists'] > 0
+    init_state, state = init.state_dict(), net.state_dict()
+    assert all(torch.equal(init_state[k], state[k]) for k in init_state
+               if k.startswith('backbone.'))
+    assert not torch.equal(init_state['polar.head.weight'], state['polar.head.weight'])
+    log = (tmp_path / 'out' / 'polar_log.csv').read_text().splitlines()
+    assert len(log) == 7 and 'samples_per_s' in log[0]

@@ -52,7 +52,7 @@ def fusion_lists(net, data: SubmapSet, top_k: int = 20, radius_m: float = 3.0,
             logit = net.msgv.logits(encodings[q].cloud(0), cands)
             polar, _ = aligned_similarity(encodings[q].polar_maps[0],
                                           torch.cat([encodings[c].polar_maps for c in top]))
-            feats.append(torch.stack([logit, polar, desc[top] @ desc[q]], 1))
+            feats.append(torch.stack([logit, polar, desc[top] @ desc[q]], 1).float().cpu())
             labels.append(torch.from_numpy(data.distance(np.full(len(top), q), top) <= radius_m))
     if not feats:
         raise InputError('fusion: no query has a database submap within the radius')
@@ -80,7 +80,8 @@ def fit_fusion(fusion, lists: FusionLists, steps: int = 100) -> dict:
     a candidate is a true place); returns Recall@1 on the lists per scorer."""
     opt = torch.optim.LBFGS(fusion.parameters(), lr=1.0, max_iter=steps,
                             line_search_fn='strong_wolfe')
-    x, y = lists.features, lists.labels
+    dev = fusion.linear.weight.device
+    x, y = lists.features.to(dev), lists.labels.to(dev)
 
     def closure():
         opt.zero_grad()

@@ -73,7 +73,8 @@ class PolarTrainer:
         self.cfg, self.pc, self.tc = cfg, cfg.train.polar, cfg.train
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.net, self.polar = net, net.polar
+        self.device = torch.device(self.tc.device)
+        self.net, self.polar = net.to(self.device), net.polar
         self.train, self.val = train, val
         self.fusion_data = fusion_data      # SubmapSet or None
         self.fusion_result: dict | None = None
@@ -145,11 +146,11 @@ class PolarTrainer:
         for g in self.optimizer.param_groups:
             g['lr'] = lr
         idx, shifts = self.sample()
-        bev = self.augment(self.train.bev[idx].float(), shifts)
+        bev = self.augment(self.train.bev[idx].float(), shifts).to(self.device)
         dist = self.train.distance(idx[:, None], idx[None, :])
         eye = np.eye(len(idx), dtype=bool)
-        pos = torch.from_numpy((dist <= self.pc.positive_radius_m) & ~eye)
-        neg = torch.from_numpy(dist > self.pc.negative_radius_m)
+        pos = torch.from_numpy((dist <= self.pc.positive_radius_m) & ~eye).to(self.device)
+        neg = torch.from_numpy(dist > self.pc.negative_radius_m).to(self.device)
         self.polar.train()
         desc = self.polar.forward_bev(bev)
         loss = contrastive_loss(desc, pos, neg, self.pc.temperature)
@@ -164,7 +165,8 @@ class PolarTrainer:
     @torch.no_grad()
     def descriptors(self, data: BevSet, indices: np.ndarray, chunk: int = 256) -> torch.Tensor:
         self.polar.eval()
-        return torch.cat([self.polar.forward_bev(data.bev[indices[s:s + chunk]].float())
+        return torch.cat([self.polar.forward_bev(
+            data.bev[indices[s:s + chunk]].float().to(self.device)).cpu()
                           for s in range(0, len(indices), chunk)])
 
     def validate(self) -> dict[str, float]:
@@ -238,7 +240,7 @@ class PolarTrainer:
     def resume(self) -> bool:
         if not self.checkpoint_path.is_file():
             return False
-        ckpt = load_checkpoint(self.checkpoint_path, self.polar)
+        ckpt = load_checkpoint(self.checkpoint_path, self.polar, self.device)
         remap_optimizer_state(self.optimizer, [n for n, _ in self.polar.named_parameters()],
                               ckpt)
         self.rng = restore_rng(ckpt)
