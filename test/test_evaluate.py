@@ -72,7 +72,7 @@ def setup(tmp_path_factory):
                            str(root / 'map_src')) as w:
         for submap, T in open_source(root / 'map_src'):
             enc = net.encode([torch.from_numpy(pre(submap.points))])
-            w.add(enc.cloud(0), enc.global_desc[0], T, submap.stamp_ns)
+            w.add(enc.cloud(0), enc.global_desc[0], T, submap.stamp_ns, enc.polar_maps[0])
     return root, cfg, cfg_path, weights
 
 
@@ -88,7 +88,7 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
     assert '| msgv |' in table and '| none |' in table and '| sgv |' in table
     data = json.loads(out.read_text())
     assert TOP_KEYS <= set(data)
-    assert set(data['results']) == {'none', 'sgv', 'msgv'}
+    assert set(data['results']) == {'none', 'sgv', 'polar', 'msgv'}
     for m in data['results'].values():
         assert METRIC_KEYS <= set(m)
         assert set(m['recall_at_1']) == set(m['recall_at_5']) == {'3', '10', '30'}
@@ -99,6 +99,10 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
         assert 0.0 <= m['success_rate_all'] <= succ + 1e-12 <= 1.0 + 1e-12
         for r in ('3', '10', '30'):
             assert m['recall_at_1'][r] <= m['recall_at_5'][r]
+        pub = m['published']
+        assert pub['localised'] + pub['wrong'] + pub['silent'] == pytest.approx(1.0)
+        assert pub['silent'] == pytest.approx(1.0 - m['accepted_rate'])
+    assert 'What the node publishes' in table
     # one shared encoding: identical encode timings across the re-rankers, per query
     enc = {m: [q for q in data['per_query'][m]] for m in data['results']}
     assert len({len(v) for v in enc.values()}) == 1

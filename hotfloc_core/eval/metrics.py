@@ -158,7 +158,10 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
     ({stage: {mean, std}}), num_queries (evaluated); extras: num_skipped, recall_curve,
     rte_median_m, rre_median_deg, num_estimates, accepted_rate, accepted_precision,
     recall_at_1_selected ({radius_key: share of evaluated queries whose selected map entry, the
-    one the pose was registered against, lies within r}; None without matched indices).
+    one the pose was registered against, lies within r}; None without matched indices),
+    published ({localised, wrong, silent}: shares of evaluated queries whose pose the gates
+    published and that is within the success thresholds / published and outside them / not
+    published: what a robot running the node gets).
     Fractions are in [0, 1]; None when their denominator is empty (e.g. no evaluated query).
     ``pr_success_radius_m`` defaults to the largest radius.
     """
@@ -195,6 +198,8 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
         'rre_median_deg': _finite_median(pq.rre_deg[ev]),
         'accepted_rate': frac(acc),
         'accepted_precision': frac(reg_ok, acc),
+        'published': {'localised': frac(acc & reg_ok), 'wrong': frac(acc & ~reg_ok),
+                      'silent': frac(~acc)},
         'recall_curve': {radius_key(r): [float(v) for v in recall_curve(top, r)]
                          for r in radii} if n_eval else {},
         'pr_success_radius_m': pr_r,

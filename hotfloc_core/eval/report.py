@@ -111,6 +111,18 @@ def _num(x, fmt: str = '.2f') -> str:
         format(x, fmt)
 
 
+def operating_table(payload: dict) -> str:
+    """Markdown table of what the node publishes per method: localised / wrong / silent."""
+    lines = ['| method | localised | wrong | silent | total ms | queries |',
+             '|---|---|---|---|---|---|']
+    for label, m in method_rows(payload):
+        pub = m.get('published') or {}
+        total = m.get('runtime_ms', {}).get('total', {}).get('mean')
+        lines.append(f"| {label} | {_pct(pub.get('localised'))} | {_pct(pub.get('wrong'))} | "
+                     f"{_pct(pub.get('silent'))} | {_num(total, '.0f')} | {m['num_queries']} |")
+    return '\n'.join(lines)
+
+
 def results_table(payload: dict) -> str:
     """Markdown table of every method (percentages for recalls and success rates)."""
     radii = [radius_key(r) for r in payload['protocol']['recall_radii_m']]
@@ -162,7 +174,11 @@ def write_markdown(payload: dict, path: str | Path, plots: list[Path] | None = N
         'all queries. RTE/RRE are means over all estimated poses. Peers fpfh_ransac and '
         f"kiss_matcher register exactly the pairs ranked by `{pr['peers_register_ranking_of']}`.",
         *[f'- peer {k}: {v}' for k, v in pr.get('peer_settings', {}).items()],
-        '', '## Results (percent)', '', results_table(payload), '',
+        '', '## What the node publishes (percent of queries)', '',
+        'localised = a published pose within the success thresholds, wrong = a published pose '
+        'outside them, silent = no pose published (gates as configured). Peers have no gate: '
+        'they publish every estimate.', '', operating_table(payload), '',
+        '## Results, paper protocol (percent; gates ignored)', '', results_table(payload), '',
         '## Runtime (ms, mean ± std per query)', '', runtime_table(payload), '',
         '## Gates', '', '| method | accepted | precision of accepted |', '|---|---|---|',
     ]

@@ -90,7 +90,13 @@ def run(args: argparse.Namespace) -> int:
     from hotfloc_core.config_base import to_dict
     from hotfloc_core.errors import InputError
     from hotfloc_core.eval.ground_truth import load_map_clouds
-    from hotfloc_core.eval.report import build_payload, results_table, write_json, write_markdown
+    from hotfloc_core.eval.report import (
+        build_payload,
+        operating_table,
+        results_table,
+        write_json,
+        write_markdown,
+    )
     from hotfloc_core.eval.runner import RERANKERS, PeerOptions, run_evaluation
     from hotfloc_core.io import open_source
     from hotfloc_core.localiser import Localiser
@@ -147,6 +153,9 @@ def run(args: argparse.Namespace) -> int:
         pr_success_radius_m=cfg.eval.pr_success_radius_m or None,
         model_fingerprint=localiser.network.fingerprint(),
         extra={'via_ros': bool(args.via_ros)})
+    print('What the node publishes (percent of queries; gates as configured):')
+    print(operating_table(payload))
+    print('Paper protocol (gates ignored):')
     print(results_table(payload))
     for name, text in run_data.peer_settings.items():
         print(f'peer {name}: {text}')
