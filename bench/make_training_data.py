@@ -7,6 +7,8 @@ is on held-out worlds.
 
     .venv/bin/python bench/make_training_data.py data/train            # the shipped recipe
     .venv/bin/python bench/make_training_data.py data/train --train-seeds 1000-1003 --submaps 20
+    .venv/bin/python bench/make_training_data.py data/fusion --train-seeds 3000-3011 \
+        --val-seeds ''      # held-out worlds for the MSGV polar fusion fit
 """
 
 from __future__ import annotations
@@ -17,13 +19,13 @@ import sys
 import time
 from pathlib import Path
 
-TRAIN_SEEDS = '1000-1013'
-VAL_SEEDS = '2000-2001'
+TRAIN_SEEDS = '1000-1219'
+VAL_SEEDS = '2000-2003'
 
 
 def seed_range(text: str) -> list[int]:
     out: list[int] = []
-    for part in text.split(','):
+    for part in filter(None, text.split(',')):
         lo, _, hi = part.partition('-')
         out += list(range(int(lo), int(hi or lo) + 1))
     return out

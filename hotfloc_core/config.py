@@ -289,6 +289,8 @@ class NodeConfig:
                            doc='submap: cloud is a body-frame submap; scans: accumulate scans')
     accumulate_distance_m: float = spec(20.0, lo=0.1, hi=1000.0, unit='m',
                                         doc='scans mode: travel per accumulated submap')
+    verify_map: bool = spec(True, doc='check every array checksum of the map before using it '
+                                      '(at start and on reload_map); false for maps you trust')
 
 
 @dataclass

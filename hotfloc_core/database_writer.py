@@ -136,7 +136,8 @@ class MapDatabaseWriter:
     def _copy_existing(self) -> None:
         from hotfloc_core.database import MapDatabase
 
-        with MapDatabase.open(self.path, expected_fingerprint=self.fingerprint) as old:
+        with MapDatabase.open(self.path, expected_fingerprint=self.fingerprint,
+                              verify=True) as old:     # never extend a corrupt map
             if old.level_dims != self.level_dims:
                 raise MapDatabaseError(f'{self.path}: level dims {old.level_dims} differ from '
                                        f'the network ({self.level_dims}); cannot append')

@@ -123,10 +123,12 @@ class Localiser:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_config(cls, cfg, map_path: str | Path, weights: str | Path | None = None,
-                    device: str | None = None, rerankers: tuple[str, ...] | None = None
-                    ) -> Localiser:
+                    device: str | None = None, rerankers: tuple[str, ...] | None = None,
+                    verify_map: bool = True) -> Localiser:
         """Load the network (``weights`` or the shipped default), open ``map_path`` checking the
-        model fingerprint, and build every re-ranker in ``rerankers`` (default: all three)."""
+        model fingerprint (and, with ``verify_map``, every array checksum: a corrupt map is a
+        MapDatabaseError naming the file), and build every re-ranker in ``rerankers`` (default:
+        all the network supports)."""
         from hotfloc_core.database import MapDatabase
         from hotfloc_core.model.network import load_network
         from hotfloc_core.preprocess import Preprocessor
@@ -138,7 +140,8 @@ class Localiser:
         network = load_network(weights, dev)
         network.eval()
         database = MapDatabase.from_config(map_path, cfg.retrieval,
-                                           expected_fingerprint=network.fingerprint())
+                                           expected_fingerprint=network.fingerprint(),
+                                           verify=verify_map)
         names = rerankers or RERANKER_NAMES
         if network.polar is None:   # 'polar' only where asked for alone (then a clear error)
             names = tuple(n for n in names if n != 'polar') or names

@@ -170,7 +170,8 @@ class LocaliserNode(Node):
                 n = len(self._localiser.database)
             else:
                 from hotfloc_core.database import MapDatabase
-                db = MapDatabase.open(path, expected_fingerprint=loc.network.fingerprint())
+                db = MapDatabase.open(path, expected_fingerprint=loc.network.fingerprint(),
+                                      verify=cfg.node.verify_map)
                 loc.swap_database(db)
                 n = len(db)
                 with self._lock:
@@ -240,7 +241,8 @@ class LocaliserNode(Node):
 
         t0 = time.perf_counter()
         loc = Localiser.from_config(cfg, cfg.node.map_path, cfg.node.weights or None,
-                                    device=cfg.runtime.device)
+                                    device=cfg.runtime.device,
+                                    verify_map=cfg.node.verify_map)
         with self._lock:
             self._localiser, self._map_error = loc, ''
         self.get_logger().info(

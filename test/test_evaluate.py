@@ -160,6 +160,32 @@ def test_evaluate_errors_are_one_line(setup, capsys):
     assert rc == 1
 
 
+def test_corrupt_map_is_refused_unless_trusted(setup, tmp_path, capsys):
+    """A flipped byte in the middle of an array: evaluate refuses the map naming the file;
+    --no-verify (a map the user trusts) opens it anyway."""
+    import shutil
+
+    from hotfloc_core.database_format import NPY_HEADER_BYTES
+    from hotfloc_core.errors import MapDatabaseError
+
+    root, cfg, cfg_path, weights = setup
+    bad = tmp_path / 'map'
+    shutil.copytree(root / 'map', bad)
+    f = bad / 'level2_xyz.npy'
+    raw = bytearray(f.read_bytes())
+    raw[NPY_HEADER_BYTES + (len(raw) - NPY_HEADER_BYTES) // 2] ^= 0x01
+    f.write_bytes(bytes(raw))
+    args = ['evaluate', str(root / 'queries'), '--map', str(bad), '--weights', str(weights),
+            '--config', str(cfg_path), '--reranker', 'none', '--limit', '1', '--no-progress']
+    capsys.readouterr()
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'checksum mismatch in level2_xyz.npy' in err[0]
+    with pytest.raises(MapDatabaseError, match='level2_xyz.npy'):
+        Localiser.from_config(cfg, bad, weights)
+    assert main(args + ['--no-verify']) == 0
+
+
 @pytest.mark.slow
 @pytest.mark.ros
 def test_via_ros_ranks_like_in_process(setup):

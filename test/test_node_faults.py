@@ -142,6 +142,31 @@ def test_two_million_points_are_handled(live):
     assert proc.alive()
 
 
+def test_corrupt_map_on_reload_is_refused_and_the_old_map_kept(live):
+    """One flipped byte in the middle of an array of the new map: reload_map names the file
+    and keeps serving the previous map (verify_map is on by default)."""
+    import shutil
+
+    from hotfloc_core.database_format import NPY_HEADER_BYTES
+
+    tm, proc, probe = live
+    bad = tm.map_path.parent / 'corrupt_map'
+    shutil.copytree(tm.map_path, bad)
+    f = bad / 'level1_feats.npy'
+    raw = bytearray(f.read_bytes())
+    raw[NPY_HEADER_BYTES + (len(raw) - NPY_HEADER_BYTES) // 2] ^= 0x40
+    f.write_bytes(bytes(raw))
+    assert probe.set_parameter('map_path', str(bad)).successful
+    try:
+        res = probe.trigger(probe.reload, timeout=TIMEOUT_S)
+        assert not res.success
+        assert 'checksum mismatch in level1_feats.npy' in res.message
+        assert 'keeping the previous map' in res.message
+    finally:
+        assert probe.set_parameter('map_path', str(tm.map_path)).successful
+    assert proc.alive()
+
+
 def test_map_deleted_while_open_keeps_serving_and_reload_reports(live):
     """rm -r of the open map: the node keeps localising from its mmaps; reload says why not."""
     import shutil

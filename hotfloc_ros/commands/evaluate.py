@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--config', default=None, help='YAML config (default: config/default.yaml)')
     p.add_argument('--device', default=None, help='torch device (default: runtime.device)')
     p.add_argument('--limit', type=int, default=None, help='evaluate only the first N queries')
+    p.add_argument('--no-verify', action='store_true',
+                   help='skip the map checksum check at open (maps you trust)')
     p.add_argument('--every', type=int, default=1, metavar='N',
                    help='evaluate every N-th query (a spread-out subsample; before --limit)')
     p.add_argument('--via-ros', action='store_true',
@@ -118,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         if len(rerankers) != 1 or peers:
             raise InputError('--via-ros evaluates one re-ranker and no peers')
         localiser = Localiser.from_config(cfg, args.map, args.weights, device=args.device,
-                                          rerankers=tuple(rerankers))
+                                          rerankers=tuple(rerankers),
+                                          verify_map=not args.no_verify)
         poses = replay_via_ros(queries=args.queries, map_path=args.map, weights=args.weights,
                                config=cfg, reranker=rerankers[0], cloud_topic=args.cloud_topic,
                                gt_topic=args.gt_topic, limit=args.limit,
@@ -127,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
                                   limit=args.limit)
     else:
         localiser = Localiser.from_config(cfg, args.map, args.weights, device=args.device,
-                                          rerankers=tuple(rerankers))
+                                          rerankers=tuple(rerankers),
+                                          verify_map=not args.no_verify)
         rerankers = [r for r in rerankers if r in localiser.rerankers]   # 'all': what it has
         map_clouds = None
         if peers:
