@@ -1,10 +1,12 @@
 # Recipe of the polar descriptor in weights/cpu-small.safetensors (see weights/MODEL_CARD.md).
-# Data: .venv/bin/python bench/make_training_data.py data/train --train-seeds 1000-1399 \
-#           --val-seeds 2000-2003
+# Data: .venv/bin/python bench/make_training_data.py data/train     # train + val worlds
+#       .venv/bin/python bench/make_training_data.py data/fusion --train-seeds 3000-3011 \
+#           --val-seeds ''                                                  # fusion worlds
 # Run:  .venv/bin/hotfloc train config/train_polar.yaml --resume \
 #           --export weights/cpu-small.safetensors
-# Trains only model.polar (the yaw-invariant global descriptor) on cached polar BEV images; the
-# octree backbone, MSGV and registration head are taken from train.polar.init_from unchanged.
+# Trains only model.polar (the yaw-invariant global descriptor) on cached polar BEV images, then
+# fits MSGV's polar fusion on the fusion worlds; the octree backbone, MSGV's own layers and the
+# registration head are taken from train.polar.init_from unchanged.
 train:
   data: [data/train/train]
   val_data: [data/train/val/mixed_2000, data/train/val/mixed_2001, data/train/val/mixed_2002,
@@ -18,7 +20,7 @@ train:
   stage1: {epochs: 0}
   stage2: {epochs: 0}
   polar:
-    steps: 1200
+    steps: 1600
     init_from: weights/cpu-small.safetensors
     worlds_per_batch: 8
     anchors_per_world: 16
@@ -28,4 +30,6 @@ train:
     temperature: 0.1
     positive_radius_m: 3.0
     negative_radius_m: 6.0
-    val_every: 100
+    val_every: 200
+    fusion_data: [data/fusion/train]
+    fusion_top_k: 20

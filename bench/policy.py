@@ -1,0 +1,135 @@
+"""Registration policy: how many re-ranked candidates to register, and when to stop.
+
+Per validation world a map of session 0 is built with the weights (``write_map_from_clouds``,
+the build-map path) and every later-session submap with a map entry within --radius is
+localised by the real ``Localiser`` once per policy (one encoding per query, shared). Per policy:
+success of the settled pose (SR all: RTE < 2 m and RRE < 5 deg, gates ignored), what the node
+would publish (localised / wrong / silent), registrations per query and the mean time of the
+re-rank + register stages.
+
+    .venv/bin/python bench/policy.py weights/cpu-small.safetensors \
+        data/train/val/mixed_200{0,1,2,3} --json bench_out/policy.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+# name -> (selection, max_registrations, confident_inliers)
+POLICIES = {
+    'all 20, most inliers': ('most_inliers', 20, 0),
+    'top 5, most inliers': ('most_inliers', 5, 0),
+    'top 3, most inliers': ('most_inliers', 3, 0),
+    'top 2, most inliers': ('most_inliers', 2, 0),
+    'top 1': ('first_passing', 1, 0),
+    'top 5, stop at 150 inliers': ('most_inliers', 5, 150),
+    'top 20, stop at 150 inliers': ('most_inliers', 20, 150),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('weights')
+    ap.add_argument('data', nargs='+', help='validation worlds (simulator runs)')
+    ap.add_argument('--radius', type=float, default=3.0)
+    ap.add_argument('--reranker', default=None, help='default: the config reranker')
+    ap.add_argument('--threads', type=int, default=1)
+    ap.add_argument('--cache', default='cache/train')
+    ap.add_argument('--json', default=None)
+    args = ap.parse_args(argv)
+
+    import torch
+    from tqdm import tqdm
+
+    from hotfloc_core.config import HotflocConfig
+    from hotfloc_core.geometry import rre_deg, rte_m
+    from hotfloc_core.localiser import Localiser, estimate_pose
+    from hotfloc_core.mapping import write_map_from_clouds
+    from hotfloc_core.model.network import load_network
+    from hotfloc_core.preprocess import Preprocessor
+    from hotfloc_core.train.datasets import SubmapSet
+    from hotfloc_core.types import Submap
+
+    cfg = HotflocConfig()
+    cfg.runtime.num_threads = args.threads
+    torch.set_num_threads(args.threads)
+    reranker = args.reranker or cfg.reranker
+    net = load_network(args.weights)
+    identity = Preprocessor(min_range_m=0.0, crop_radius_m=1e3, voxel_size_m=1e-3,
+                            max_points=10 ** 7, min_points=1)
+    rows = {name: {'success': [], 'accepted': [], 'registrations': [], 'ms': []}
+            for name in POLICIES}
+    with tempfile.TemporaryDirectory() as tmp:
+        for w, world in enumerate(args.data):
+            data = SubmapSet.load([world], Preprocessor.from_config(cfg.preprocess), args.cache)
+            db = np.flatnonzero(data.session == data.session.min())
+            qs = np.flatnonzero(data.session != data.session.min())
+            qs = qs[data.distance(qs[:, None], db[None, :]).min(1) <= args.radius]
+            path = Path(tmp) / f'map{w}'
+            # clouds are already preprocessed: the identity preprocessor keeps them as they are
+            write_map_from_clouds(path, net.encode, net.fingerprint(), net.level_dims, identity,
+                                  [data.points[i] for i in db], data.poses[db],
+                                  np.arange(len(db)), world)
+            loc = Localiser.from_config(cfg, path, args.weights, rerankers=(reranker,))
+            loc.preprocessor = identity
+            calls = {'n': 0}
+            register_pair = loc._register_pair
+
+            def counting(*a, _f=register_pair, _calls=calls, **k):
+                _calls['n'] += 1
+                return _f(*a, **k)
+
+            loc._register_pair = counting
+            for q in tqdm(qs, desc=Path(world).name, leave=False):
+                query = loc.encode(Submap(data.points[q], int(q)))
+                T_gt = data.poses[q]
+                for name, (selection, n_reg, confident) in POLICIES.items():
+                    loc.selection, loc.max_registrations = selection, n_reg
+                    loc.confident_inliers = confident
+                    calls['n'] = 0
+                    t0 = time.perf_counter()
+                    res = loc.localise_encoded(query, reranker)
+                    ms = (time.perf_counter() - t0) * 1e3
+                    T = estimate_pose(res, loc.database)
+                    ok = T is not None and rte_m(T, T_gt) < cfg.eval.success_rte_m and \
+                        rre_deg(T, T_gt) < cfg.eval.success_rre_deg
+                    r = rows[name]
+                    r['success'].append(ok)
+                    r['accepted'].append(res.accepted)
+                    r['registrations'].append(calls['n'])
+                    r['ms'].append(ms)
+    out = {'weights': args.weights, 'reranker': reranker, 'data': args.data,
+           'threads': args.threads, 'policies': {}}
+    print(f'{len(rows["top 1"]["success"])} queries, reranker {reranker}, '
+          f'{args.threads} thread(s); SR all = settled pose within 2 m / 5 deg (gates ignored)')
+    print(f"{'policy':<30} SR all  localised  wrong  silent  registrations  ms (rerank+reg)")
+    for name, r in rows.items():
+        s, a = np.array(r['success']), np.array(r['accepted'])
+        m = {'sr_all': float(s.mean()), 'localised': float((s & a).mean()),
+             'wrong': float((~s & a).mean()), 'silent': float((~a).mean()),
+             'registrations_mean': float(np.mean(r['registrations'])),
+             'ms_mean': float(np.mean(r['ms'])), 'ms_p95': float(np.percentile(r['ms'], 95)),
+             'policy': dict(zip(('selection', 'max_registrations', 'confident_inliers'),
+                                POLICIES[name]))}
+        out['policies'][name] = m
+        print(f"{name:<30} {m['sr_all']:.3f}   {m['localised']:.3f}      {m['wrong']:.3f}  "
+              f"{m['silent']:.3f}   {m['registrations_mean']:5.2f}          "
+              f"{m['ms_mean']:.0f} (p95 {m['ms_p95']:.0f})")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
