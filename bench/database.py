@@ -31,7 +31,7 @@ def build(path: Path, n: int, points: list[int], seed: int = 0) -> dict:
     import torch
     from tqdm import tqdm
 
-    from hotfloc_core.database import MapDatabaseWriter
+    from hotfloc_core.database_writer import MapDatabaseWriter
     from hotfloc_core.types import LevelFeatures
 
     rng = np.random.default_rng(seed)

@@ -81,7 +81,7 @@ def build_map(path: Path, net, entries: int, pool_size: int, raw_points: int, pr
     import torch
     from tqdm import tqdm
 
-    from hotfloc_core.database import MapDatabaseWriter
+    from hotfloc_core.database_writer import MapDatabaseWriter
     from hotfloc_core.types import LevelFeatures
 
     rng = np.random.default_rng(seed)

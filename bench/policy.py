@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--reranker', default=None, help='default: the config reranker')
     ap.add_argument('--threads', type=int, default=1)
     ap.add_argument('--cache', default='cache/train')
+    ap.add_argument('--limit', type=int, default=None, help='queries per world (smoke runs)')
     ap.add_argument('--json', default=None)
     args = ap.parse_args(argv)
 
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             data = SubmapSet.load([world], Preprocessor.from_config(cfg.preprocess), args.cache)
             db = np.flatnonzero(data.session == data.session.min())
             qs = np.flatnonzero(data.session != data.session.min())
-            qs = qs[data.distance(qs[:, None], db[None, :]).min(1) <= args.radius]
+            qs = qs[data.distance(qs[:, None], db[None, :]).min(1) <= args.radius][:args.limit]
             path = Path(tmp) / f'map{w}'
             # clouds are already preprocessed: the identity preprocessor keeps them as they are
             write_map_from_clouds(path, net.encode, net.fingerprint(), net.level_dims, identity,

@@ -1,9 +1,9 @@
 """MapDatabase: open a map directory (memory-mapped), check it, and search it with faiss.
 
-Format: docs/database.md and ``database_format.py``. Build one with ``MapDatabaseWriter``
-(re-exported here). Opening checks the manifest (schema, its own checksum, model fingerprint)
-and every array's header, dtype, shape and length; ``verify=True`` / ``verify()`` also checks
-the sha256 of every array's data.
+Format: docs/database.md and ``database_format.py``. Build one with
+``database_writer.MapDatabaseWriter``. Opening checks the manifest (schema, its own checksum,
+model fingerprint) and every array's header, dtype, shape and length; ``verify=True`` /
+``verify()`` also checks the sha256 of every array's data.
 """
 
 from __future__ import annotations
@@ -25,11 +25,10 @@ from hotfloc_core.database_format import (
     data_sha256,
     manifest_digest,
 )
-from hotfloc_core.database_writer import MapDatabaseWriter
 from hotfloc_core.errors import InputError, MapDatabaseError
 from hotfloc_core.types import LevelFeatures
 
-__all__ = ['MapDatabase', 'MapDatabaseWriter']
+__all__ = ['MapDatabase']
 log = logging.getLogger(__name__)
 # faiss logs every SIMD variant it fails to load at INFO, which reads like an error.
 logging.getLogger('faiss.loader').setLevel(logging.WARNING)

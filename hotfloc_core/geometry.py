@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hotfloc_core.errors import InputError
+
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """(3, 3) rotation and (3,) translation -> (4, 4) float64 homogeneous transform."""
@@ -102,3 +104,40 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray
         q = (np.sin((1 - alpha) * theta) * q0 + np.sin(alpha * theta) * q1) / np.sin(theta)
     t = (1 - alpha) * T0[:3, 3] + alpha * T1[:3, 3]
     return make_transform(quat_to_matrix(q), t)
+
+
+class PoseInterpolator:
+    """T_map_body at any stamp from sorted pose samples (linear translation, slerp rotation).
+
+    ``at(stamp_ns)`` returns None outside the sampled span or when the two bracketing samples
+    are more than ``max_gap_s`` apart (an exact sample match is always returned).
+    """
+
+    def __init__(self, stamps_ns: np.ndarray, poses: np.ndarray, max_gap_s: float = 1.0) -> None:
+        st = np.asarray(stamps_ns, dtype=np.int64)
+        ps = np.asarray(poses, dtype=np.float64)
+        if st.ndim != 1 or ps.shape != (st.shape[0], 4, 4):
+            raise InputError(f'PoseInterpolator: stamps {st.shape} and poses {ps.shape} '
+                             'do not match (M,) and (M, 4, 4)')
+        order = np.argsort(st, kind='stable')
+        self.stamps_ns = st[order]
+        self.poses = ps[order]
+        self.max_gap_ns = int(round(max_gap_s * 1e9))
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.shape[0])
+
+    def at(self, stamp_ns: int) -> np.ndarray | None:
+        st = self.stamps_ns
+        if st.size == 0:
+            return None
+        i = int(np.searchsorted(st, stamp_ns, side='left'))
+        if i < st.size and st[i] == stamp_ns:
+            return self.poses[i].copy()
+        if i == 0 or i == st.size:
+            return None
+        t0, t1 = int(st[i - 1]), int(st[i])
+        if t1 - t0 > self.max_gap_ns:
+            return None
+        alpha = (int(stamp_ns) - t0) / (t1 - t0)
+        return interpolate_pose(self.poses[i - 1], self.poses[i], alpha)

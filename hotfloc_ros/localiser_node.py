@@ -35,13 +35,6 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import (
-    DurabilityPolicy,
-    HistoryPolicy,
-    QoSProfile,
-    ReliabilityPolicy,
-    qos_profile_sensor_data,
-)
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -65,23 +58,11 @@ from hotfloc_ros.params import (
     needs_localiser_rebuild,
     parameter_specs,
 )
+from hotfloc_ros.qos import OUTPUT_QOS, POSE_QOS, cloud_qos
 
 log = logging.getLogger(__name__)
-POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                        reliability=ReliabilityPolicy.RELIABLE)
 HEARTBEAT_PERIOD_S = 1.0
 BUSY_WARN_S = 30.0  # heartbeat WARN when one submap has been in the pipeline this long
-
-
-def cloud_qos(reliability: str) -> QoSProfile:
-    """Sensor-data QoS (best effort, keep last 5) or the same depth, reliable."""
-    if reliability == 'reliable':
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                          reliability=ReliabilityPolicy.RELIABLE)
-    return qos_profile_sensor_data
 
 
 class LocaliserNode(Node):

@@ -28,7 +28,7 @@ class ScanInput:
 
     def __init__(self, node, node_cfg, emit: Callable, report_error: Callable,
                  callback_group) -> None:
-        from hotfloc_ros.localiser_node import cloud_qos
+        from hotfloc_ros.qos import cloud_qos
 
         self._node = node
         self._emit = emit

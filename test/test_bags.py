@@ -3,9 +3,8 @@ import pytest
 from map_fakes import random_cloud, random_pose, write_bag
 
 from hotfloc_core.errors import InputError
-from hotfloc_core.geometry import make_transform, rotation_z, rre_deg, rte_m
+from hotfloc_core.geometry import PoseInterpolator, make_transform, rotation_z, rre_deg, rte_m
 from hotfloc_core.io import bags, open_source
-from hotfloc_core.io.bags import PoseInterpolator
 
 S = 1_000_000_000
 

@@ -5,7 +5,8 @@ import pytest
 import torch
 from map_fakes import FINGERPRINT, LEVEL_DIMS, fake_encode, random_cloud, random_pose
 
-from hotfloc_core.database import MapDatabase, MapDatabaseWriter
+from hotfloc_core.database import MapDatabase
+from hotfloc_core.database_writer import MapDatabaseWriter
 from hotfloc_core.errors import InputError, MapDatabaseError
 from hotfloc_core.types import LevelFeatures
 

@@ -8,8 +8,9 @@ import pytest
 import torch
 from map_fakes import FINGERPRINT, LEVEL_DIMS, fake_encode, random_cloud, random_pose
 
-from hotfloc_core.database import MapDatabase, MapDatabaseWriter
+from hotfloc_core.database import MapDatabase
 from hotfloc_core.database_format import NPY_HEADER_BYTES, manifest_digest
+from hotfloc_core.database_writer import MapDatabaseWriter
 from hotfloc_core.errors import MapDatabaseError
 
 

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hotfloc_core.errors import InputError
+from hotfloc_core.geometry import PoseInterpolator
 
 if TYPE_CHECKING:
     from hotfloc_core.types import Submap
@@ -57,7 +58,7 @@ class SubmapSource:
                     self.path, self.pose_topic, max_gap_s)
             else:
                 stamps, poses = bags.read_poses(self.path, self.pose_topic)
-            self._interp = bags.PoseInterpolator(stamps, poses, max_gap_s)
+            self._interp = PoseInterpolator(stamps, poses, max_gap_s)
             self._count = bags.count_messages(self.path, self.cloud_topic)
         elif self.path.exists():
             raise InputError(f'{self.path}: neither a rosbag2 (metadata.yaml, .mcap, .db3) nor '

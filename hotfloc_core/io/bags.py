@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hotfloc_core.errors import InputError
-from hotfloc_core.geometry import interpolate_pose, make_transform, quat_to_matrix
+from hotfloc_core.geometry import make_transform, quat_to_matrix
 from hotfloc_core.io.pointcloud2 import decode_pointcloud2
 
 if TYPE_CHECKING:
@@ -309,38 +309,3 @@ def _poses_of(msg: Any, msgtype: str, t_ns: int) -> Iterator[tuple[int, np.ndarr
         yield stamp_ns(msg.header, t_ns), _pose_to_matrix(msg.pose.pose)
 
 
-class PoseInterpolator:
-    """T_map_body at any stamp from sorted pose samples (linear translation, slerp rotation).
-
-    ``at(stamp_ns)`` returns None outside the sampled span or when the two bracketing samples
-    are more than ``max_gap_s`` apart (an exact sample match is always returned).
-    """
-
-    def __init__(self, stamps_ns: np.ndarray, poses: np.ndarray, max_gap_s: float = 1.0) -> None:
-        st = np.asarray(stamps_ns, dtype=np.int64)
-        ps = np.asarray(poses, dtype=np.float64)
-        if st.ndim != 1 or ps.shape != (st.shape[0], 4, 4):
-            raise InputError(f'PoseInterpolator: stamps {st.shape} and poses {ps.shape} '
-                             'do not match (M,) and (M, 4, 4)')
-        order = np.argsort(st, kind='stable')
-        self.stamps_ns = st[order]
-        self.poses = ps[order]
-        self.max_gap_ns = int(round(max_gap_s * 1e9))
-
-    def __len__(self) -> int:
-        return int(self.stamps_ns.shape[0])
-
-    def at(self, stamp_ns: int) -> np.ndarray | None:
-        st = self.stamps_ns
-        if st.size == 0:
-            return None
-        i = int(np.searchsorted(st, stamp_ns, side='left'))
-        if i < st.size and st[i] == stamp_ns:
-            return self.poses[i].copy()
-        if i == 0 or i == st.size:
-            return None
-        t0, t1 = int(st[i - 1]), int(st[i])
-        if t1 - t0 > self.max_gap_ns:
-            return None
-        alpha = (int(stamp_ns) - t0) / (t1 - t0)
-        return interpolate_pose(self.poses[i - 1], self.poses[i], alpha)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hotfloc_core.errors import InputError
-from hotfloc_core.geometry import invert
+from hotfloc_core.geometry import PoseInterpolator, invert
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +94,6 @@ class TfTree:
         return np.zeros(0, dtype=np.int64)
 
     def _edge_at(self, child: str, stamp_ns: int) -> np.ndarray | None:
-        from hotfloc_core.io.bags import PoseInterpolator
 
         edge = self._edges[child]
         if edge.static:

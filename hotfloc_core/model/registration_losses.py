@@ -9,17 +9,12 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 import torch.nn.functional as F
 
 from hotfloc_core.model.lgr import transform_points
 from hotfloc_core.model.registration_patches import Patches, gather_padded
 from hotfloc_core.types import LevelFeatures
-
-if TYPE_CHECKING:
-    from hotfloc_core.model.registration import RegistrationHead
 
 # Circle loss constants (GeoTransformer defaults): margins, optima and log scale.
 POS_MARGIN, NEG_MARGIN, POS_OPTIMAL, NEG_OPTIMAL, LOG_SCALE = 0.1, 1.4, 0.1, 1.4, 40.0
@@ -108,11 +103,12 @@ def fine_matching_nll(log_assign: torch.Tensor, xyz_q: torch.Tensor, xyz_p: torc
     return -log_assign[labels].mean()
 
 
-def registration_losses(head: RegistrationHead, query_levels: list[LevelFeatures],
+def registration_losses(head, query_levels: list[LevelFeatures],
                         cand_levels: list[LevelFeatures],
                         T_cand_query_gt: torch.Tensor) -> dict[str, torch.Tensor]:
     """{'coarse', 'fine'} scalar losses for one pair; differentiable w.r.t. the head and the
-    input features. T_cand_query_gt: (4, 4) maps query body points into the candidate frame."""
+    input features. ``head``: the RegistrationHead (not imported: registration.py imports this
+    module). T_cand_query_gt: (4, 4) maps query body points into the candidate frame."""
     head._check_levels(query_levels, 'query')
     head._check_levels(cand_levels, 'candidate')
     coarse_q, coarse_p, fine_q, fine_p = head.decode(query_levels, cand_levels)

@@ -10,7 +10,6 @@ retrieval score first, then the input order.
 
 from __future__ import annotations
 
-import logging
 from typing import Any, Protocol
 
 import numpy as np
@@ -18,9 +17,8 @@ import torch
 
 from hotfloc_core.config import HotflocConfig
 from hotfloc_core.errors import ConfigError, ModelError
+from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_score
 from hotfloc_core.types import LevelFeatures
-
-log = logging.getLogger(__name__)
 
 RERANKER_NAMES = ('msgv', 'sgv', 'polar', 'none')
 
@@ -37,32 +35,6 @@ class Reranker(Protocol):
         ...
 
 
-def order_by_score(scores: np.ndarray, retrieval_scores: np.ndarray) -> np.ndarray:
-    """Indices (k,) int64 sorting scores descending; ties by retrieval score, then index."""
-    scores = np.asarray(scores, dtype=np.float64)
-    retrieval = np.asarray(retrieval_scores, dtype=np.float64)
-    return np.lexsort((np.arange(len(scores)), -retrieval, -scores)).astype(np.int64)
-
-
-def finite_scores(scores: np.ndarray, name: str) -> np.ndarray:
-    """scores (k,) float64 with non-finite entries (e.g. from NaN points) set to 0, logged."""
-    scores = np.asarray(scores, dtype=np.float64)
-    bad = ~np.isfinite(scores)
-    if bad.any():
-        log.warning('%s: %d of %d re-rank scores not finite (NaN/inf input?); set to 0',
-                    name, int(bad.sum()), len(scores))
-        scores = np.where(bad, 0.0, scores)
-    return scores
-
-
-def _check_lengths(candidate_levels_list: list, retrieval_scores: np.ndarray) -> np.ndarray:
-    retrieval = np.asarray(retrieval_scores, dtype=np.float64).reshape(-1)
-    if len(retrieval) != len(candidate_levels_list):
-        raise ValueError(f'{len(candidate_levels_list)} candidates but '
-                         f'{len(retrieval)} retrieval scores')
-    return retrieval
-
-
 class NoReranker:
     """Keeps the retrieval order; scores are the retrieval scores."""
 
@@ -71,7 +43,7 @@ class NoReranker:
     def rerank(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]],
                retrieval_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
+        retrieval = check_lengths(candidate_levels_list, retrieval_scores)
         return np.arange(len(retrieval), dtype=np.int64), retrieval.copy()
 
 
@@ -91,7 +63,7 @@ class MSGVReranker:
     def rerank(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]],
                retrieval_scores: np.ndarray, polar=None) -> tuple[np.ndarray, np.ndarray]:
-        retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
+        retrieval = check_lengths(candidate_levels_list, retrieval_scores)
         if len(retrieval) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
         device = _module_device(self.msgv, query_levels)

@@ -17,7 +17,7 @@ import torch
 
 from hotfloc_core.errors import ModelError
 from hotfloc_core.model.polar import aligned_similarity
-from hotfloc_core.rerank.base import _check_lengths, finite_scores, order_by_score
+from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_score
 from hotfloc_core.types import LevelFeatures
 
 
@@ -51,7 +51,7 @@ class PolarReranker:
                candidate_levels_list: list[list[LevelFeatures]],
                retrieval_scores: np.ndarray, polar: PolarMaps | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
-        retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
+        retrieval = check_lengths(candidate_levels_list, retrieval_scores)
         if len(retrieval) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
         scores = polar_scores(polar, self.name)

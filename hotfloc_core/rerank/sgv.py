@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from hotfloc_core.config import SGVConfig
 from hotfloc_core.errors import ConfigError
-from hotfloc_core.rerank.base import _check_lengths, finite_scores, order_by_score
+from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_score
 from hotfloc_core.rerank.spectral import (
     capped_concat,
     consistency_matrix,
@@ -111,7 +111,7 @@ class SGVReranker:
     def rerank(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]],
                retrieval_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        retrieval = _check_lengths(candidate_levels_list, retrieval_scores)
+        retrieval = check_lengths(candidate_levels_list, retrieval_scores)
         if len(retrieval) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
         scores = finite_scores(
