@@ -129,6 +129,7 @@ def polar_start_network(cfg):
         return HOTFLoc.from_config(cfg.model)
     source = load_network(init)
     model_cfg = dataclasses.replace(source.model_cfg, polar=cfg.model.polar)
+    torch.manual_seed(cfg.train.seed)   # the same draw whatever the init file's own model
     net = HOTFLoc.from_config(model_cfg)
     state = {k: v for k, v in source.state_dict().items() if not k.startswith('polar.')}
     load_matching_state(net, state, init)
