@@ -69,7 +69,13 @@ def _col(rows: list[dict[str, str]], key: str) -> list[float]:
     return out
 
 
-def plot_curves(train_csv: str | Path, val_csv: str | Path, png: str | Path) -> None:
+JOINT_LOSS_KEYS = ('loss', 'loss_pr', 'loss_rr', 'loss_cm', 'loss_fm')
+JOINT_VAL_KEYS = ('recall_at_1', 'recall_at_1_msgv', 'reg_success', 'reg_success_gt_pairs')
+
+
+def plot_curves(train_csv: str | Path, val_csv: str | Path, png: str | Path,
+                loss_keys: tuple[str, ...] = JOINT_LOSS_KEYS,
+                val_keys: tuple[str, ...] = JOINT_VAL_KEYS) -> None:
     """Two panels: per-step losses (moving average) and validation metrics per epoch."""
     import matplotlib
     matplotlib.use('Agg')
@@ -80,7 +86,7 @@ def plot_curves(train_csv: str | Path, val_csv: str | Path, png: str | Path) -> 
     fig, (ax_l, ax_v) = plt.subplots(1, 2, figsize=(11, 4))
     if train:
         step = np.asarray(_col(train, 'global_step'))
-        for key in ('loss', 'loss_pr', 'loss_rr', 'loss_cm', 'loss_fm'):
+        for key in loss_keys:
             y = np.asarray(_col(train, key))
             ok = np.isfinite(y)
             if not ok.any():
@@ -89,14 +95,14 @@ def plot_curves(train_csv: str | Path, val_csv: str | Path, png: str | Path) -> 
             ys = np.convolve(y[ok], np.ones(w) / w, mode='valid')
             ax_l.plot(step[ok][w - 1:], ys, label=key)
         for r0, r1 in zip(train, train[1:]):
-            if r0['stage'] != r1['stage']:
+            if r0.get('stage') != r1.get('stage'):
                 ax_l.axvline(float(r1['global_step']), color='k', ls=':', lw=1)
         ax_l.set_xlabel('step')
         ax_l.set_ylabel('loss (moving average)')
         ax_l.legend(fontsize=8)
     if val:
         step = _col(val, 'global_step')
-        for key in ('recall_at_1', 'recall_at_1_msgv', 'reg_success', 'reg_success_gt_pairs'):
+        for key in val_keys:
             ax_v.plot(step, _col(val, key), marker='o', label=key)
         ax_v.set_ylim(-0.02, 1.02)
         ax_v.set_xlabel('step')

@@ -9,7 +9,8 @@ polar image: a random yaw is a circular shift along sectors, an occlusion a blan
 
 Resumable: ``OUT/polar_checkpoint.safetensors`` (polar weights, Adam, RNGs, step; safetensors)
 every ``train.checkpoint_every_s``; ``OUT/polar_log.csv`` (every step, with samples/s) and
-``OUT/polar_val_log.csv`` (R@1 / R@5 on the validation worlds and on training worlds);
+``OUT/polar_val_log.csv`` (R@1 / R@5 on the validation worlds and on training worlds),
+``OUT/polar_curves.png`` (both plotted);
 ``OUT/polar_final.safetensors`` and ``OUT/polar_best.safetensors`` (inference format).
 After the last step MSGV's polar fusion is fitted on ``train.polar.fusion_data`` (worlds the
 descriptor did not train on; train/fusion.py) before the final export.
@@ -34,10 +35,13 @@ from hotfloc_core.train.checkpoint import (
     restore_rng,
     save_checkpoint,
 )
-from hotfloc_core.train.curves import CsvLog
+from hotfloc_core.train.curves import CsvLog, plot_curves
 from hotfloc_core.train.polar_data import BevSet, cross_session_split
 
 log = logging.getLogger(__name__)
+
+# Metadata of the init file describing the tensors the polar stage keeps unchanged.
+INHERITED_METADATA = ('registration_finetune', 'inference_settings')
 
 
 def contrastive_loss(desc: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor,
@@ -224,6 +228,8 @@ class PolarTrainer:
         log.info('polar step %d: %s', self.step, json.dumps(
             {k: round(v, 3) for k, v in row.items()}))
         tqdm.write('polar validation ' + ', '.join(f'{k} {v:.3f}' for k, v in row.items()))
+        plot_curves(self.log.path, self.val_log.path, self.out / 'polar_curves.png',
+                    ('loss',), tuple(k for k in row if 'recall' in k))
         score = row.get('val_recall_at_1', -self.step)
         if score > self.best:
             self.best = score
@@ -253,12 +259,19 @@ class PolarTrainer:
         return True
 
     def export(self, path: Path, metrics: dict | None = None) -> None:
-        from hotfloc_core.model.network import save_network
-        save_network(self.net, path, {
+        """Inference-format weights; the init file's records of the parts this stage keeps
+        (``INHERITED_METADATA``) are carried over."""
+        from hotfloc_core.model.network import read_metadata, save_network
+        meta = {}
+        if self.pc.init_from:
+            meta = {k: v for k, v in read_metadata(self.pc.init_from).items()
+                    if k in INHERITED_METADATA}
+        meta.update({
             'stage': 'polar', 'global_step': str(self.step), 'train_seed': str(self.tc.seed),
             'val_metrics': json.dumps(metrics or self.validate()),
             'polar_train': json.dumps(to_dict(self.pc)),
             'polar_fusion': json.dumps(self.fusion_result or {})})
+        save_network(self.net, path, meta)
 
 
 def _subset(data: BevSet, idx: np.ndarray) -> BevSet:
