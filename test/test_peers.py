@@ -74,6 +74,21 @@ def test_scan_context_index_retrieves_revisited_place():
     assert hits >= 8
 
 
+def test_scan_context_is_exhaustive_on_small_maps_and_prefilters_large_ones():
+    """Up to exhaustive_max entries every entry is compared (the strong form), so a place whose
+    ring key is far from the query's is still found; beyond it only the nearest ring keys."""
+    rng = np.random.default_rng(3)
+    descs = rng.random((30, 20, 60)).astype(np.float32)
+    query = np.roll(descs[7], 13, axis=1)
+    descs[7] *= 3.0            # same column pattern (cosine 1), ring key far from the query's
+    small = ScanContextIndex(descs, num_candidates=5)
+    assert small.exhaustive and small.search(query, 1)[0][0] == 7
+    assert 'exhaustive over 30 map entries' in small.settings()
+    large = ScanContextIndex(descs, num_candidates=5, exhaustive_max=10)
+    assert not large.exhaustive and large.search(query, 1)[0][0] != 7
+    assert 'ring-key pre-filter to 5 candidates' in large.settings()
+
+
 @pytest.fixture(scope='module')
 def pair():
     rng = np.random.default_rng(2)
