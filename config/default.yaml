@@ -82,7 +82,7 @@ retrieval:  # Global-descriptor search over the map database (faiss inner produc
   ivf_threshold: 100000  # entries, range [1000, ]
   ivf_nprobe: 16  # lists, range [1, 4096]
 accept:  # Gates a registration must pass for the pose to be published.
-  max_registrations: 20  # candidates, range [1, 100]
+  max_registrations: 5  # candidates, range [1, 100]
   selection: most_inliers  # one of most_inliers|first_passing
   min_inliers: 70  # correspondences, range [3, 100000]
   confident_inliers: 0  # correspondences, range [0, 100000]

@@ -5,7 +5,7 @@
 /**:
   ros__parameters:
     use_sim_time: false
-    reranker: msgv  # reranker; one of msgv|sgv|none
+    reranker: msgv  # reranker; one of msgv|sgv|polar|none
     preprocess.min_range_m: 0.0  # preprocess.min_range_m; unit m; range [0.0, 100.0]
     preprocess.crop_radius_m: 30.0  # preprocess.crop_radius_m; unit m; range [1.0, 500.0]
     preprocess.voxel_size_m: 0.4  # preprocess.voxel_size_m; unit m; range [0.01, 10.0]
@@ -16,7 +16,7 @@
     retrieval.index: flat  # retrieval.index; one of flat|ivf
     retrieval.ivf_threshold: 100000  # retrieval.ivf_threshold; unit entries; range [1000, ]
     retrieval.ivf_nprobe: 16  # retrieval.ivf_nprobe; unit lists; range [1, 4096]
-    accept.max_registrations: 20  # accept.max_registrations; unit candidates; range [1, 100]
+    accept.max_registrations: 5  # re-ranked candidates registered per submap (bench/policy.py: 5 localise as many as all 20 at a third of the time); unit candidates; range [1, 100]
     accept.selection: most_inliers  # most_inliers: register all max_registrations candidates, keep the passing one with most inliers; first_passing: stop at the first that passes; one of most_inliers|first_passing
     accept.min_inliers: 70  # accept.min_inliers; unit correspondences; range [3, 100000]
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
@@ -40,3 +40,4 @@
     publish_rate_limit: 0.0  # max submaps localised per second (0 = no limit); unit Hz; range [0.0, 1000.0]
     input_mode: submap  # submap: cloud is a body-frame submap; scans: accumulate scans; one of submap|scans; read-only at run time
     accumulate_distance_m: 20.0  # scans mode: travel per accumulated submap; unit m; range [0.1, 1000.0]
+    verify_map: true  # check every array checksum of the map before using it (at start and on reload_map); false for maps you trust

@@ -195,7 +195,10 @@ class RetrievalConfig:
 class AcceptConfig:
     """Gates a registration must pass for the pose to be published."""
 
-    max_registrations: int = spec(20, lo=1, hi=100, unit='candidates')
+    max_registrations: int = spec(5, lo=1, hi=100, unit='candidates',
+                                  doc='re-ranked candidates registered per submap '
+                                      '(bench/policy.py: 5 localise as many as all 20 at a '
+                                      'third of the time)')
     selection: str = spec('most_inliers', choices=POSE_SELECTIONS,
                           doc='most_inliers: register all max_registrations candidates, keep '
                               'the passing one with most inliers; first_passing: stop at the '
