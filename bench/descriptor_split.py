@@ -94,11 +94,20 @@ def main(argv: list[str] | None = None) -> int:
             return {'polar': PolarMaps(m_q[q], torch.stack([m_db[c] for c in top[q]]))}
 
         t0 = time.perf_counter()
-        ranked = np.stack([top[q][rr.rerank(l_q[q], [l_db[c] for c in top[q]],
-                                             sim[q, top[q]], **polar(q))[0]]
-                           for q in tqdm(range(len(qs)), desc=name, leave=False)])
-        rows[f'rerank {name}'] = recall_rows(ranked, dist, args.radius)
-        rows[f'rerank {name}']['ms_per_query'] = (time.perf_counter() - t0) * 1e3 / len(qs)
+        ranked, probs = [], []
+        for q in tqdm(range(len(qs)), desc=name, leave=False):
+            order, scores = rr.rerank(l_q[q], [l_db[c] for c in top[q]], sim[q, top[q]],
+                                      **polar(q))
+            ranked.append(top[q][order])
+            probs.append(scores)
+        ms = (time.perf_counter() - t0) * 1e3 / len(qs)
+        rows[f'rerank {name}'] = recall_rows(np.stack(ranked), dist, args.radius)
+        rows[f'rerank {name}']['ms_per_query'] = ms
+        if name == 'msgv':    # its score is a probability: BCE against within-radius labels
+            p = np.clip(np.stack(probs), 1e-7, 1 - 1e-7)
+            y = np.take_along_axis(dist, top, 1) <= args.radius
+            rows[f'rerank {name}']['bce'] = float(-np.mean(np.where(y, np.log(p),
+                                                                    np.log(1 - p))))
     if not args.no_scan_context:
         sc_db = np.stack([scan_context(data.points[i]) for i in db])
         sc_q = [scan_context(data.points[i]) for i in qs]
@@ -113,8 +122,9 @@ def main(argv: list[str] | None = None) -> int:
           f'{args.radius:g} m; top-{k} re-ranked')
     print(f"{'method':<{width}}  R@1    R@5    R@{k}")
     for name, r in rows.items():
+        bce = f"  BCE {r['bce']:.3f} (ln 2 = 0.693)" if 'bce' in r else ''
         print(f"{name:<{width}}  {r['recall_at_1']:.3f}  {r['recall_at_5']:.3f}  "
-              f"{r[f'recall_at_{k}']:.3f}")
+              f"{r[f'recall_at_{k}']:.3f}{bce}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1))
