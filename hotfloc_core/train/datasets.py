@@ -110,8 +110,36 @@ def cached_session(session: Path, preprocessor, cache_dir: str | Path) -> dict[s
     return data
 
 
+class WorldPoses:
+    """Ground-truth geometry of entries with ``poses`` (E, 4, 4) T_map_body and ``world`` (E,)
+    ids (entries of different worlds are never near each other)."""
+
+    poses: np.ndarray
+    world: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def distance(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Ground-truth position distance (metres) between entries i and j (broadcast);
+        +inf across worlds."""
+        d = np.linalg.norm(self.poses[i, :3, 3] - self.poses[j, :3, 3], axis=-1)
+        return np.where(self.world[i] == self.world[j], d, np.inf)
+
+    def neighbours(self, radius_m: float) -> list[np.ndarray]:
+        """Per entry, the other entries of its world within ``radius_m`` (int64 arrays)."""
+        out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(self)
+        for w in np.unique(self.world):
+            idx = np.flatnonzero(self.world == w)
+            tree = cKDTree(self.poses[idx, :3, 3])
+            for a, nb in zip(idx, tree.query_ball_point(self.poses[idx, :3, 3], radius_m)):
+                nb = idx[np.asarray(nb, dtype=np.int64)]
+                out[a] = nb[nb != a]
+        return out
+
+
 @dataclass
-class SubmapSet:
+class SubmapSet(WorldPoses):
     """All submaps of some worlds. points: list of (N_i, 3) float32 body frame, metres;
     poses (E, 4, 4) float64 T_map_body; world (E,) int64; session (E,) int64 (global ids)."""
 
@@ -142,23 +170,6 @@ class SubmapSet:
             raise InputError(f'no submaps found in {paths}')
         return cls(points, np.concatenate(poses), np.asarray(world, dtype=np.int64),
                    np.asarray(session, dtype=np.int64), names)
-
-    def distance(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        """Ground-truth position distance (metres) between entries i and j (broadcast);
-        +inf across worlds."""
-        d = np.linalg.norm(self.poses[i, :3, 3] - self.poses[j, :3, 3], axis=-1)
-        return np.where(self.world[i] == self.world[j], d, np.inf)
-
-    def neighbours(self, radius_m: float) -> list[np.ndarray]:
-        """Per entry, the other entries of its world within ``radius_m`` (int64 arrays)."""
-        out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(self)
-        for w in np.unique(self.world):
-            idx = np.flatnonzero(self.world == w)
-            tree = cKDTree(self.poses[idx, :3, 3])
-            for a, nb in zip(idx, tree.query_ball_point(self.poses[idx, :3, 3], radius_m)):
-                nb = idx[np.asarray(nb, dtype=np.int64)]
-                out[a] = nb[nb != a]
-        return out
 
     def T_cand_query(self, cand: int, query: int) -> np.ndarray:
         """Ground truth mapping query body-frame points into the candidate body frame."""

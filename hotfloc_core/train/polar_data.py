@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from hotfloc_core.errors import InputError
 from hotfloc_core.model.polar import BEV_CHANNELS, SLICE_EDGES_M, polar_bev
-from hotfloc_core.train.datasets import cached_session, find_sessions
+from hotfloc_core.train.datasets import WorldPoses, cached_session, find_sessions
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +57,7 @@ def cached_session_bev(session: Path, preprocessor, polar_cfg, cache_dir: str | 
 
 
 @dataclass
-class BevSet:
+class BevSet(WorldPoses):
     """BEV images of some worlds: bev (E, C, R, S) float16 torch; poses (E, 4, 4) float64
     T_map_body; world, session (E,) int64 (global ids)."""
 
@@ -66,9 +65,6 @@ class BevSet:
     poses: np.ndarray
     world: np.ndarray
     session: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.poses)
 
     @classmethod
     def load(cls, paths: list[str], preprocessor, polar_cfg, cache_dir: str | Path,
@@ -88,23 +84,6 @@ class BevSet:
             session += [k] * n
         return cls(torch.cat(bevs), np.concatenate(poses), np.asarray(world, np.int64),
                    np.asarray(session, np.int64))
-
-    def distance(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        """Ground-truth distance (metres) between entries i and j (broadcast); inf across
-        worlds."""
-        d = np.linalg.norm(self.poses[i, :3, 3] - self.poses[j, :3, 3], axis=-1)
-        return np.where(self.world[i] == self.world[j], d, np.inf)
-
-    def neighbours(self, radius_m: float) -> list[np.ndarray]:
-        """Per entry, the other entries of its world within ``radius_m``."""
-        out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(self)
-        for w in np.unique(self.world):
-            idx = np.flatnonzero(self.world == w)
-            tree = cKDTree(self.poses[idx, :3, 3])
-            for a, nb in zip(idx, tree.query_ball_point(self.poses[idx, :3, 3], radius_m)):
-                nb = idx[np.asarray(nb, dtype=np.int64)]
-                out[a] = nb[nb != a]
-        return out
 
 
 def cross_session_split(data: BevSet, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
