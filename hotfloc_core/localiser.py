@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from hotfloc_core.candidate_cache import CandidateCache
-from hotfloc_core.config import POSE_SELECTIONS
+from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.model.icp import refine_registration
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
@@ -78,6 +78,10 @@ class RefineSettings:
                    int(cfg.screen_points))
 
 
+# One source of defaults: a hand-built Localiser behaves like the node with the default config.
+_DEFAULTS = HotflocConfig()
+
+
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
@@ -92,12 +96,17 @@ class Localiser:
     preprocessor: callable (N, 3) float32 -> (M, 3) float32 (hotfloc_core.preprocess).
     """
 
-    def __init__(self, network, database, rerankers: dict, preprocessor, *, top_k: int = 20,
-                 default_reranker: str = 'msgv', max_registrations: int = 3,
-                 min_inliers: int = 12, min_inlier_ratio: float = 0.05,
-                 min_rerank_score: float = 0.0, selection: str = 'first_passing',
-                 candidate_cache: int = 0, confident_inliers: int = 0,
-                 refine: RefineSettings = RefineSettings(),
+    def __init__(self, network, database, rerankers: dict, preprocessor, *,
+                 top_k: int = _DEFAULTS.retrieval.top_k,
+                 default_reranker: str = _DEFAULTS.reranker,
+                 max_registrations: int = _DEFAULTS.accept.max_registrations,
+                 min_inliers: int = _DEFAULTS.accept.min_inliers,
+                 min_inlier_ratio: float = _DEFAULTS.accept.min_inlier_ratio,
+                 min_rerank_score: float = _DEFAULTS.accept.min_rerank_score,
+                 selection: str = _DEFAULTS.accept.selection,
+                 candidate_cache: int = _DEFAULTS.runtime.candidate_cache,
+                 confident_inliers: int = _DEFAULTS.accept.confident_inliers,
+                 refine: RefineSettings | None = None,
                  device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
@@ -105,7 +114,8 @@ class Localiser:
             raise InputError(f"selection '{selection}' is not one of {list(POSE_SELECTIONS)}")
         self.selection = selection
         self.confident_inliers = int(confident_inliers)
-        self.refine = refine
+        self.refine = refine if refine is not None else RefineSettings.from_config(
+            _DEFAULTS.refine)
         self.candidate_cache = CandidateCache(candidate_cache)
         self.network = network
         self.rerankers = dict(rerankers)

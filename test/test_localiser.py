@@ -113,12 +113,32 @@ class IdentityReranker:
 
 
 def make(db=None, **kw):
+    """A localiser on fakes; these tests exercise the first-passing policy unless they ask."""
     net = FakeNetwork()
+    policy = {'max_registrations': 3, 'selection': 'first_passing', 'refine': RefineSettings(),
+              'candidate_cache': 0, **kw}
     loc = Localiser(net, db or FakeDatabase(), {'none': IdentityReranker(),
                                                'rev': ReverseReranker()},
                     preprocessor=lambda p: np.asarray(p, np.float32), default_reranker='none',
-                    top_k=4, min_inliers=10, min_inlier_ratio=0.1, **kw)
+                    top_k=4, min_inliers=10, min_inlier_ratio=0.1, **policy)
     return loc, net
+
+
+def test_constructor_defaults_are_the_config_defaults():
+    """One source of defaults: a hand-built Localiser behaves like the node's default config."""
+    from hotfloc_core.config import HotflocConfig
+
+    cfg = HotflocConfig()
+    loc = Localiser(FakeNetwork(), FakeDatabase(), {'msgv': IdentityReranker()},
+                    preprocessor=lambda p: p)
+    assert (loc.top_k, loc.default_reranker) == (cfg.retrieval.top_k, cfg.reranker)
+    a = cfg.accept
+    assert (loc.max_registrations, loc.selection, loc.min_inliers, loc.min_inlier_ratio,
+            loc.min_rerank_score, loc.confident_inliers) == (
+        a.max_registrations, a.selection, a.min_inliers, a.min_inlier_ratio,
+        a.min_rerank_score, a.confident_inliers)
+    assert loc.refine == RefineSettings.from_config(cfg.refine)
+    assert loc.candidate_cache.size == cfg.runtime.candidate_cache
 
 
 def submap(first_x: float, stamp: int = 7) -> Submap:
