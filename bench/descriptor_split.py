@@ -14,7 +14,6 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -51,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from hotfloc_core.config import HotflocConfig
     from hotfloc_core.eval.peers.scan_context import ScanContextIndex, scan_context
+    from hotfloc_core.eval.report import write_json
     from hotfloc_core.model.network import load_network
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.rerank import make_reranker
@@ -126,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:<{width}}  {r['recall_at_1']:.3f}  {r['recall_at_5']:.3f}  "
               f"{r[f'recall_at_{k}']:.3f}{bce}")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1))
+        write_json(out, args.json)
     return 0
 
 

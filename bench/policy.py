@@ -14,7 +14,6 @@ re-rank + register stages.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -53,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from hotfloc_core.config import HotflocConfig
+    from hotfloc_core.eval.report import write_json
     from hotfloc_core.geometry import rre_deg, rte_m
     from hotfloc_core.localiser import Localiser, estimate_pose
     from hotfloc_core.mapping import write_map_from_clouds
@@ -127,8 +127,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{m['silent']:.3f}   {m['registrations_mean']:5.2f}          "
               f"{m['ms_mean']:.0f} (p95 {m['ms_p95']:.0f})")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1))
+        write_json(out, args.json)
     return 0
 
 

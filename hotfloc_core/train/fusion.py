@@ -40,19 +40,19 @@ def fusion_lists(net, data: SubmapSet, top_k: int = 20, radius_m: float = 3.0,
     encodings = [net.encode([torch.from_numpy(p)]) for p in
                  tqdm(data.points, desc='fusion encode', disable=not progress, leave=False)]
     desc = torch.cat([e.global_desc for e in encodings])
+    maps = torch.cat([e.polar_maps for e in encodings])
+    levels = [e.cloud(0) for e in encodings]     # each entry split once, used by many lists
     for w in np.unique(data.world):
         ids = np.flatnonzero(data.world == w)
         first = data.session[ids].min()
         db, qs = ids[data.session[ids] == first], ids[data.session[ids] != first]
         near = data.distance(qs[:, None], db[None, :]).min(1) <= radius_m
         for q in tqdm(qs[near], desc=f'fusion lists {w}', disable=not progress, leave=False):
-            sim = desc[db] @ desc[q]
-            top = db[sim.topk(min(top_k, len(db))).indices.numpy()]
-            cands = [encodings[c].cloud(0) for c in top]
-            logit = net.msgv.logits(encodings[q].cloud(0), cands)
-            polar, _ = aligned_similarity(encodings[q].polar_maps[0],
-                                          torch.cat([encodings[c].polar_maps for c in top]))
-            feats.append(torch.stack([logit, polar, desc[top] @ desc[q]], 1).float().cpu())
+            best = (desc[db] @ desc[q]).topk(min(top_k, len(db)))
+            top = db[best.indices.numpy()]
+            logit = net.msgv.logits(levels[q], [levels[c] for c in top])
+            polar, _ = aligned_similarity(maps[q], maps[top])
+            feats.append(torch.stack([logit, polar, best.values], 1).float().cpu())
             labels.append(torch.from_numpy(data.distance(np.full(len(top), q), top) <= radius_m))
     if not feats:
         raise InputError('fusion: no query has a database submap within the radius')

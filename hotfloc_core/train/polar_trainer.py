@@ -82,6 +82,7 @@ class PolarTrainer:
         self.train, self.val = train, val
         self.fusion_data = fusion_data      # SubmapSet or None
         self.fusion_result: dict | None = None
+        self.last_val: dict | None = None    # the latest validation row (exported with it)
         self.rng = np.random.default_rng(self.tc.seed)
         self.step = 0
         self.elapsed_s = 0.0
@@ -206,8 +207,8 @@ class PolarTrainer:
                 break
         bar.close()
         if self.step >= self.pc.steps:
-            self.fit_fusion()
-            self.export(self.out / 'polar_final.safetensors')
+            self.fit_fusion()        # the polar branch is unchanged: the last row holds
+            self.export(self.out / 'polar_final.safetensors', self.last_val)
 
     def fit_fusion(self) -> None:
         """Fit MSGV's polar fusion on ``fusion_data`` (no-op without data or fusion)."""
@@ -224,6 +225,7 @@ class PolarTrainer:
     def _end_of_block(self) -> None:
         row = self.validate()
         row['time_s'] = self.elapsed_s
+        self.last_val = row
         self.val_log.write(row)
         log.info('polar step %d: %s', self.step, json.dumps(
             {k: round(v, 3) for k, v in row.items()}))

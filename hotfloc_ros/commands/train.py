@@ -86,12 +86,12 @@ def _run_polar(cfg, out: Path, args: argparse.Namespace):
     from hotfloc_core.train.polar_data import BevSet
     from hotfloc_core.train.polar_trainer import PolarTrainer
 
-    net = polar_start_network(cfg)
-    pre = Preprocessor.from_config(cfg.preprocess)
-    torch.set_num_threads(cfg.train.num_threads)
     if not cfg.train.data:
         from hotfloc_core.errors import ConfigError
         raise ConfigError('train.data: no training data paths given')
+    net = polar_start_network(cfg)
+    pre = Preprocessor.from_config(cfg.preprocess)
+    torch.set_num_threads(cfg.train.num_threads)
     train = BevSet.load(cfg.train.data, pre, cfg.model.polar, cfg.train.cache_dir)
     val = BevSet.load(cfg.train.val_data, pre, cfg.model.polar, cfg.train.cache_dir) \
         if cfg.train.val_data else None
