@@ -22,6 +22,12 @@
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
     accept.min_inlier_ratio: 0.05  # accept.min_inlier_ratio; range [0.0, 1.0]
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
+    accept.odometry.enabled: true  # hold a fix that the odometry since the last published fix contradicts until the next fix confirms it
+    accept.odometry.max_translation_m: 4.0  # allowed distance between a fix and the last published fix carried forward by odometry, before drift; unit m; range [0.0, 1000.0]
+    accept.odometry.max_yaw_deg: 10.0  # allowed yaw difference to that prediction, before drift; unit deg; range [0.0, 180.0]
+    accept.odometry.translation_per_m: 0.05  # odometry drift: tolerance added per metre of odometry path since the reference fix; unit m per m travelled; range [0.0, 10.0]
+    accept.odometry.yaw_per_m_deg: 0.1  # odometry yaw drift: tolerance added per metre travelled; unit deg per m travelled; range [0.0, 180.0]
+    accept.odometry.max_gap_s: 120.0  # a reference (or held) fix older than this is not trusted: the next fix is published unchecked and becomes the reference; unit s; range [0.0, 86400.0]
     refine.candidates: 3  # most_inliers: refine the registrations with most inliers, then gate and select on the inliers recounted under the refined poses (the others are not selected); first_passing: refine each attempt before its gate; 0 = off; unit registrations; range [0, 100]
     refine.radii_m: [3.0, 2.0, 1.0]  # ICP match radius of each stage, coarse to fine; unit m; range [0.05, 50.0]
     refine.iterations: 10  # ICP steps per radius at most; range [1, 100]

@@ -192,6 +192,29 @@ class RetrievalConfig:
 
 
 @dataclass
+class OdometryGateConfig:
+    """Odometry consistency gate of successive fixes (no-op without odometry).
+
+    hotfloc_core/odometry_gate.py; the node reads the ``odom`` topic, evaluate the bag's."""
+
+    enabled: bool = spec(True, doc='hold a fix that the odometry since the last published fix '
+                                   'contradicts until the next fix confirms it')
+    max_translation_m: float = spec(4.0, lo=0.0, hi=1000.0, unit='m',
+                                    doc='allowed distance between a fix and the last published '
+                                        'fix carried forward by odometry, before drift')
+    max_yaw_deg: float = spec(10.0, lo=0.0, hi=180.0, unit='deg',
+                              doc='allowed yaw difference to that prediction, before drift')
+    translation_per_m: float = spec(0.05, lo=0.0, hi=10.0, unit='m per m travelled',
+                                    doc='odometry drift: tolerance added per metre of odometry '
+                                        'path since the reference fix')
+    yaw_per_m_deg: float = spec(0.1, lo=0.0, hi=180.0, unit='deg per m travelled',
+                                doc='odometry yaw drift: tolerance added per metre travelled')
+    max_gap_s: float = spec(120.0, lo=0.0, hi=86400.0, unit='s',
+                            doc='a reference (or held) fix older than this is not trusted: the '
+                                'next fix is published unchecked and becomes the reference')
+
+
+@dataclass
 class AcceptConfig:
     """Gates a registration must pass for the pose to be published."""
 
@@ -209,6 +232,7 @@ class AcceptConfig:
                                       'with at least this many inliers; 0 = register all')
     min_inlier_ratio: float = spec(0.05, lo=0.0, hi=1.0)
     min_rerank_score: float = spec(0.0, lo=0.0, hi=1.0)
+    odometry: OdometryGateConfig = section(OdometryGateConfig)
 
 
 @dataclass

@@ -1,0 +1,289 @@
+"""Odometry consistency gate (hotfloc_core/odometry_gate.py): pure gate, track, replay and node."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from hotfloc_core.config import OdometryGateConfig, load_config
+from hotfloc_core.errors import ConfigError
+from hotfloc_core.geometry import axis_angle_to_matrix, invert, make_transform, rotation_z
+from hotfloc_core.odometry_gate import (
+    GatedLocaliser,
+    OdometryGate,
+    OdometryTrack,
+    pose_difference,
+    read_bag_odometry,
+)
+from hotfloc_core.types import LocalisationResult, RegistrationResult
+
+S = 1_000_000_000
+ODOM_HZ = 10
+
+
+def _trajectory(n: int, speed: float = 2.0, seed: int = 0, scale_err: float = 0.02,
+                yaw_bias_deg_per_m: float = 0.05):
+    """Ground truth T_map_body at 10 Hz along a gentle curve, and drifting odometry of it
+    (scale error, yaw bias and noise; odometry frame = the start pose). -> (stamps, gt, odom)."""
+    rng = np.random.default_rng(seed)
+    stamps = (np.arange(n) * (S // ODOM_HZ)).astype(np.int64) + 5 * S
+    gt = [make_transform(rotation_z(0.3), [100.0, -40.0, 2.0])]
+    for _ in range(1, n):
+        step = make_transform(rotation_z(0.01 + rng.normal(0, 0.002)), [speed / ODOM_HZ, 0, 0])
+        gt.append(gt[-1] @ step)
+    odom = [np.eye(4)]
+    for i in range(1, n):
+        inc = invert(gt[i - 1]) @ gt[i]
+        d = float(np.linalg.norm(inc[:3, 3]))
+        noisy = inc.copy()
+        noisy[:3, 3] *= 1 + scale_err
+        noisy[:3, :3] = noisy[:3, :3] @ axis_angle_to_matrix(
+            [0, 0, np.radians(yaw_bias_deg_per_m) * d] + rng.normal(0, 1e-4, 3))
+        odom.append(odom[-1] @ noisy)
+    return stamps, np.stack(gt), np.stack(odom)
+
+
+def _noisy(T: np.ndarray, rng, sigma_m: float = 0.3, sigma_deg: float = 1.0) -> np.ndarray:
+    """A fix: the pose with registration-sized noise."""
+    E = make_transform(rotation_z(np.radians(rng.normal(0, sigma_deg))),
+                       rng.normal(0, sigma_m, 3))
+    return T @ E
+
+
+def _offset(T: np.ndarray, dx: float, dyaw_deg: float = 0.0) -> np.ndarray:
+    out = T.copy()
+    out[:3, :3] = rotation_z(np.radians(dyaw_deg)) @ out[:3, :3]
+    out[0, 3] += dx
+    return out
+
+
+def _gate(stamps, odom, **cfg) -> OdometryGate:
+    return OdometryGate(OdometryGateConfig(**cfg), OdometryTrack.from_arrays(stamps, odom))
+
+
+def _result(stamp: int, T: np.ndarray | None) -> LocalisationResult:
+    reg = RegistrationResult(np.eye(4), 100, 0.5, 200, 0.8)
+    return LocalisationResult(stamp, T is not None, T, None if T is None else np.eye(6), [],
+                              reg, 3, {'total': 1.0})
+
+
+# ------------------------------------------------------------------ track
+def test_track_interpolates_measures_path_and_refuses_gaps():
+    st = np.array([0, S, 2 * S, 3 * S], np.int64)
+    # a right angle: 1 m east, 1 m north, 1 m west (path 3 m, displacement 1 m)
+    xy = [(0, 0), (1, 0), (1, 1), (0, 1)]
+    poses = np.stack([make_transform(np.eye(3), [x, y, 0]) for x, y in xy])
+    track = OdometryTrack.from_arrays(st, poses, max_gap_s=0.6)
+    np.testing.assert_allclose(track.at(S // 2)[:3, 3], [0.5, 0, 0])
+    assert track.travelled(0, 3 * S) == pytest.approx(3.0)
+    assert track.travelled(S // 2, 5 * S // 2) == pytest.approx(2.0)
+    assert track.at(4 * S) is None and track.travelled(0, 4 * S) is None  # beyond the last
+    np.testing.assert_allclose(track.at(3 * S + S // 2)[:3, 3], [0, 1, 0])  # lag <= max gap
+    track.add(2 * S, np.eye(4))   # out of order: dropped
+    assert len(track) == 4
+    sparse = OdometryTrack.from_arrays(np.array([0, 10 * S]), poses[:2], max_gap_s=0.5)
+    assert sparse.at(5 * S) is None   # samples too far apart to interpolate
+
+
+# ------------------------------------------------------------------ pure gate
+def test_consistent_track_passes_every_fix():
+    stamps, gt, odom = _trajectory(600)
+    gate = _gate(stamps, odom)
+    rng = np.random.default_rng(1)
+    decisions = [gate.check(int(stamps[i]), _noisy(gt[i], rng)) for i in range(0, 600, 20)]
+    assert [d.status for d in decisions[:2]] == ['reference', 'consistent']
+    assert all(d.published for d in decisions)
+    assert gate.stats.held == 0 and gate.stats.consistent == len(decisions) - 1
+    assert max(d.translation_error_m for d in decisions[1:]) < 2.0
+
+
+def test_a_jump_contradicted_by_odometry_is_held_with_the_reason():
+    stamps, gt, odom = _trajectory(300)
+    gate = _gate(stamps, odom)
+    rng = np.random.default_rng(2)
+    assert gate.check(int(stamps[0]), _noisy(gt[0], rng)).published
+    assert gate.check(int(stamps[20]), _noisy(gt[20], rng)).published
+    bad = gate.check(int(stamps[40]), _offset(gt[40], 25.0))   # a wrong place 25 m away
+    assert not bad.published and bad.status == 'held'
+    assert bad.reason.startswith('odometry_jump') and bad.translation_error_m > 20
+    wrong_yaw = gate.check(int(stamps[50]), _offset(gt[50], 0.0, 40.0))   # right place, yaw off
+    assert wrong_yaw.status == 'held' and wrong_yaw.yaw_error_deg > 30
+    ok = gate.check(int(stamps[60]), _noisy(gt[60], rng))   # agrees with the reference again
+    assert ok.published and ok.status == 'consistent' and gate.pending is None
+    assert gate.stats.held == 2
+    # the reference moved with the published fixes, not the held ones
+    assert gate.reference.stamp_ns == int(stamps[60])
+
+
+def test_a_confirmed_jump_is_published_on_the_next_fix_and_becomes_the_reference():
+    """Kidnap: the robot is carried 60 m away; the odometry knows nothing of it."""
+    stamps, gt, odom = _trajectory(400)
+    kidnap = make_transform(rotation_z(1.2), [60.0, 35.0, 0.0])
+    gt_after = np.stack([kidnap @ T for T in gt])
+    gate = _gate(stamps, odom)
+    rng = np.random.default_rng(3)
+    got = [gate.check(int(stamps[i]), _noisy(gt[i], rng)) for i in (0, 20, 40)]
+    after = [gate.check(int(stamps[i]), _noisy(gt_after[i], rng)) for i in (60, 80, 100, 120)]
+    assert all(d.published for d in got)
+    assert [d.status for d in after] == ['held', 'confirmed', 'consistent', 'consistent']
+    assert gate.stats.held == 1 and gate.stats.confirmed == 1
+    assert gate.reference.stamp_ns == int(stamps[120])
+    # a wrong fix, then another wrong fix somewhere else: neither confirms the other
+    w1 = gate.check(int(stamps[140]), _offset(gt_after[140], 30.0))
+    w2 = gate.check(int(stamps[160]), _offset(gt_after[160], -30.0))
+    assert (w1.status, w2.status) == ('held', 'held')
+    assert gate.check(int(stamps[180]), _noisy(gt_after[180], rng)).status == 'consistent'
+
+
+def test_without_odometry_the_gate_is_a_no_op():
+    stamps, gt, odom = _trajectory(200)
+    for gate in (OdometryGate(OdometryGateConfig(), None),
+                 OdometryGate(OdometryGateConfig(), OdometryTrack()),
+                 # odometry that stops before the fixes
+                 OdometryGate(OdometryGateConfig(), OdometryTrack.from_arrays(stamps[:5],
+                                                                              odom[:5]))):
+        fixes = [gt[0], _offset(gt[50], 80.0), gt[100], _offset(gt[150], -50.0, 90.0)]
+        ds = [gate.check(int(stamps[i]), T) for i, T in zip((20, 50, 100, 150), fixes)]
+        assert all(d.published and d.status == 'no_odometry' for d in ds)
+        assert gate.stats.held == 0
+    off = _gate(stamps, odom, enabled=False)
+    assert off.check(int(stamps[0]), gt[0]).status == 'off'
+    assert off.check(int(stamps[50]), _offset(gt[50], 80.0)).published
+
+
+def test_tolerance_grows_with_the_distance_travelled():
+    """The same 6 m disagreement is a jump after 10 m of odometry, drift after 200 m."""
+    stamps, gt, odom = _trajectory(1200, speed=2.0, scale_err=0.0, yaw_bias_deg_per_m=0.0)
+    cfg = dict(max_translation_m=4.0, translation_per_m=0.02)   # 4.2 m at 10 m, 8 m at 200 m
+    short, long_ = _gate(stamps, odom, **cfg), _gate(stamps, odom, **cfg)
+    short.check(int(stamps[0]), gt[0])
+    long_.check(int(stamps[0]), gt[0])
+    d_short = short.check(int(stamps[50]), _offset(gt[50], 6.0))      # 10 m later
+    d_long = long_.check(int(stamps[1000]), _offset(gt[1000], 6.0))   # 200 m later
+    assert d_short.travelled_m == pytest.approx(10.0, rel=0.02)
+    assert d_long.travelled_m == pytest.approx(200.0, rel=0.02)
+    assert d_short.status == 'held' and d_long.status == 'consistent'
+    assert d_long.tolerance_m > d_short.tolerance_m
+    # yaw likewise: 12 deg off is held after 10 m (10.2 deg), fine after 200 m (14 deg)
+    y_short, y_long = _gate(stamps, odom, yaw_per_m_deg=0.02), \
+        _gate(stamps, odom, yaw_per_m_deg=0.02)
+    y_short.check(int(stamps[0]), gt[0])
+    y_long.check(int(stamps[0]), gt[0])
+    assert y_short.check(int(stamps[50]), _offset(gt[50], 0.0, 12.0)).status == 'held'
+    assert y_long.check(int(stamps[1000]), _offset(gt[1000], 0.0, 12.0)).status == 'consistent'
+
+
+def test_a_stale_reference_is_not_trusted():
+    stamps, gt, odom = _trajectory(1000)
+    gate = _gate(stamps, odom, max_gap_s=30.0)
+    gate.check(int(stamps[0]), gt[0])
+    far = _offset(gt[400], 70.0)          # 40 s later: reference stale, taken unchecked
+    d = gate.check(int(stamps[400]), far)
+    assert d.status == 'reference' and d.published
+    assert gate.check(int(stamps[420]), _offset(gt[420], 70.0)).status == 'consistent'
+
+
+def test_apply_withholds_the_pose_but_keeps_the_estimate():
+    stamps, gt, odom = _trajectory(200)
+    gate = _gate(stamps, odom)
+    first = _result(int(stamps[0]), gt[0])
+    assert gate.apply(first) is first
+    held = gate.apply(_result(int(stamps[40]), _offset(gt[40], 40.0)))
+    assert not held.accepted and held.T_map_query is None and held.covariance is None
+    assert held.reason.startswith('odometry_jump')
+    assert held.registration is not None and held.matched_index == 3
+    rejected = _result(int(stamps[60]), None)
+    assert gate.apply(rejected) is rejected and gate.last.status == 'not_accepted'
+    assert gate.stats.held == 1
+
+
+def test_pose_difference_is_translation_and_yaw():
+    T = make_transform(rotation_z(0.5), [1.0, 2.0, 3.0])
+    dt, dyaw = pose_difference(T, _offset(T, 3.0, -20.0))
+    assert dt == pytest.approx(3.0) and dyaw == pytest.approx(20.0)
+
+
+def test_config_section_is_strict():
+    cfg = load_config(None, {'accept': {'odometry': {'max_translation_m': 2.5}}})
+    assert cfg.accept.odometry.max_translation_m == 2.5 and cfg.accept.odometry.enabled
+    with pytest.raises(ConfigError, match='accept.odometry.max_translaton_m'):
+        load_config(None, {'accept': {'odometry': {'max_translaton_m': 2.5}}})
+    with pytest.raises(ConfigError, match='minimum'):
+        load_config(None, {'accept': {'odometry': {'max_gap_s': -1.0}}})
+
+
+# ------------------------------------------------------------------ replay path
+def _kidnap_session(n_odom: int = 300):
+    """A session whose ground truth jumps 60 m at submap 5 while odometry runs on smoothly."""
+    stamps, gt, odom = _trajectory(n_odom)
+    kidnap = make_transform(rotation_z(-0.8), [60.0, 30.0, 0.0])
+    sub_idx = np.arange(10, n_odom, 25)                       # 12 submaps, every 2.5 s
+    T_map = np.stack([(kidnap @ gt[i]) if k >= 5 else gt[i] for k, i in enumerate(sub_idx)])
+    rng = np.random.default_rng(4)
+    clouds = [rng.uniform(-20, 20, (50, 3)).astype(np.float32) for _ in sub_idx]
+    traj = SimpleNamespace(stamps_ns=stamps)
+    return SimpleNamespace(stamps_ns=stamps[sub_idx], submaps=clouds, T_map_body=T_map,
+                           trajectory=traj, T_odom_body=odom)
+
+
+class _Db:
+    def __len__(self):
+        return 1
+
+    def pose(self, i):
+        return np.eye(4)
+
+
+class _ScriptedLocaliser:
+    """Stands in for Localiser: 'accepts' every query at its ground truth except where told."""
+
+    default_reranker = 'msgv'
+    top_k = 1
+    min_inliers, min_inlier_ratio, min_rerank_score = 10, 0.0, 0.0
+
+    def __init__(self, gt: dict[int, np.ndarray], wrong: set[int]) -> None:
+        self.gt, self.wrong = gt, wrong
+        self.database = _Db()
+
+    def encode(self, submap, keep_points: bool = False):
+        return SimpleNamespace(stamp_ns=int(submap.stamp_ns), points=None)
+
+    def localise_encoded(self, query, reranker=None, database=None):
+        T = self.gt[query.stamp_ns].copy()
+        if query.stamp_ns in self.wrong:
+            T[1, 3] += 45.0
+        return _result(query.stamp_ns, T)
+
+
+def test_replay_reads_the_bag_odometry_and_gates_like_the_node(tmp_path):
+    """hotfloc evaluate's path: the bag's /odom feeds the gate around the localiser; a wrong
+    fix is held, the kidnap costs one fix, held fixes are counted."""
+    from hotfloc_core.eval.runner import run_evaluation
+    from hotfloc_core.io import open_source
+    from hotfloc_core.sim.writers import write_bag
+
+    session = _kidnap_session()
+    write_bag(tmp_path / 'kidnap', session)
+    odo = read_bag_odometry(tmp_path / 'kidnap', exclude=('/gt_pose',))
+    assert odo is not None and odo.topic == '/odom' and len(odo.track) == 300
+    queries = open_source(tmp_path / 'kidnap')
+    gt = {int(s): T for s, T in zip(session.stamps_ns, session.T_map_body)}
+    wrong = {int(session.stamps_ns[2])}
+    loc = _ScriptedLocaliser(gt, wrong)
+    gated = GatedLocaliser(loc, OdometryGateConfig(), odo.track)
+    run = run_evaluation(gated, queries, ['msgv'], progress=False)
+    accepted = [r.accepted for r in run.records['msgv']]
+    #            0     1     2 wrong 3     4     5 kidnap 6 ...
+    assert accepted == [True, True, False, True, True, False] + [True] * 6
+    assert gated.stats()['msgv']['held'] == 2 and gated.stats()['msgv']['confirmed'] == 1
+    # held fixes keep their estimate for the paper-protocol metrics
+    assert run.records['msgv'][5].T_map_est is not None
+    ungated = run_evaluation(_ScriptedLocaliser(gt, wrong), open_source(tmp_path / 'kidnap'),
+                             ['msgv'], progress=False)
+    assert all(r.accepted for r in ungated.records['msgv'])
+    # a folder dataset or a bag without odometry: no odometry, no gate
+    assert read_bag_odometry(tmp_path) is None
+    with pytest.raises(Exception, match='odometry topic'):
+        read_bag_odometry(tmp_path / 'kidnap', '/wheel_odom')
