@@ -60,16 +60,20 @@ def covariance_to_map(cov_cand: np.ndarray, T_map_cand: np.ndarray) -> np.ndarra
     return 0.5 * (cov + cov.T)
 
 
+_REFINE_DEFAULTS = HotflocConfig().refine
+
+
 @dataclass(frozen=True)
 class RefineSettings:
-    """ICP refinement of registrations (config ``refine``); candidates 0 = off."""
+    """ICP refinement of registrations (config ``refine``, whose defaults these are);
+    candidates 0 = off."""
 
-    candidates: int = 0
-    radii_m: tuple[float, ...] = (3.0, 2.0, 1.0)
-    iterations: int = 10
-    tolerance_m: float = 0.02
-    hypotheses: int = 0
-    screen_points: int = 0
+    candidates: int = _REFINE_DEFAULTS.candidates
+    radii_m: tuple[float, ...] = tuple(_REFINE_DEFAULTS.radii_m)
+    iterations: int = _REFINE_DEFAULTS.iterations
+    tolerance_m: float = _REFINE_DEFAULTS.tolerance_m
+    hypotheses: int = _REFINE_DEFAULTS.hypotheses
+    screen_points: int = _REFINE_DEFAULTS.screen_points
 
     @classmethod
     def from_config(cls, cfg) -> RefineSettings:

@@ -115,8 +115,8 @@ class IdentityReranker:
 def make(db=None, **kw):
     """A localiser on fakes; these tests exercise the first-passing policy unless they ask."""
     net = FakeNetwork()
-    policy = {'max_registrations': 3, 'selection': 'first_passing', 'refine': RefineSettings(),
-              'candidate_cache': 0, **kw}
+    policy = {'max_registrations': 3, 'selection': 'first_passing',
+              'refine': RefineSettings(candidates=0), 'candidate_cache': 0, **kw}
     loc = Localiser(net, db or FakeDatabase(), {'none': IdentityReranker(),
                                                'rev': ReverseReranker()},
                     preprocessor=lambda p: np.asarray(p, np.float32), default_reranker='none',

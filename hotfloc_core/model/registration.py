@@ -43,6 +43,9 @@ from hotfloc_core.model.registration_patches import Patches, build_patches, gath
 from hotfloc_core.model.sinkhorn import LearnableSinkhorn, log_sinkhorn
 from hotfloc_core.types import LevelFeatures, RegistrationResult
 
+# Keyword defaults of RegistrationHead: the config tree's (one source of defaults).
+_CFG = RegistrationConfig()
+
 # Patch-pair groups of ``fine_weights`` by the larger patch's member count (the rest: above).
 PATCH_BUCKETS = (12, 24)
 
@@ -72,16 +75,25 @@ def _decoder(in_dim: int, out_dim: int) -> nn.Module:
 class RegistrationHead(nn.Module):
     """Coarse-to-fine registration of a query against a candidate from their level features."""
 
-    def __init__(self, level_dims: list[int], hidden_dim: int = 64, num_heads: int = 4,
-                 blocks: list[str] | None = None, sigma_d_m: float = 4.8,
-                 sigma_a_deg: float = 15.0, angle_k: int = 3, coarse_dim: int = 128,
-                 fine_dim: int = 64, num_correspondences: int = 128, patch_mode: str = 'nearest',
-                 patch_size: int = 64, sinkhorn_iterations: int = 50,
-                 confidence_threshold: float = 0.05, mutual_topk: int = 2,
-                 acceptance_radius_m: float = 1.6, correspondence_threshold: int = 3,
-                 refinement_steps: int = 5, fine_level: int = 0, matching_radius_m: float = 1.6,
-                 positive_overlap: float = 0.1, num_gt_patches: int = 128,
-                 hypotheses: str = 'full', spectral_top: int = 0) -> None:
+    def __init__(self, level_dims: list[int], hidden_dim: int = _CFG.hidden_dim,
+                 num_heads: int = _CFG.num_heads, blocks: list[str] | None = None,
+                 sigma_d_m: float = _CFG.sigma_d_m, sigma_a_deg: float = _CFG.sigma_a_deg,
+                 angle_k: int = _CFG.angle_k, coarse_dim: int = _CFG.coarse_dim,
+                 fine_dim: int = _CFG.fine_dim,
+                 num_correspondences: int = _CFG.num_correspondences,
+                 patch_mode: str = _CFG.patch_mode, patch_size: int = _CFG.patch_size,
+                 sinkhorn_iterations: int = _CFG.sinkhorn_iterations,
+                 confidence_threshold: float = _CFG.confidence_threshold,
+                 mutual_topk: int = _CFG.mutual_topk,
+                 acceptance_radius_m: float = _CFG.acceptance_radius_m,
+                 correspondence_threshold: int = _CFG.correspondence_threshold,
+                 refinement_steps: int = _CFG.refinement_steps, fine_level: int = _CFG.fine_level,
+                 matching_radius_m: float = _CFG.matching_radius_m,
+                 positive_overlap: float = _CFG.positive_overlap,
+                 num_gt_patches: int = _CFG.num_gt_patches, hypotheses: str = _CFG.hypotheses,
+                 spectral_top: int = _CFG.spectral_top) -> None:
+        """Keyword defaults are ``RegistrationConfig()``'s (one source of defaults); ``blocks``
+        None = the config's block list."""
         super().__init__()
         if hypotheses not in LGR_HYPOTHESES:
             raise RegistrationError(f"registration.hypotheses '{hypotheses}' is not one of "
@@ -111,7 +123,7 @@ class RegistrationHead(nn.Module):
         self.fine_decoder = _decoder(level_dims[fine_level], fine_dim)
         self.transformer = GeometricTransformer(
             coarse_dim, hidden_dim, coarse_dim, num_heads,
-            list(blocks or ['self', 'cross', 'self', 'cross']), sigma_d_m, sigma_a_deg, angle_k)
+            list(blocks or _CFG.blocks), sigma_d_m, sigma_a_deg, angle_k)
         self.optimal_transport = LearnableSinkhorn(sinkhorn_iterations)
 
     @classmethod
