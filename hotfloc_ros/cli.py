@@ -21,6 +21,7 @@ SUBCOMMANDS = {
     'bench': 'Run a benchmark script from bench/',
     'info': 'Summarise (and verify) a map database, or dump the default config',
     'demo': 'Simulate, build a map, evaluate: the `make demo` job',
+    'reproduce': "The paper's Wild-Places / CS-Wild-Places tables from the datasets",
 }
 
 

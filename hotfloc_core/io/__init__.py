@@ -34,16 +34,24 @@ class SubmapSource:
     def __init__(self, path: str | Path, cloud_topic: str | None = None,
                  pose_topic: str | None = None, max_gap_s: float = 1.0,
                  skip_bad: bool = True) -> None:
-        from hotfloc_core.io import bags, folders
+        from hotfloc_core.io import bags, folders, wild_places
 
         self.path = Path(path)
+        self.layout = None       # wild_places.Layout for a (CS-)Wild-Places source
         self.skip_bad = skip_bad
         self.skipped_no_pose = 0
         self.skipped_bad = 0
         self._tf = None          # TfTree when poses come from TF (clouds may be in a sensor frame)
         self._tf_child = ''
         self._extrinsic_warned: set[str] = set()
-        if folders.is_folder_dataset(self.path):
+        if wild_places.is_wild_places(self.path):
+            self.kind = 'folder'
+            self.layout = wild_places.open_layout(self.path)
+            self._rows = wild_places.folder_rows(self.layout)
+            self.cloud_topic = self.pose_topic = None
+            self._count = len(self._rows)
+            log.info('source: %s', self.layout.describe())
+        elif folders.is_folder_dataset(self.path):
             self.kind = 'folder'
             self._rows = folders.read_poses_csv(self.path)
             self.cloud_topic = self.pose_topic = None
@@ -62,7 +70,8 @@ class SubmapSource:
             self._count = bags.count_messages(self.path, self.cloud_topic)
         elif self.path.exists():
             raise InputError(f'{self.path}: neither a rosbag2 (metadata.yaml, .mcap, .db3) nor '
-                             'a folder dataset (submaps/ + poses.csv)')
+                             'a folder dataset (submaps/ + poses.csv) nor a (CS-)Wild-Places '
+                             'sequence (Clouds/ or clouds/ + poses CSV)')
         else:
             raise InputError(f'{self.path}: no such file or directory')
 
@@ -70,6 +79,8 @@ class SubmapSource:
         return self._count
 
     def describe(self) -> str:
+        if self.layout is not None:
+            return self.layout.describe()
         if self.kind == 'folder':
             return f'folder {self.path}'
         return f'bag {self.path} clouds {self.cloud_topic} poses {self.pose_topic}'

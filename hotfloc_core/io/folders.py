@@ -87,7 +87,11 @@ def load_cloud(path: str | Path) -> np.ndarray:
             if raw.size % 4:
                 raise InputError(f'{p}: KITTI .bin size {raw.size * 4} B is not a multiple of 16')
             arr = raw.reshape(-1, 4)
-        elif suffix in ('.pcd', '.ply'):
+        elif suffix == '.pcd':
+            from hotfloc_core.io.wild_places import read_pcd
+
+            arr = read_pcd(p)
+        elif suffix == '.ply':
             arr = _load_open3d(p)
         else:
             raise InputError(f'{p}: unsupported submap format {suffix!r} '

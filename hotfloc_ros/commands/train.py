@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from hotfloc_core.train.trainer import Trainer
 
     overrides = {'train': {'device': args.device}} if args.device else None
-    cfg = load_config(args.config, overrides)
+    cfg = wild_places_data(load_config(args.config, overrides))
     out = Path(args.out or cfg.train.out_dir)
     net = None
     if cfg.train.polar.steps > 0:
@@ -76,6 +76,33 @@ def run(args: argparse.Namespace) -> int:
     print(f'hotfloc train: run folder {out} (stage {trainer.progress.stage}, '
           f'global step {trainer.progress.global_step})')
     return 0
+
+
+def wild_places_data(cfg):
+    """cfg with each (CS-)Wild-Places path of train.data replaced by folder datasets of its
+    published training split and each of train.val_data by its test-region submaps
+    (hotfloc_core/io/wild_places.py, written under train.cache_dir)."""
+    import dataclasses
+
+    from hotfloc_core.io import wild_places
+
+    def convert(paths: list[str], split: str) -> list[str]:
+        out = []
+        for p in paths:
+            if wild_places.is_wild_places(p):
+                worlds = wild_places.write_training_folders(p, cfg.train.cache_dir, split)
+                print(f'hotfloc train: {p}: {wild_places.open_layout(p).describe()}, '
+                      f'{split} split -> {", ".join(worlds)}')
+                out += worlds
+            else:
+                out.append(p)
+        return out
+
+    data, val = convert(cfg.train.data, 'train'), convert(cfg.train.val_data, 'test')
+    if data == list(cfg.train.data) and val == list(cfg.train.val_data):
+        return cfg
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, data=data,
+                                                              val_data=val))
 
 
 def _run_polar(cfg, out: Path, args: argparse.Namespace):
