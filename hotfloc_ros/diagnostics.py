@@ -31,6 +31,7 @@ class NodeCounters:
     dropped_stale: int = 0  # overwritten by a newer submap before the worker took it
     dropped_rate_limit: int = 0  # skipped because of publish_rate_limit
     dropped_scans: int = 0  # scans mode: scan queue overflow or no odometry for the scan
+    held_odometry: int = 0  # accepted fixes the odometry gate held back (odometry_jump)
 
     def as_pairs(self) -> list[tuple[str, str]]:
         pairs = [(f.name, str(getattr(self, f.name))) for f in fields(self)]

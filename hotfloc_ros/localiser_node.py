@@ -3,10 +3,13 @@
 Threads: the executor runs the callbacks, which only hand messages over (never block); one
 worker thread takes the *latest* submap (older unprocessed ones are dropped and counted), runs
 ``hotfloc_core.localiser.Localiser.localise`` and publishes. In ``scans`` mode a second thread
-accumulates raw scans with odometry into submaps (hotfloc_ros/scan_accumulator.py).
+accumulates raw scans with odometry into submaps (hotfloc_ros/scan_accumulator.py). With
+odometry (``odom``, optional in ``submap`` mode) every accepted fix passes the odometry
+consistency gate (hotfloc_core/odometry_gate.py, ``accept.odometry``) before it is published.
 
 Topics (node-relative, remappable): sub ``cloud`` (PointCloud2; sensor-data QoS unless
-``reliability:=reliable``) and in scans mode ``odom`` (nav_msgs/Odometry); pub ``~/pose``
+``reliability:=reliable``) and ``odom`` (nav_msgs/Odometry; required in scans mode, feeds the
+odometry gate in both modes); pub ``~/pose``
 (PoseWithCovarianceStamped in ``map_frame``, stamp = submap stamp, reliable + transient local,
 depth 1, like AMCL), ``~/candidates`` (PoseArray, re-ranked order), ``~/markers``
 (MarkerArray) and ``/diagnostics`` (DiagnosticArray). Services ``~/reload_map`` and
@@ -30,6 +33,7 @@ import time
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
@@ -40,10 +44,12 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from hotfloc_core.errors import ConfigError, HotflocError
+from hotfloc_core.odometry_gate import OdometryGate, OdometryTrack
 from hotfloc_core.types import LocalisationResult, Submap
 from hotfloc_ros import diagnostics as diag
 from hotfloc_ros.conversions import (
     candidates_to_pose_array,
+    odometry_to_matrix,
     pointcloud2_to_submap,
     result_to_pose_msg,
     stamp_to_ns,
@@ -85,6 +91,9 @@ class LocaliserNode(Node):
         self._last_stamp_ns: int | None = None
         self._busy_since: float | None = None  # monotonic s when the current submap started
         self._hw = self.get_fully_qualified_name()
+        self._odom_track = OdometryTrack()
+        self._gate = OdometryGate(self.cfg.accept.odometry, self._odom_track)  # worker only
+        self._gate_reset = threading.Event()
 
         self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/pose', POSE_QOS)
         self.cand_pub = self.create_publisher(PoseArray, '~/candidates', OUTPUT_QOS)
@@ -99,10 +108,12 @@ class LocaliserNode(Node):
         if node_cfg.input_mode == 'scans':
             from hotfloc_ros.scan_input import ScanInput
             self._scans = ScanInput(self, node_cfg, self._slot.put, self._report_error,
-                                    self._sub_group)
+                                    self._sub_group, on_odometry=self._odom_track.add)
         else:
             self.create_subscription(PointCloud2, node_cfg.cloud_topic, self._on_cloud,
                                      cloud_qos(node_cfg.reliability),
+                                     callback_group=self._sub_group)
+            self.create_subscription(Odometry, node_cfg.odom_topic, self._on_odom, 50,
                                      callback_group=self._sub_group)
         self.create_service(Trigger, '~/reload_map', self._on_reload_map,
                             callback_group=self._srv_group)
@@ -120,6 +131,14 @@ class LocaliserNode(Node):
         if self._slot.put(msg):
             with self._lock:
                 self.counters.dropped_stale += 1
+
+    def _on_odom(self, msg: Odometry) -> None:
+        try:
+            stamp, T = odometry_to_matrix(msg)
+        except HotflocError as exc:
+            self._report_error(f'bad odometry: {exc}', 0)
+            return
+        self._odom_track.add(stamp, T)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {p.name: p.value for p in params}
@@ -154,6 +173,7 @@ class LocaliserNode(Node):
                 db = MapDatabase.open(path, expected_fingerprint=loc.network.fingerprint(),
                                       verify=cfg.node.verify_map)
                 loc.swap_database(db)
+                self._gate_reset.set()   # the worker's next fix starts a new reference
                 n = len(db)
                 with self._lock:
                     self._map_error = ''
@@ -262,6 +282,11 @@ class LocaliserNode(Node):
             if pending:
                 apply_live_config(loc, cfg, pending)
             result = loc.localise(submap)
+            if self._gate_reset.is_set():
+                self._gate_reset.clear()
+                self._gate.reset()
+            self._gate.cfg = cfg.accept.odometry
+            result = self._gate.apply(result)
         except HotflocError as exc:
             self._report_error(f'{type(exc).__name__}: {exc}', stamp_ns)
             return
@@ -269,6 +294,7 @@ class LocaliserNode(Node):
         self._publish(result, cfg.node.map_frame)
 
     def _publish(self, result: LocalisationResult, map_frame: str) -> None:
+        gate = self._gate.last
         if result.accepted:
             self.pose_pub.publish(result_to_pose_msg(result, map_frame))
         self.cand_pub.publish(candidates_to_pose_array(result.candidates, result.stamp_ns,
@@ -280,8 +306,11 @@ class LocaliserNode(Node):
                 self.counters.accepted += 1
             else:
                 self.counters.rejected += 1
+            if gate.status == 'held':
+                self.counters.held_odometry += 1
             counters = diag.NodeCounters(**vars(self.counters))
-        status = diag.result_status(result, counters, self._hw, self._info_pairs())
+        status = diag.result_status(result, counters, self._hw,
+                                    self._info_pairs() + gate.as_pairs())
         self.diag_pub.publish(diag.diagnostic_array([status], self._now_ns()))
 
     def _report_error(self, reason: str, stamp_ns: int) -> None:

@@ -27,12 +27,13 @@ class ScanInput:
     """Owns the scan / odometry subscriptions and the accumulation thread of one node."""
 
     def __init__(self, node, node_cfg, emit: Callable, report_error: Callable,
-                 callback_group) -> None:
+                 callback_group, on_odometry: Callable | None = None) -> None:
         from hotfloc_ros.qos import cloud_qos
 
         self._node = node
         self._emit = emit
         self._report_error = report_error
+        self._on_odometry = on_odometry  # (stamp ns, T_odom_body): the node's odometry gate
         self._scans: deque = deque()
         self._cond = threading.Condition()
         self._odom = OdometryBuffer()
@@ -62,6 +63,8 @@ class ScanInput:
         with self._cond:
             self._odom.add(stamp, T)
             self._cond.notify()
+        if self._on_odometry is not None:
+            self._on_odometry(stamp, T)
 
     def _count_drop(self) -> None:
         with self._node._lock:

@@ -287,3 +287,67 @@ def test_replay_reads_the_bag_odometry_and_gates_like_the_node(tmp_path):
     assert read_bag_odometry(tmp_path) is None
     with pytest.raises(Exception, match='odometry topic'):
         read_bag_odometry(tmp_path / 'kidnap', '/wheel_odom')
+
+
+# ------------------------------------------------------------------ node
+@pytest.mark.ros
+def test_node_holds_a_jump_and_publishes_the_confirmed_kidnap():
+    """LocaliserNode in process (real rclpy, scripted localiser): odometry from the ``odom``
+    topic callback gates the poses; /diagnostics carries the reason and the held count."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from ros_harness import unique_domain_id
+
+    from hotfloc_core.geometry import matrix_to_quat
+    from hotfloc_core.types import Submap
+    from hotfloc_ros.conversions import ns_to_stamp
+    from hotfloc_ros.diagnostics import OK, WARN, status_values
+    from hotfloc_ros.localiser_node import LocaliserNode
+
+    session = _kidnap_session()
+    gt = {int(s): T for s, T in zip(session.stamps_ns, session.T_map_body)}
+    wrong = int(session.stamps_ns[2])
+
+    class Loc:
+        database = _Db()
+
+        def localise(self, submap):
+            T = gt[submap.stamp_ns].copy()
+            if submap.stamp_ns == wrong:
+                T[1, 3] += 45.0
+            return _result(submap.stamp_ns, T)
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=unique_domain_id())
+    node = LocaliserNode(context=ctx)
+    try:
+        poses, statuses = [], []
+        node.pose_pub.publish = poses.append
+        node.diag_pub.publish = lambda msg: statuses.extend(msg.status)
+        with node._lock:
+            node._localiser, node._map_error = Loc(), ''
+        for stamp, T in zip(session.trajectory.stamps_ns, session.T_odom_body):
+            msg = Odometry()
+            msg.header.stamp = ns_to_stamp(int(stamp))
+            q = matrix_to_quat(T[:3, :3])
+            msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = \
+                (float(v) for v in T[:3, 3])
+            o = msg.pose.pose.orientation
+            o.x, o.y, o.z, o.w = (float(v) for v in q)
+            node._on_odom(msg)
+        for stamp, pts in zip(session.stamps_ns, session.submaps):
+            node._process(Submap(pts, int(stamp)))
+        published = [int(p.header.stamp.sec) * S + int(p.header.stamp.nanosec) for p in poses]
+        held = [int(session.stamps_ns[2]), int(session.stamps_ns[5])]
+        assert published == [int(s) for s in session.stamps_ns if int(s) not in held]
+        vals = [status_values(s) for s in statuses]
+        assert [v['odometry_gate'] for v in vals] == \
+            ['reference', 'consistent', 'held', 'consistent', 'consistent', 'held',
+             'confirmed'] + ['consistent'] * 5
+        assert vals[2]['reason'].startswith('odometry_jump')
+        assert statuses[2].level == WARN and statuses[6].level == OK
+        assert vals[-1]['held_odometry'] == '2' and node.counters.accepted == 10
+    finally:
+        node.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
