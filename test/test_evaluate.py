@@ -102,6 +102,12 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
         pub = m['published']
         assert pub['localised'] + pub['wrong'] + pub['silent'] == pytest.approx(1.0)
         assert pub['silent'] == pytest.approx(1.0 - m['accepted_rate'])
+        # re-gating the settled registrations at the shipped accept.min_inliers reproduces the
+        # localiser's own accept decision
+        op = m['pr_curve']['operating_point']
+        assert op['threshold'] == cfg.accept.min_inliers
+        assert op['recall'] == pytest.approx(pub['localised'])
+        assert op['wrong'] == pytest.approx(pub['wrong'])
     assert 'What the node publishes' in table
     # one shared encoding: identical encode timings across the re-rankers, per query
     enc = {m: [q for q in data['per_query'][m]] for m in data['results']}
@@ -110,7 +116,7 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
     assert data['results']['none']['recall_at_5']['10'] == 1.0
     assert data['config']['retrieval']['top_k'] == 4
     for name in ('report.md', 'metrics.json', 'trajectory.png', 'recall_at_n.png',
-                 'error_cdf.png', 'runtime.png'):
+                 'error_cdf.png', 'runtime.png', 'precision_recall.png'):
         assert (root / 'report' / name).stat().st_size > 100
     assert '## Results' in (root / 'report' / 'report.md').read_text()
 
@@ -139,6 +145,10 @@ def test_evaluate_with_peers(setup):
     assert set(peers) == {'scan_context', 'fpfh_ransac', 'kiss_matcher'}
     for m in peers.values():
         assert METRIC_KEYS <= set(m) and m['num_queries'] == 3
+        # every peer has an inlier count: a tuned gate scored on the test split, and a curve
+        assert m['gated']['num_queries'] == 1 and 'inlier' in m['gated']['confidence']
+        assert len(m['pr_curve']['threshold']) >= 1
+    assert data['peer_gate']['tuning_queries'] == 2 and data['peer_gate']['reference'] == 'msgv'
     # the registration peers register exactly the pairs ranked by msgv
     ours = data['per_query']['msgv']
     for name in ('fpfh_ransac', 'kiss_matcher'):

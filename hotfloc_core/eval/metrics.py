@@ -39,6 +39,10 @@ class QueryRecord:
     timings_ms: per-stage wall time in milliseconds (keys from ``STAGES``; missing = not run).
     matched_index: database index of the candidate whose registration gave T_map_est (None:
         unknown or none); the registration peers register exactly this pair.
+    confidence: the score the method's acceptance gate thresholds (ours: inliers of the settled
+        registration; peers: their registration's inliers); None when there is none.
+    passes_other_gates: whether the estimate passes the gates other than the confidence
+        threshold (ours: inlier ratio and re-rank score); see hotfloc_core.eval.gates.
     """
 
     stamp_ns: int
@@ -48,6 +52,8 @@ class QueryRecord:
     accepted: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
     matched_index: int | None = None
+    confidence: float | None = None
+    passes_other_gates: bool = True
 
 
 def radius_key(r: float) -> str:

@@ -1,4 +1,5 @@
-"""PNG plots of an evaluation: trajectory by error, Recall@N, error CDFs, runtime breakdown."""
+"""PNG plots of an evaluation: trajectory by error, Recall@N, error CDFs, runtime breakdown,
+precision-recall over the acceptance threshold."""
 
 from __future__ import annotations
 
@@ -6,7 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hotfloc_core.eval.gates import gate_summary
 from hotfloc_core.eval.metrics import per_query, radius_key, recall_curve
+from hotfloc_core.eval.peers import PEER_NAMES
 from hotfloc_core.eval.runner import EvalRun
 
 STAGES = ('preprocess', 'encode', 'retrieve', 'rerank', 'register')
@@ -23,7 +26,8 @@ def _plt():
 
 def write_plots(run: EvalRun, out_dir: str | Path, radii_m: list[float],
                 success_rte_m: float = 2.0, success_rre_deg: float = 5.0) -> list[Path]:
-    """Write trajectory.png, recall_at_n.png, error_cdf.png, runtime.png; return their paths."""
+    """Write trajectory.png, recall_at_n.png, error_cdf.png, runtime.png and, when a method has
+    a confidence, precision_recall.png; return their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plt = _plt()
@@ -119,4 +123,42 @@ def write_plots(run: EvalRun, out_dir: str | Path, radii_m: list[float],
     paths.append(out / 'runtime.png')
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
+
+    # 5. Precision-recall over the acceptance threshold, operating points marked.
+    curves = gate_summary(run.records, run.db_xy, radii_m, PEER_NAMES, run.pair_method,
+                          run.gate_thresholds, run.confidence_names, success_rte_m,
+                          success_rre_deg)['curves']
+    if curves:
+        paths.append(write_pr_plot(curves, out / 'precision_recall.png'))
     return paths
+
+
+def write_pr_plot(curves: dict[str, dict], path: str | Path) -> Path:
+    """{method: pr_curve object (hotfloc_core.eval.gates)} -> one PNG, operating points marked."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for i, (method, c) in enumerate(curves.items()):
+        color = f'C{i}'
+        keep = [j for j, p in enumerate(c['precision']) if p is not None]
+        rec = 100 * np.array([c['recall'][j] for j in keep])
+        prec = 100 * np.array([c['precision'][j] for j in keep])
+        ax.plot(rec, prec, '.-', color=color, ms=3, lw=1, label=f"{method} ({c['confidence']})")
+        op = c.get('operating_point')
+        if op and op.get('precision') is not None:
+            ax.plot(100 * op['recall'], 100 * op['precision'], marker='*', ms=14, color=color,
+                    mec='k', ls='none')
+            ax.annotate(f"{op['label']} {op['threshold']:g}", (100 * op['recall'],
+                        100 * op['precision']), textcoords='offset points', xytext=(6, -12),
+                        fontsize=7)
+    ax.set_xlabel('localised: published and right (% of queries)')
+    ax.set_ylabel('precision of published poses (%)')
+    ax.set_xlim(0, 101)
+    ax.set_ylim(0, 101)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc='lower left')
+    ax.set_title('precision-recall over the acceptance threshold (star: operating point)')
+    fig.tight_layout()
+    p = Path(path)
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hotfloc_core.eval.gates import gate_summary
 from hotfloc_core.eval.metrics import compute_metrics, radius_key
 from hotfloc_core.eval.peers import PEER_NAMES
 from hotfloc_core.eval.runner import EvalRun
@@ -22,12 +23,22 @@ def build_payload(run: EvalRun, *, radii_m: list[float], map_path: str, queries:
                   model_fingerprint: str = '', extra: dict | None = None) -> dict:
     """The evaluate JSON: top-level map, queries, weights, config, hotfloc_version, results.
 
-    results.<reranker> and results.peers.<peer> each hold compute_metrics' object.
+    results.<reranker> and results.peers.<peer> each hold compute_metrics' object, plus
+    ``pr_curve`` (methods with a confidence; hotfloc_core.eval.gates) and, for peers with a
+    confidence, ``gated`` (the peer behind a gate tuned to our precision); ``peer_gate``
+    describes that tuning (None without such peers).
     """
+    gates = gate_summary(run.records, run.db_xy, radii_m, PEER_NAMES, run.pair_method,
+                         run.gate_thresholds, run.confidence_names, success_rte_m,
+                         success_rre_deg)
     results: dict = {}
     for method, records in run.records.items():
         m = compute_metrics(records, run.db_xy, radii_m, success_rte_m, success_rre_deg,
                             pr_success_radius_m)
+        if method in gates['curves']:
+            m['pr_curve'] = gates['curves'][method]
+        if method in gates['peers']:
+            m['gated'] = gates['peers'][method]
         if method in PEER_NAMES:
             results.setdefault('peers', {})[method] = m
         else:
@@ -45,6 +56,7 @@ def build_payload(run: EvalRun, *, radii_m: list[float], map_path: str, queries:
                      'peer_settings': dict(run.peer_settings)},
         'num_inputs': run.num_inputs, 'input_errors': run.input_errors,
         'results': results,
+        'peer_gate': gates['tuning'],
         'per_query': per_query_rows(run, success_rte_m, success_rre_deg),
     }
     if extra:
@@ -123,6 +135,53 @@ def operating_table(payload: dict) -> str:
     return '\n'.join(lines)
 
 
+def gated_peers_table(payload: dict) -> str | None:
+    """Markdown table of the peers behind their tuned gates next to ours, on the test split
+    (None when no peer has a confidence)."""
+    tuning = payload.get('peer_gate')
+    peers = {m: v['gated'] for m, v in payload['results'].get('peers', {}).items()
+             if 'gated' in v}
+    if not tuning or not peers:
+        return None
+    lines = ['| method | gate | localised | wrong | silent | precision | queries |',
+             '|---|---|---|---|---|---|---|']
+    ref = tuning.get('reference_published')
+    if ref is not None:
+        m = payload['results'][tuning['reference']]
+        thr = m.get('pr_curve', {}).get('operating_point') or {}
+        gate = f"inliers >= {thr['threshold']:g} (shipped)" if thr else 'shipped'
+        den = (ref['localised'] or 0) + (ref['wrong'] or 0)
+        lines.append(f"| {tuning['reference']} | {gate} | {_pct(ref['localised'])} | "
+                     f"{_pct(ref['wrong'])} | {_pct(ref['silent'])} | "
+                     f"{_pct(ref['localised'] / den if den else None)} | "
+                     f"{tuning['test_queries']} |")
+    for name, g in peers.items():
+        pub = g['published']
+        lines.append(f"| peer: {name} | {g['gate']} | {_pct(pub['localised'])} | "
+                     f"{_pct(pub['wrong'])} | {_pct(pub['silent'])} | "
+                     f"{_pct(g['accepted_precision'])} | {g['num_queries']} |")
+    return '\n'.join(lines)
+
+
+def pr_table(payload: dict) -> str | None:
+    """Markdown table of each curve's operating point (None without curves)."""
+    rows = [(label, m['pr_curve']) for label, m in method_rows(payload) if m.get('pr_curve')]
+    if not rows:
+        return None
+    lines = ['| method | confidence | operating point | threshold | precision | localised | '
+             'wrong | best localised at >= that precision |', '|---|---|---|---|---|---|---|---|']
+    for label, c in rows:
+        op = c.get('operating_point') or {}
+        best = None
+        if op.get('precision') is not None:
+            best = max((r for p, r in zip(c['precision'], c['recall'])
+                        if p is not None and p >= op['precision'] - 1e-12), default=None)
+        lines.append(f"| {label} | {c['confidence']} | {op.get('label', '-')} | "
+                     f"{_num(op.get('threshold'), 'g')} | {_pct(op.get('precision'))} | "
+                     f"{_pct(op.get('recall'))} | {_pct(op.get('wrong'))} | {_pct(best)} |")
+    return '\n'.join(lines)
+
+
 def results_table(payload: dict) -> str:
     """Markdown table of every method (percentages for recalls and success rates)."""
     radii = [radius_key(r) for r in payload['protocol']['recall_radii_m']]
@@ -154,6 +213,22 @@ def runtime_table(payload: dict) -> str:
     return '\n'.join(lines)
 
 
+def _gate_sections(payload: dict) -> list[str]:
+    out = []
+    gated = gated_peers_table(payload)
+    if gated is not None:
+        t = payload['peer_gate']
+        out += ['## Peers behind a gate as precise as ours (test split)', '',
+                f"Each peer's confidence threshold is the lowest reaching precision "
+                f"{_pct(t['precision_target'])} % ({t['target_from']}) on the tuning split "
+                f"({t['tuning_queries']} queries; {t['split']}); all rows are scored on the "
+                f"{t['test_queries']} test queries.", '', gated, '']
+    pr = pr_table(payload)
+    if pr is not None:
+        out += ['## Acceptance threshold operating points (all evaluated queries)', '', pr, '']
+    return out
+
+
 def write_markdown(payload: dict, path: str | Path, plots: list[Path] | None = None) -> Path:
     """The human report: sources, protocol, results and runtime tables, plots."""
     p = Path(path)
@@ -178,6 +253,7 @@ def write_markdown(payload: dict, path: str | Path, plots: list[Path] | None = N
         'localised = a published pose within the success thresholds, wrong = a published pose '
         'outside them, silent = no pose published (gates as configured). Peers have no gate: '
         'they publish every estimate.', '', operating_table(payload), '',
+        *_gate_sections(payload),
         '## Results, paper protocol (percent; gates ignored)', '', results_table(payload), '',
         '## Runtime (ms, mean ± std per query)', '', runtime_table(payload), '',
         '## Gates', '', '| method | accepted | precision of accepted |', '|---|---|---|',
@@ -186,6 +262,14 @@ def write_markdown(payload: dict, path: str | Path, plots: list[Path] | None = N
         lines.append(f"| {label} | {_pct(m.get('accepted_rate'))} | "
                      f"{_pct(m.get('accepted_precision'))} |")
     if plots:
+        pr = [q for q in plots if q.name == 'precision_recall.png']
+        if pr:
+            lines += ['', '## Precision-recall over the acceptance threshold', '',
+                      'Each curve sweeps its confidence threshold over the recorded values '
+                      '(ours: `accept.min_inliers` over the inliers of the settled '
+                      'registrations); recall = localised share of all evaluated queries. '
+                      'Marked: the shipped gate (ours) and the tuned gates (peers).', '',
+                      f'![precision_recall]({pr[0].name})']
         lines += ['', '## Plots', '']
         lines += [f'![{q.stem}]({q.name})' for q in plots]
     p.write_text('\n'.join(lines) + '\n')

@@ -49,6 +49,14 @@ class EvalRun:
     input_errors: list[str] = field(default_factory=list)
     pair_method: str | None = None
     peer_settings: dict[str, str] = field(default_factory=dict)
+    gate_thresholds: dict[str, float] = field(default_factory=dict)   # {method: shipped}
+    confidence_names: dict[str, str] = field(default_factory=dict)    # {method: what it is}
+
+
+OURS_CONFIDENCE = 'inliers of the settled registration'
+PEER_CONFIDENCE = {'fpfh_ransac': 'RANSAC inlier correspondences',
+                   'scan_context': 'RANSAC inlier correspondences',
+                   'kiss_matcher': 'KISS-Matcher final inliers'}
 
 
 def _ms(t0: float) -> float:
@@ -91,23 +99,27 @@ class _Peers:
         o = self.opts
         return scan_context(points, o.sc_rings, o.sc_sectors, o.sc_max_radius_m)
 
-    def _register(self, name: str, query_pts: np.ndarray, cand: int) -> np.ndarray | None:
+    def _register(self, name: str, query_pts: np.ndarray, cand: int
+                  ) -> tuple[np.ndarray | None, float | None]:
+        """(T_map_query or None, inlier count: the peer's confidence)."""
         if cand not in self.clouds:
-            return None
+            return None, None
         try:
             if name == 'kiss_matcher':
                 from hotfloc_core.eval.peers.kiss_matcher import kiss_matcher
 
-                T, _ = kiss_matcher(query_pts, self.clouds[cand], self.opts.kiss_voxel_m)
+                T, info = kiss_matcher(query_pts, self.clouds[cand], self.opts.kiss_voxel_m)
+                conf = info['inliers']
             else:
                 from hotfloc_core.eval.peers.fpfh_ransac import fpfh_ransac
 
-                T, _ = fpfh_ransac(query_pts, self.clouds[cand], self.opts.fpfh_voxel_m,
-                                   self.opts.fpfh_iterations)
+                T, info = fpfh_ransac(query_pts, self.clouds[cand], self.opts.fpfh_voxel_m,
+                                      self.opts.fpfh_iterations)
+                conf = info['correspondences']
         except InputError as exc:
             log.debug('%s on map %d: %s', name, cand, exc)
-            return None
-        return np.asarray(self.db.pose(cand), dtype=np.float64) @ T
+            return None, None
+        return np.asarray(self.db.pose(cand), dtype=np.float64) @ T, float(conf)
 
     def run(self, stamp: int, T_gt: np.ndarray, query_pts: np.ndarray, ours: QueryRecord,
             k: int) -> dict[str, QueryRecord]:
@@ -122,8 +134,8 @@ class _Peers:
                 ranked = self.sc_ids[pos]
                 t_ret = _ms(t)
                 t = time.perf_counter()
-                est = self._register('fpfh_ransac', query_pts, int(ranked[0])) if len(
-                    ranked) else None
+                est, conf = self._register('fpfh_ransac', query_pts, int(ranked[0])) if len(
+                    ranked) else (None, None)
                 timings = {'encode': t_desc, 'retrieve': t_ret, 'register': _ms(t)}
             else:
                 # Exactly the pair our registration settled on (the re-ranked top-1 unless the
@@ -132,13 +144,30 @@ class _Peers:
                 pair = ours.matched_index if ours.matched_index is not None else \
                     (int(ranked[0]) if len(ranked) else None)
                 t = time.perf_counter()
-                est = self._register(name, query_pts, int(pair)) if pair is not None else None
+                est, conf = self._register(name, query_pts, int(pair)) if pair is not None \
+                    else (None, None)
                 timings = {s: v for s, v in ours.timings_ms.items() if s != 'total'}
                 timings['register'] = _ms(t)
             timings['total'] = sum(timings.values())
+            # No gate of their own: a peer publishes every estimate (gates.py tunes one).
             out[name] = QueryRecord(stamp, T_gt, np.asarray(ranked, np.int64), est,
-                                    est is not None, timings)
+                                    est is not None, timings, confidence=conf)
         return out
+
+
+def passes_other_gates(localiser: Localiser, res) -> bool:
+    """Whether the settled registration passes every gate but ``accept.min_inliers`` (the
+    threshold the precision-recall curve sweeps; hotfloc_core.eval.gates)."""
+    if res.accepted:
+        return True
+    reg = res.registration
+    if reg is None:
+        return False
+    cand = next((c for c in res.candidates if c.index == res.matched_index), None)
+    rerank_ok = cand is None or cand.rerank_score is None or \
+        cand.rerank_score >= localiser.min_rerank_score
+    return bool(reg.inlier_ratio >= localiser.min_inlier_ratio and rerank_ok
+                and np.isfinite(reg.T_cand_query).all())
 
 
 def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndarray]],
@@ -162,7 +191,10 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
     methods = list(rerankers) + peers
     records: dict[str, list[QueryRecord]] = {m: [] for m in methods}
     run = EvalRun(records, map_xy(db), pair_method=pair_method if peers else None,
-                  peer_settings=peer_runner.settings() if peer_runner else {})
+                  peer_settings=peer_runner.settings() if peer_runner else {},
+                  gate_thresholds={m: float(localiser.min_inliers) for m in rerankers},
+                  confidence_names={**{m: OURS_CONFIDENCE for m in rerankers},
+                                    **{p: PEER_CONFIDENCE[p] for p in peers}})
     bar = tqdm(queries, total=limit or total, desc='evaluate', unit='query',
                disable=not progress)
     for n, (submap, T_gt) in enumerate(bar):
@@ -180,9 +212,12 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
             continue
         for name in rerankers:
             res = localiser.localise_encoded(query, name, database=db)
+            reg = res.registration
             records[name].append(QueryRecord(
                 query.stamp_ns, T_gt, np.array([c.index for c in res.candidates], np.int64),
-                estimate_pose(res, db), res.accepted, dict(res.timings_ms), res.matched_index))
+                estimate_pose(res, db), res.accepted, dict(res.timings_ms), res.matched_index,
+                None if reg is None else float(reg.inlier_count),
+                passes_other_gates(localiser, res)))
         if peer_runner is not None:
             got = peer_runner.run(query.stamp_ns, T_gt, query.points, records[pair_method][-1],
                                   localiser.top_k)

@@ -43,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--via-ros', action='store_true',
                    help='replay through a live localiser node (rclpy) instead of in-process')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.add_argument('--odom-topic', default=None,
+                   help='nav_msgs/Odometry topic of the query bag for the odometry gate '
+                        '(accept.odometry; default: /odom or the only one; none = no gate)')
 
 
 def parse_radii(text: str | None, default: list[float]) -> list[float]:
@@ -81,6 +84,30 @@ def manifest_sources(database) -> list[str]:
     return [str(s) for s in (src if isinstance(src, list) else [src])]
 
 
+def _with_odometry_gate(localiser, args, cfg, queries):
+    """The localiser behind the odometry gate when the query bag has odometry (the node gates
+    its fixes the same way); -> (localiser, odometry topic or None)."""
+    from hotfloc_core.odometry_gate import GatedLocaliser, read_bag_odometry
+
+    if args.odom_topic == 'none' or not cfg.accept.odometry.enabled:
+        return localiser, None
+    odo = read_bag_odometry(args.queries, args.odom_topic, exclude=(str(queries.pose_topic),))
+    if odo is None:
+        return localiser, None
+    return GatedLocaliser(localiser, cfg.accept.odometry, odo.track), odo.topic
+
+
+def _odometry_gate_summary(localiser, topic: str | None) -> dict:
+    """Payload entry ``odometry_gate`` {topic, per re-ranker GateStats}; printed too."""
+    if topic is None:
+        return {}
+    stats = localiser.stats()
+    for name, s in stats.items():
+        print(f"odometry gate ({topic}), {name}: {s['held']} accepted fixes held back, "
+              f"{s['confirmed']} confirmed jumps, {s['checked']} checked")
+    return {'odometry_gate': {'topic': topic, 'stats': stats}}
+
+
 def run(args: argparse.Namespace) -> int:
     import os
 
@@ -94,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
     from hotfloc_core.eval.ground_truth import load_map_clouds
     from hotfloc_core.eval.report import (
         build_payload,
+        gated_peers_table,
         operating_table,
         results_table,
         write_json,
@@ -110,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
     rerankers = list(RERANKERS) if choice == 'all' else [choice]
     queries = open_source(args.queries, args.cloud_topic, args.gt_topic,
                           cfg.build.max_pose_gap_s)
+    odom_topic = None
     if args.via_ros:
         from hotfloc_core.eval.runner import run_from_poses
 
@@ -133,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
                                           rerankers=tuple(rerankers),
                                           verify_map=not args.no_verify)
         rerankers = [r for r in rerankers if r in localiser.rerankers]   # 'all': what it has
+        localiser, odom_topic = _with_odometry_gate(localiser, args, cfg, queries)
         map_clouds = None
         if peers:
             sources = [args.map_source] if args.map_source else \
@@ -156,9 +186,14 @@ def run(args: argparse.Namespace) -> int:
         success_rte_m=cfg.eval.success_rte_m, success_rre_deg=cfg.eval.success_rre_deg,
         pr_success_radius_m=cfg.eval.pr_success_radius_m or None,
         model_fingerprint=localiser.network.fingerprint(),
-        extra={'via_ros': bool(args.via_ros)})
+        extra={'via_ros': bool(args.via_ros), **_odometry_gate_summary(localiser, odom_topic)})
     print('What the node publishes (percent of queries; gates as configured):')
     print(operating_table(payload))
+    gated = gated_peers_table(payload)
+    if gated:
+        print(f"Peers behind a gate tuned to {100 * payload['peer_gate']['precision_target']:.1f}"
+              f" % precision ({payload['peer_gate']['target_from']}), test split:")
+        print(gated)
     print('Paper protocol (gates ignored):')
     print(results_table(payload))
     for name, text in run_data.peer_settings.items():
