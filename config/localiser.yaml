@@ -40,7 +40,7 @@
     map_path: ''  # map database directory (hotfloc build-map); reload_map re-reads it
     weights: ''  # network weights (.safetensors); empty = shipped default; read-only at run time
     cloud_topic: cloud  # PointCloud2 input (submaps, or raw scans); read-only at run time
-    odom_topic: odom  # nav_msgs/Odometry input (scans mode only); read-only at run time
+    odom_topic: odom  # nav_msgs/Odometry input (scans mode: required; both modes: the odometry gate accept.odometry); read-only at run time
     map_frame: map  # frame_id of the published pose and candidates
     reliability: best_effort  # QoS reliability of the cloud subscription; one of best_effort|reliable; read-only at run time
     publish_rate_limit: 0.0  # max submaps localised per second (0 = no limit); unit Hz; range [0.0, 1000.0]

@@ -306,7 +306,8 @@ class NodeConfig:
                          're-reads it')
     weights: str = spec('', doc='network weights (.safetensors); empty = shipped default')
     cloud_topic: str = spec('cloud', doc='PointCloud2 input (submaps, or raw scans)')
-    odom_topic: str = spec('odom', doc='nav_msgs/Odometry input (scans mode only)')
+    odom_topic: str = spec('odom', doc='nav_msgs/Odometry input (scans mode: required; '
+                                       'both modes: the odometry gate accept.odometry)')
     map_frame: str = spec('map', doc='frame_id of the published pose and candidates')
     reliability: str = spec('best_effort', choices=('best_effort', 'reliable'),
                             doc='QoS reliability of the cloud subscription')
