@@ -308,7 +308,7 @@ def test_training_folders_feed_the_trainer(venman_root, tmp_path):
         np.testing.assert_array_equal(stamps, seq.stamps_ns[idx])
         np.testing.assert_allclose(poses, seq.poses[idx], atol=1e-6)
     val = wp.write_training_folders(venman_root, tmp_path / 'cache', 'test')
-    assert [s.name for _, s in find_sessions(val[0])] == ['V-01', 'V-02', 'V-03']
+    assert [s.name for _, s in find_sessions(val[0])] == ['V-01', 'V-02']
 
 
 def test_build_map_and_evaluate_round_trip(venman_root, tmp_path, capsys):
@@ -348,3 +348,18 @@ def test_reproduce_rejects_the_other_dataset(venman_root, tmp_path):
 
     assert main(['reproduce', 'cs-wild-places', str(venman_root), '-o',
                  str(tmp_path / 'x'), '--no-progress']) == 1
+
+
+def test_train_config_paths_become_the_published_splits(venman_root, tmp_path):
+    from hotfloc_core.config import load_config
+    from hotfloc_ros.commands.train import wild_places_data
+
+    cfg = load_config('config/train_wild_places.yaml', {'train': {
+        'data': [str(venman_root)], 'val_data': [str(venman_root)],
+        'cache_dir': str(tmp_path / 'cache'), 'polar': {'fusion_data': [str(venman_root)]}}})
+    got = wild_places_data(cfg)
+    assert got.train.data != cfg.train.data and len(got.train.data) == 1
+    assert '-train-' in got.train.data[0] and '-test-' in got.train.val_data[0]
+    assert got.train.polar.fusion_data == got.train.val_data
+    unchanged = load_config('config/train_cpu_small.yaml')
+    assert wild_places_data(unchanged) is unchanged

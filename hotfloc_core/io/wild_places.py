@@ -581,11 +581,12 @@ def training_indices(layout: Layout) -> dict[str, list[tuple[Sequence, np.ndarra
 
 def test_indices(layout: Layout) -> dict[str, list[tuple[Sequence, np.ndarray]]]:
     """{env: [(sequence, indices of its test-region submaps)]}: validation data for training
-    (Wild-Places: every sequence; CS-Wild-Places: ground queries plus the aerial database)."""
+    (Wild-Places: the training sequences' test-region submaps, the reference's
+    testing_wild-places set; CS-Wild-Places: ground test queries plus the aerial database)."""
     out: dict[str, list[tuple[Sequence, np.ndarray]]] = {}
     for env, seqs in layout.envs().items():
         if layout.kind == 'wild-places':
-            for s in seqs:
+            for s in seqs[:WP_TRAIN_SEQUENCES]:
                 out.setdefault(env, []).append(
                     (s, np.flatnonzero(wild_places_split(env, s.xy) == 'test')))
         elif env in CS_BASELINE_SPLITS:

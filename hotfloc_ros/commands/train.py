@@ -86,23 +86,30 @@ def wild_places_data(cfg):
 
     from hotfloc_core.io import wild_places
 
+    done: dict[tuple[str, str], list[str]] = {}
+
     def convert(paths: list[str], split: str) -> list[str]:
         out = []
         for p in paths:
-            if wild_places.is_wild_places(p):
-                worlds = wild_places.write_training_folders(p, cfg.train.cache_dir, split)
-                print(f'hotfloc train: {p}: {wild_places.open_layout(p).describe()}, '
-                      f'{split} split -> {", ".join(worlds)}')
-                out += worlds
-            else:
-                out.append(p)
+            if (p, split) not in done:
+                if not wild_places.is_wild_places(p):
+                    done[p, split] = [p]
+                else:
+                    done[p, split] = wild_places.write_training_folders(
+                        p, cfg.train.cache_dir, split)
+                    print(f'hotfloc train: {p}: {wild_places.open_layout(p).describe()}, '
+                          f'{split} split -> {", ".join(done[p, split])}')
+            out += done[p, split]
         return out
 
-    data, val = convert(cfg.train.data, 'train'), convert(cfg.train.val_data, 'test')
-    if data == list(cfg.train.data) and val == list(cfg.train.val_data):
+    t = cfg.train
+    data, val = convert(t.data, 'train'), convert(t.val_data, 'test')
+    fusion = convert(t.polar.fusion_data, 'test')
+    if (data, val, fusion) == (list(t.data), list(t.val_data), list(t.polar.fusion_data)):
         return cfg
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, data=data,
-                                                              val_data=val))
+    polar = dataclasses.replace(t.polar, fusion_data=fusion)
+    return dataclasses.replace(cfg, train=dataclasses.replace(t, data=data, val_data=val,
+                                                              polar=polar))
 
 
 def _run_polar(cfg, out: Path, args: argparse.Namespace):
