@@ -8,6 +8,7 @@ import inspect
 import pytest
 
 from hotfloc_core import config as C
+from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.database import MapDatabase
 from hotfloc_core.localiser import RefineSettings
 from hotfloc_core.model.backbone import HOTFormerBackbone
@@ -34,6 +35,7 @@ CONSTRUCTORS = [
     (SGVReranker, C.SGVConfig, {}, set()),
     (Augmenter, C.TrainAugmentConfig, {}, set()),
     (MapDatabase.open, C.RetrievalConfig, {'nprobe': 'ivf_nprobe'}, set()),
+    (CandidateCache, C.RuntimeConfig, {'size': 'candidate_cache'}, set()),
 ]
 
 
