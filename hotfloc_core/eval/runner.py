@@ -157,7 +157,9 @@ class _Peers:
 
 def passes_other_gates(localiser: Localiser, res) -> bool:
     """Whether the settled registration passes every gate but ``accept.min_inliers`` (the
-    threshold the precision-recall curve sweeps; hotfloc_core.eval.gates)."""
+    threshold the precision-recall curve sweeps; hotfloc_core.eval.gates). A registration that
+    passes all the localiser's gates yet was not accepted was held back by a gate outside the
+    localiser (the odometry gate): it counts as failing the other gates."""
     if res.accepted:
         return True
     reg = res.registration
@@ -166,8 +168,9 @@ def passes_other_gates(localiser: Localiser, res) -> bool:
     cand = next((c for c in res.candidates if c.index == res.matched_index), None)
     rerank_ok = cand is None or cand.rerank_score is None or \
         cand.rerank_score >= localiser.min_rerank_score
-    return bool(reg.inlier_ratio >= localiser.min_inlier_ratio and rerank_ok
-                and np.isfinite(reg.T_cand_query).all())
+    ok = bool(reg.inlier_ratio >= localiser.min_inlier_ratio and rerank_ok
+              and np.isfinite(reg.T_cand_query).all())
+    return ok and reg.inlier_count < localiser.min_inliers
 
 
 def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndarray]],
