@@ -363,3 +363,21 @@ def test_train_config_paths_become_the_published_splits(venman_root, tmp_path):
     assert got.train.polar.fusion_data == got.train.val_data
     unchanged = load_config('config/train_cpu_small.yaml')
     assert wild_places_data(unchanged) is unchanged
+
+
+def test_reproduce_cs_wild_places_tiny(tmp_path, capsys):
+    from hotfloc_ros.cli import main
+
+    root, _, _ = _cs_root(tmp_path / 'cs', np.random.default_rng(7))
+    out = tmp_path / 'rep'
+    assert main(['reproduce', 'cs-wild-places', str(root), '-o', str(out), '--reranker',
+                 'none', '--no-progress']) == 0
+    text = capsys.readouterr().out
+    assert '### Venman (baseline set)' in text and 'R1 (10 m)' in text
+    assert '| HOTFLoc++ (paper) | --- | 38.4 | 68.1 | 65.2 | 82.1 |' in text
+    summary = json.loads((out / 'summary.json').read_text())
+    assert [p['database'] for p in summary['pairs']] == ['aerial_tiles'] * 2
+    for p in summary['pairs']:
+        pair = json.loads(open(p['json']).read())
+        assert pair['protocol']['recall_radii_m'] == [10.0, 30.0]
+        assert 'ground' in pair['protocol_pair']['query']

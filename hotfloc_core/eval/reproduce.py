@@ -234,7 +234,11 @@ def tables(summary: dict) -> str:
         else:
             head = ['Method', 'Re-Ranker', 'R1 (10 m)', 'R5 (10 m)', 'R1 (30 m)', 'R5 (30 m)',
                     'SR (succ. / all)', 'RTE [m]', 'RRE [deg]', 'queries']
-        lines += [f'### {env}', '', '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+        kind = '' if dataset == 'wild-places' else \
+            ' (baseline set)' if env in wp.CS_BASELINE_SPLITS else \
+            ' (unseen set)' if env in wp.CS_UNSEEN_SPLITS else ''
+        lines += [f'### {env}{kind}', '', '| ' + ' | '.join(head) + ' |',
+                  '|' + '---|' * len(head)]
         for m in ('none', 'sgv', 'polar', 'msgv'):
             rows = []
             if m in by:
