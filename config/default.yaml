@@ -126,6 +126,7 @@ node:  # ROS node wiring (only hotfloc_ros reads these).
   input_mode: submap  # one of submap|scans
   accumulate_distance_m: 20.0  # m, range [0.1, 1000.0]
   verify_map: true
+  skip_damaged_entries: false
 train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 joint), losses.
   data: []
   val_data: []

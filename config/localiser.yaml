@@ -47,3 +47,4 @@
     input_mode: submap  # submap: cloud is a body-frame submap; scans: accumulate scans; one of submap|scans; read-only at run time
     accumulate_distance_m: 20.0  # scans mode: travel per accumulated submap; unit m; range [0.1, 1000.0]
     verify_map: true  # check every array checksum of the map before using it (at start and on reload_map); false for maps you trust
+    skip_damaged_entries: false  # use a damaged map without its damaged entries (named by the per-entry checksums; checks the map even with verify_map false); a warning says how many were dropped

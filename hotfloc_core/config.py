@@ -319,6 +319,10 @@ class NodeConfig:
                                         doc='scans mode: travel per accumulated submap')
     verify_map: bool = spec(True, doc='check every array checksum of the map before using it '
                                       '(at start and on reload_map); false for maps you trust')
+    skip_damaged_entries: bool = spec(False, doc='use a damaged map without its damaged entries '
+                                                 '(named by the per-entry checksums; checks the '
+                                                 'map even with verify_map false); a warning '
+                                                 'says how many were dropped')
 
 
 @dataclass

@@ -4,6 +4,12 @@ A map is a directory holding ``manifest.json`` and one ``.npy`` file per array. 
 streamed: a fixed-size npy header is reserved, rows are appended, and the header is rewritten
 with the final shape at the end. Checksums are sha256 over each array's data bytes (the part
 after the npy header); the manifest carries its own sha256 over its other keys.
+
+Per-entry checksums (``entry_sums.npy``, (M, A) uint64, one column per array, listed in the
+manifest's ``entry_sums`` key with its own whole-file sha256): the first 8 bytes (little
+endian) of the sha256 of entry i's bytes in each array, so a damaged entry can be named.
+Entry i's bytes are row i of the per-entry arrays, rows ``offsets[i]:offsets[i+1]`` of the
+level arrays, and elements ``i`` and ``i+1`` of the offsets arrays (both of its bounds).
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ import numpy as np
 FORMAT_NAME = 'hotfloc-map'
 SCHEMA_VERSION = 1
 MANIFEST = 'manifest.json'
+ENTRY_SUMS = 'entry_sums.npy'
+ENTRY_SUM_ALGORITHM = 'sha256-64'
 NPY_HEADER_BYTES = 256
 HASH_CHUNK_BYTES = 8 << 20
 
@@ -75,7 +83,8 @@ class ArrayStream:
         self._fh = open(path, 'wb')  # noqa: SIM115 - closed in finish()/close()
         self._fh.write(b'\0' * NPY_HEADER_BYTES)
 
-    def write(self, rows: np.ndarray) -> None:
+    def write(self, rows: np.ndarray) -> bytes:
+        """Append rows; returns their bytes as written (for the per-entry checksum)."""
         arr = np.ascontiguousarray(rows, dtype=self.dtype)
         if arr.shape[1:] != self.row_shape:
             raise ValueError(f'{self.path.name}: rows of shape {arr.shape[1:]}, '
@@ -84,6 +93,7 @@ class ArrayStream:
         self._fh.write(data)
         self._sha.update(data)
         self.rows += arr.shape[0]
+        return data
 
     def finish(self) -> dict[str, Any]:
         """Write the final header, fsync, close; returns the manifest entry of the array."""
@@ -99,6 +109,44 @@ class ArrayStream:
     def close(self) -> None:
         if not self._fh.closed:
             self._fh.close()
+
+
+def entry_digest(data: Any) -> int:
+    """Per-entry checksum: the first 8 bytes of sha256(data) as a little-endian uint64."""
+    return int.from_bytes(hashlib.sha256(data).digest()[:8], 'little')
+
+
+def level_of(name: str) -> int | None:
+    """Pyramid level of a ``level{s}_*`` array name; None for the per-entry arrays."""
+    return int(name[5:].split('_')[0]) if name.startswith('level') else None
+
+
+def entry_row_ranges(name: str, entries: int, offsets: np.ndarray | None) -> np.ndarray:
+    """(M, 2) int64 [start, stop) rows that entry i owns in array ``name``.
+
+    ``offsets``: the array's level offsets (level arrays only; ignored otherwise)."""
+    i = np.arange(entries, dtype=np.int64)
+    if name.endswith('_offsets'):
+        return np.stack([i, i + 2], axis=1)
+    if level_of(name) is None:
+        return np.stack([i, i + 1], axis=1)
+    off = np.asarray(offsets, dtype=np.int64)
+    return np.stack([off[:-1], off[1:]], axis=1)
+
+
+def entry_sums_of(arr: np.ndarray, ranges: np.ndarray, skip: Any = ()) -> np.ndarray:
+    """(M,) uint64 per-entry checksums of ``arr`` over row ``ranges``; 0 for ``skip`` entries
+    and for ranges outside the array (a damaged offsets array)."""
+    rows = arr.shape[0]
+    row_bytes = arr.dtype.itemsize * int(np.prod(arr.shape[1:], dtype=np.int64))
+    flat = np.ascontiguousarray(arr).reshape(-1).view(np.uint8)
+    out = np.zeros(len(ranges), dtype=np.uint64)
+    skip = set(skip)
+    for i, (a, b) in enumerate(ranges.tolist()):
+        if i in skip or not 0 <= a <= b <= rows:
+            continue
+        out[i] = entry_digest(flat[a * row_bytes:b * row_bytes])
+    return out
 
 
 def data_sha256(path: Path, offset: int) -> str:

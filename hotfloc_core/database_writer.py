@@ -5,6 +5,8 @@ temporary directory lives next to the target (same filesystem) as ``.NAME.partia
 ``commit`` fsyncs everything and renames (or atomically exchanges, with --overwrite/--append)
 it into place, so a crash at any point leaves either the old map or the new one, never a
 partial map. Stale partial directories of dead processes are removed on the next build.
+Every entry's per-array checksums are streamed into ``entry_sums.npy`` alongside (see
+``database_format``), so a later check can name a damaged entry.
 """
 
 from __future__ import annotations
@@ -21,13 +23,19 @@ from typing import Any
 import numpy as np
 
 from hotfloc_core.database_format import (
+    ENTRY_SUM_ALGORITHM,
+    ENTRY_SUMS,
     FORMAT_NAME,
     MANIFEST,
     SCHEMA_VERSION,
     ArrayStream,
     all_array_specs,
+    entry_digest,
+    entry_row_ranges,
+    entry_sums_of,
     exchange_paths,
     fsync_dir,
+    level_of,
     manifest_digest,
 )
 from hotfloc_core.errors import MapDatabaseError
@@ -83,6 +91,8 @@ class MapDatabaseWriter:
         self.descriptor_dim: int | None = None
         self.polar_map_shape: tuple[int, ...] | None = None
         self._streams: dict[str, ArrayStream] = {}
+        self._sums: ArrayStream | None = None      # entry_sums.npy, one row per entry
+        self._sum_columns: list[str] = []
         self._level_counts = [0] * len(self.level_dims)
         self._done = False
         self._check_target(overwrite, append)
@@ -132,6 +142,8 @@ class MapDatabaseWriter:
         assert self.descriptor_dim is not None
         for name in self._specs():
             self._stream(name)
+        self._sum_columns = list(self._specs())
+        self._sums = ArrayStream(self.tmp / ENTRY_SUMS, '<u8', (len(self._sum_columns),))
 
     def _copy_existing(self) -> None:
         from hotfloc_core.database import MapDatabase
@@ -150,6 +162,14 @@ class MapDatabaseWriter:
                 start = 1 if name.endswith('_offsets') else 0
                 for i in range(start, arr.shape[0], COPY_ROWS):
                     stream.write(arr[i:i + COPY_ROWS])
+            # Recomputed from the verified arrays (old maps may have no per-entry sums).
+            cols = []
+            for name in self._sum_columns:
+                s = level_of(name)
+                off = None if s is None else old.array(f'level{s}_offsets')
+                cols.append(entry_sums_of(old.array(name),
+                                          entry_row_ranges(name, len(old), off)))
+            self._sums.write(np.stack(cols, axis=1))
             self.entries = len(old)
             self._level_counts = [int(old.array(f'level{s}_offsets')[-1])
                                   for s in range(len(self.level_dims))]
@@ -178,19 +198,27 @@ class MapDatabaseWriter:
                                       or not np.isfinite(pmap).all())):
             raise MapDatabaseError(f'polar map {None if pmap is None else pmap.shape} does not '
                                    f'match the map ({self.polar_map_shape}) or is not finite')
+        sums: dict[str, int] = {}
+
+        def put(name: str, rows: np.ndarray) -> None:
+            sums[name] = entry_digest(self._stream(name).write(rows))
+
         try:
             if pmap is not None:
-                self._stream('polar_map').write(pmap.astype(np.float16)[None])
-            self._stream('global_desc').write(desc[None])
-            self._stream('poses').write(T[None])
-            self._stream('stamps').write(np.array([int(stamp_ns)], dtype=np.int64))
+                put('polar_map', pmap.astype(np.float16)[None])
+            put('global_desc', desc[None])
+            put('poses', T[None])
+            put('stamps', np.array([int(stamp_ns)], dtype=np.int64))
             for s, (xyz, feats, parent) in enumerate(arrays):
-                self._stream(f'level{s}_feats').write(feats)
-                self._stream(f'level{s}_xyz').write(xyz)
-                self._stream(f'level{s}_parent').write(parent)
+                put(f'level{s}_feats', feats)
+                put(f'level{s}_xyz', xyz)
+                put(f'level{s}_parent', parent)
+                bounds = np.array([self._level_counts[s], self._level_counts[s] + len(xyz)],
+                                  dtype='<i8')
+                self._stream(f'level{s}_offsets').write(bounds[1:])
+                sums[f'level{s}_offsets'] = entry_digest(bounds.tobytes())
                 self._level_counts[s] += xyz.shape[0]
-                self._stream(f'level{s}_offsets').write(
-                    np.array([self._level_counts[s]], dtype=np.int64))
+            self._sums.write(np.array([[sums[n] for n in self._sum_columns]], dtype=np.uint64))
         except OSError as exc:
             self.abort()
             raise MapDatabaseError(f'writing {self.tmp} failed: {exc}; nothing was changed at '
@@ -253,6 +281,8 @@ class MapDatabaseWriter:
         from hotfloc_core import __version__
 
         arrays = {name: s.finish() for name, s in self._streams.items()}
+        entry_sums = {**self._sums.finish(), 'algorithm': ENTRY_SUM_ALGORITHM,
+                      'columns': self._sum_columns}
         manifest = {
             'format': FORMAT_NAME, 'schema_version': SCHEMA_VERSION,
             'created': _dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds'),
@@ -260,6 +290,7 @@ class MapDatabaseWriter:
             'fingerprint': self.fingerprint, 'entries': self.entries,
             'descriptor_dim': self.descriptor_dim, 'level_dims': self.level_dims,
             'level_points': self._level_counts, 'arrays': arrays,
+            'entry_sums': entry_sums,
         }
         if self.polar_map_shape is not None:
             manifest['polar_map_shape'] = list(self.polar_map_shape)
@@ -282,6 +313,8 @@ class MapDatabaseWriter:
         """Drop everything written so far; the target is left as it was."""
         for s in self._streams.values():
             s.close()
+        if self._sums is not None:
+            self._sums.close()
         self._done = True
         shutil.rmtree(self.tmp, ignore_errors=True)
 

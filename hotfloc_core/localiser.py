@@ -138,11 +138,12 @@ class Localiser:
     @classmethod
     def from_config(cls, cfg, map_path: str | Path, weights: str | Path | None = None,
                     device: str | None = None, rerankers: tuple[str, ...] | None = None,
-                    verify_map: bool = True) -> Localiser:
+                    verify_map: bool = True, skip_damaged: bool = False) -> Localiser:
         """Load the network (``weights`` or the shipped default), open ``map_path`` checking the
         model fingerprint (and, with ``verify_map``, every array checksum: a corrupt map is a
-        MapDatabaseError naming the file), and build every re-ranker in ``rerankers`` (default:
-        all the network supports)."""
+        MapDatabaseError naming the file and entries; ``skip_damaged`` opens it without the
+        damaged entries instead, see ``MapDatabase.open``), and build every re-ranker in
+        ``rerankers`` (default: all the network supports)."""
         from hotfloc_core.database import MapDatabase
         from hotfloc_core.model.network import load_network
         from hotfloc_core.preprocess import Preprocessor
@@ -155,7 +156,7 @@ class Localiser:
         network.eval()
         database = MapDatabase.from_config(map_path, cfg.retrieval,
                                            expected_fingerprint=network.fingerprint(),
-                                           verify=verify_map)
+                                           verify=verify_map, skip_damaged=skip_damaged)
         names = rerankers or RERANKER_NAMES
         if network.polar is None:   # 'polar' only where asked for alone (then a clear error)
             names = tuple(n for n in names if n != 'polar') or names

@@ -171,7 +171,8 @@ class LocaliserNode(Node):
             else:
                 from hotfloc_core.database import MapDatabase
                 db = MapDatabase.open(path, expected_fingerprint=loc.network.fingerprint(),
-                                      verify=cfg.node.verify_map)
+                                      verify=cfg.node.verify_map,
+                                      skip_damaged=cfg.node.skip_damaged_entries)
                 loc.swap_database(db)
                 self._gate_reset.set()   # the worker's next fix starts a new reference
                 n = len(db)
@@ -187,8 +188,9 @@ class LocaliserNode(Node):
             self._report_error(response.message, 0)
             return response
         response.success = True
-        response.message = f'map {path!r} loaded ({n} entries)'
-        self.get_logger().info(response.message)
+        note = _dropped_note(self._localiser)
+        response.message = f'map {path!r} loaded ({n} entries{note})'
+        (self.get_logger().warning if note else self.get_logger().info)(response.message)
         return response
 
     def _heartbeat(self) -> None:
@@ -243,11 +245,13 @@ class LocaliserNode(Node):
         t0 = time.perf_counter()
         loc = Localiser.from_config(cfg, cfg.node.map_path, cfg.node.weights or None,
                                     device=cfg.runtime.device,
-                                    verify_map=cfg.node.verify_map)
+                                    verify_map=cfg.node.verify_map,
+                                    skip_damaged=cfg.node.skip_damaged_entries)
         with self._lock:
             self._localiser, self._map_error = loc, ''
-        self.get_logger().info(
-            f'loaded map {cfg.node.map_path!r} ({len(loc.database)} entries) in '
+        note = _dropped_note(loc)
+        (self.get_logger().warning if note else self.get_logger().info)(
+            f'loaded map {cfg.node.map_path!r} ({len(loc.database)} entries{note}) in '
             f'{time.perf_counter() - t0:.1f} s')
 
     def _rate_limited(self, stamp_ns: int, limit_hz: float) -> bool:
@@ -344,6 +348,15 @@ class LocaliserNode(Node):
         if self._scans is not None:
             self._scans.stop()
         self._worker.join(timeout=5.0)
+
+
+def _dropped_note(loc) -> str:
+    """', N damaged entries dropped (...)' for a map opened with skip_damaged_entries."""
+    db = loc.database
+    dropped = getattr(db, 'dropped_entries', ())
+    if not dropped:
+        return ''
+    return f', {len(dropped)} damaged entries dropped: {db.damage.describe()}'
 
 
 def build_parser() -> argparse.ArgumentParser:

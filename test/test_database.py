@@ -146,3 +146,54 @@ def test_manifest_is_plain_json(tmp_path):
     assert m['arrays']['level0_feats']['dtype'] == '<f2'
     arr = np.load(tmp_path / 'map' / 'level1_offsets.npy', allow_pickle=False)
     assert arr[0] == 0 and arr[-1] == m['level_points'][1]
+
+
+def _recomputed_sums(db):
+    """Per-entry checksums recomputed from the arrays, in the manifest's column order."""
+    from hotfloc_core.database_format import entry_row_ranges, entry_sums_of, level_of
+
+    cols = []
+    for name in db.manifest['entry_sums']['columns']:
+        s = level_of(name)
+        off = None if s is None else db.array(f'level{s}_offsets')
+        cols.append(entry_sums_of(db.array(name), entry_row_ranges(name, len(db), off)))
+    return np.stack(cols, axis=1)
+
+
+def test_writer_streams_per_entry_sums_that_match_the_data(tmp_path):
+    from hotfloc_core.database_format import ENTRY_SUMS
+
+    enc, poses = _entries(4, 3)
+    db = MapDatabase.open(_write(tmp_path / 'map', enc, poses), verify=True)
+    meta = db.manifest['entry_sums']
+    assert meta['file'] == ENTRY_SUMS and meta['algorithm'] == 'sha256-64'
+    assert sorted(meta['columns']) == sorted(db.manifest['arrays'])
+    sums = np.load(tmp_path / 'map' / ENTRY_SUMS)
+    assert sums.shape == (4, len(meta['columns'])) and sums.dtype == np.uint64
+    np.testing.assert_array_equal(sums, _recomputed_sums(db))
+    desc_col = sums[:, meta['columns'].index('global_desc')]
+    assert len(set(desc_col.tolist())) == 4 and 0 not in desc_col   # one per entry
+    assert db.check().ok and db.summary()['entry_checksums']
+
+
+def test_append_recomputes_sums_also_for_maps_without_them(tmp_path):
+    from hotfloc_core.database_format import ENTRY_SUMS, manifest_digest
+
+    enc, poses = _entries(3, 1)
+    _write(tmp_path / 'map', enc, poses)
+    ref = np.load(tmp_path / 'map' / ENTRY_SUMS)
+    # Make it an old map (no per-entry sums), then append: every entry gets its sums.
+    m = json.loads((tmp_path / 'map' / 'manifest.json').read_text())
+    m.pop('entry_sums')
+    m['manifest_sha256'] = manifest_digest(m)
+    (tmp_path / 'map' / 'manifest.json').write_text(json.dumps(m))
+    (tmp_path / 'map' / ENTRY_SUMS).unlink()
+    enc2, poses2 = _entries(2, 2)
+    with MapDatabaseWriter(tmp_path / 'map', FINGERPRINT, LEVEL_DIMS, 'second', append=True) as w:
+        for b in range(2):
+            w.add(enc2.cloud(b), enc2.global_desc[b], poses2[b], 7)
+    db = MapDatabase.open(tmp_path / 'map', verify=True)
+    sums = np.load(tmp_path / 'map' / ENTRY_SUMS)
+    assert sums.shape[0] == 5
+    np.testing.assert_array_equal(sums[:3], ref)
+    np.testing.assert_array_equal(sums, _recomputed_sums(db))

@@ -38,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--limit', type=int, default=None, help='evaluate only the first N queries')
     p.add_argument('--no-verify', action='store_true',
                    help='skip the map checksum check at open (maps you trust)')
+    p.add_argument('--skip-damaged', action='store_true',
+                   help='use a damaged map without its damaged entries (checks the map even '
+                        'with --no-verify; a warning says how many were dropped)')
     p.add_argument('--every', type=int, default=1, metavar='N',
                    help='evaluate every N-th query (a spread-out subsample; before --limit)')
     p.add_argument('--via-ros', action='store_true',
@@ -132,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
     from hotfloc_core.localiser import Localiser
 
     cfg = load_config(args.config)
+    if args.skip_damaged:   # also for the replay node of --via-ros
+        cfg.node.skip_damaged_entries = True
     radii = parse_radii(args.radii, cfg.eval.recall_radii_m)
     peers = parse_peers(args.peers)
     choice = args.reranker or cfg.reranker
@@ -150,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError('--via-ros evaluates one re-ranker and no peers')
         localiser = Localiser.from_config(cfg, args.map, args.weights, device=args.device,
                                           rerankers=tuple(rerankers),
-                                          verify_map=not args.no_verify)
+                                          verify_map=not args.no_verify,
+                                          skip_damaged=args.skip_damaged)
         poses = replay_via_ros(queries=args.queries, map_path=args.map, weights=args.weights,
                                config=cfg, reranker=rerankers[0], cloud_topic=args.cloud_topic,
                                gt_topic=args.gt_topic, limit=args.limit,
@@ -160,7 +166,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         localiser = Localiser.from_config(cfg, args.map, args.weights, device=args.device,
                                           rerankers=tuple(rerankers),
-                                          verify_map=not args.no_verify)
+                                          verify_map=not args.no_verify,
+                                          skip_damaged=args.skip_damaged)
         rerankers = [r for r in rerankers if r in localiser.rerankers]   # 'all': what it has
         localiser, odom_topic = _with_odometry_gate(localiser, args, cfg, queries)
         map_clouds = None

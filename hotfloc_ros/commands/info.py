@@ -1,4 +1,8 @@
-"""`hotfloc info MAP [--verify]` summarises a map database; `--dump-config` prints the config."""
+"""`hotfloc info MAP [--verify]` summarises a map database; `--dump-config` prints the config.
+
+With ``--verify`` every checksum is checked; damaged files are listed with their damaged
+entries (per-entry checksums) and the exit status is 1.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,8 @@ import sys
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('map', nargs='?', default=None, help='map database directory')
     p.add_argument('--verify', action='store_true',
-                   help='check the sha256 of every array (reads every byte)')
+                   help='check every checksum (reads every byte) and list the damaged '
+                        'entries per file; exit 1 when any')
     p.add_argument('--weights', default=None,
                    help='also check that the map was built with these weights')
     p.add_argument('--json', action='store_true', help='print the summary as JSON')
@@ -41,18 +46,54 @@ def run(args: argparse.Namespace) -> int:
         from hotfloc_core.model.network import load_network
 
         expected = load_network(args.weights, 'cpu').fingerprint()
-    with MapDatabase.open(args.map, expected_fingerprint=expected, verify=args.verify) as db:
+    if args.verify:
+        db = MapDatabase.inspect(args.map, expected_fingerprint=expected)
+    else:
+        db = MapDatabase.open(args.map, expected_fingerprint=expected)
+    with db:
         s = db.summary()
+        damage = db.damage
     s['verified'] = bool(args.verify)
+    if damage is not None:
+        s['damaged'] = {f: (None if e is None else list(e)) for f, e in damage.files.items()}
+        s['damaged_entries'] = sorted(damage.entries)
     if args.json:
         print(json.dumps(s, indent=2))
-        return 0
+        return _fail_if_damaged(db.path, damage)
     lines = [f'map          {s["path"]}', f'entries      {s["entries"]}',
              f'model        {s["fingerprint"]}', f'created      {s["created"]}',
              f'size         {_human(s["size_bytes"])}',
              f'descriptor   {s["descriptor_dim"]}-d', f'levels dims  {s["level_dims"]}',
              f'level points {s["level_points"]}', 'source       ' + '\n             '.join(
                  str(x) for x in s['source']),
-             f'checksums    {"verified" if args.verify else "not checked (use --verify)"}']
+             f'checksums    {_checksums_line(damage)}']
+    if not s['entry_checksums']:
+        lines.append('             whole-file only (built before per-entry checksums; '
+                     'rebuild to name damaged entries)')
+    if damage is not None and not damage.ok:
+        for f, e in damage.files.items():
+            where = 'entries ' + ' '.join(map(str, e)) if e else 'not located to entries'
+            lines.append(f'  damaged    {f}: {where}')
+        lines.append(f'  {len(damage.entries)} of {s["entries"]} entries damaged; '
+                     + ('rebuild the map, or use it without them (--skip-damaged, '
+                        'node skip_damaged_entries:=true)' if damage.located else
+                        f'{damage.reason or "damage not located to entries"}; rebuild the map'))
     print('\n'.join(lines))
-    return 0
+    return _fail_if_damaged(db.path, damage)
+
+
+def _fail_if_damaged(path, damage) -> int:
+    """0 for an intact (or unchecked) map; else the one-line MapDatabaseError (exit 1)."""
+    from hotfloc_core.database import damage_error
+
+    if damage is None or damage.ok:
+        return 0
+    raise damage_error(path, damage)
+
+
+def _checksums_line(damage) -> str:
+    if damage is None:
+        return 'not checked (use --verify)'
+    if damage.ok:
+        return 'verified'
+    return 'DAMAGED: ' + damage.describe()
