@@ -14,6 +14,7 @@ from hotfloc_core.errors import InputError
 from hotfloc_core.geometry import apply, invert, make_transform
 from hotfloc_core.io import open_source
 from hotfloc_core.io import wild_places as wp
+from hotfloc_core.io.pcd import read_pcd, write_pcd
 
 T0 = 1623211342
 
@@ -49,7 +50,7 @@ def write_sequence(seq_dir, world, poses, *, clouds='Clouds_downsampled',
     stamps = [f'{t0 + 2 * i}.{rng.integers(0, 10 ** 6):06d}' for i in range(len(poses))]
     for ts, T in zip(stamps, poses):
         pts = _submap(world, T)
-        wp.write_pcd(seq_dir / clouds / f'{ts}.pcd', pts, binary=binary,
+        write_pcd(seq_dir / clouds / f'{ts}.pcd', pts, binary=binary,
                      extra={'intensity': rng.uniform(0, 255, len(pts)),
                             'ring': rng.integers(0, 16, len(pts))})
     wp.write_poses_csv(seq_dir / csv_name, csv_stamps(stamps) if csv_stamps else stamps, poses)
@@ -78,9 +79,9 @@ def venman_root(tmp_path_factory):
 @pytest.mark.parametrize('binary', [True, False])
 def test_pcd_round_trip_with_extra_fields(tmp_path, binary):
     pts = np.random.default_rng(1).normal(0, 20, (500, 3)).astype(np.float32)
-    path = wp.write_pcd(tmp_path / 'a.pcd', pts, binary=binary,
+    path = write_pcd(tmp_path / 'a.pcd', pts, binary=binary,
                         extra={'intensity': np.arange(500), 't': np.ones(500)})
-    got = wp.read_pcd(path)
+    got = read_pcd(path)
     np.testing.assert_allclose(got, pts, atol=1e-5 if binary else 1e-5 * 50)
     from hotfloc_core.io.folders import load_cloud
 
@@ -94,13 +95,13 @@ def test_pcd_double_fields_and_truncation(tmp_path):
     rec = np.zeros(40, dtype=[('i', '<f4'), ('x', '<f8'), ('y', '<f8'), ('z', '<f8')])
     rec['x'], rec['y'], rec['z'] = pts.T
     (tmp_path / 'd.pcd').write_bytes(head.encode() + rec.tobytes())
-    np.testing.assert_allclose(wp.read_pcd(tmp_path / 'd.pcd'), pts, atol=1e-5)
+    np.testing.assert_allclose(read_pcd(tmp_path / 'd.pcd'), pts, atol=1e-5)
     (tmp_path / 't.pcd').write_bytes(head.encode() + rec.tobytes()[:-10])
     with pytest.raises(InputError, match='expected'):
-        wp.read_pcd(tmp_path / 't.pcd')
+        read_pcd(tmp_path / 't.pcd')
     (tmp_path / 'n.pcd').write_bytes(head.replace('x y z', 'a b c').encode() + rec.tobytes())
     with pytest.raises(InputError, match='lack x, y, z'):
-        wp.read_pcd(tmp_path / 'n.pcd')
+        read_pcd(tmp_path / 'n.pcd')
 
 
 # --- layouts ------------------------------------------------------------------------------------
@@ -168,7 +169,7 @@ def test_partial_layouts_name_the_missing_file(tmp_path):
     with pytest.raises(InputError, match=f'{stamps[1]}.pcd'):
         open_source(tmp_path / 'V-03')
     aerial = tmp_path / 'Samford' / '2023_aerial_tiles'
-    wp.write_pcd(aerial / 'clouds' / '0.pcd', np.ones((10, 3)))
+    write_pcd(aerial / 'clouds' / '0.pcd', np.ones((10, 3)))
     with pytest.raises(InputError, match=r'missing poses.csv.*CS-Wild-Places'):
         open_source(aerial)
 

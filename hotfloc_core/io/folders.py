@@ -88,7 +88,7 @@ def load_cloud(path: str | Path) -> np.ndarray:
                 raise InputError(f'{p}: KITTI .bin size {raw.size * 4} B is not a multiple of 16')
             arr = raw.reshape(-1, 4)
         elif suffix == '.pcd':
-            from hotfloc_core.io.wild_places import read_pcd
+            from hotfloc_core.io.pcd import read_pcd
 
             arr = read_pcd(p)
         elif suffix == '.ply':
