@@ -158,9 +158,9 @@ def gate_summary(records: dict[str, list[QueryRecord]], db_xy: np.ndarray, radii
             if ref_precision is not None:
                 target = ref_precision
                 at = '' if thr is None else f' at accept.min_inliers = {thr:g}'
-                source = f'precision of {reference}{at} on the tuning split'
+                source = f'precision of {reference}{at}'
             else:
-                source = f'fixed ({reference} publishes nothing on the tuning split)'
+                source = f'fixed: {reference} publishes nothing there'
             ref_pub = published(acc[test], ok[test])
         tuning = {'split': SPLIT, 'tuning_queries': int(tune.sum()),
                   'test_queries': int(test.sum()), 'precision_target': target,

@@ -219,10 +219,10 @@ def _gate_sections(payload: dict) -> list[str]:
     if gated is not None:
         t = payload['peer_gate']
         out += ['## Peers behind a gate as precise as ours (test split)', '',
-                f"Each peer's confidence threshold is the lowest reaching precision "
-                f"{_pct(t['precision_target'])} % ({t['target_from']}) on the tuning split "
-                f"({t['tuning_queries']} queries; {t['split']}); all rows are scored on the "
-                f"{t['test_queries']} test queries.", '', gated, '']
+                f"Each peer's confidence threshold is the lowest whose precision on the tuning "
+                f"split ({t['tuning_queries']} queries; {t['split']}) reaches "
+                f"{_pct(t['precision_target'])} % ({t['target_from']} there); every row is "
+                f"scored on the {t['test_queries']} test queries.", '', gated, '']
     pr = pr_table(payload)
     if pr is not None:
         out += ['## Acceptance threshold operating points (all evaluated queries)', '', pr, '']
