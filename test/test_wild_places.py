@@ -382,3 +382,29 @@ def test_reproduce_cs_wild_places_tiny(tmp_path, capsys):
         pair = json.loads(open(p['json']).read())
         assert pair['protocol']['recall_radii_m'] == [10.0, 30.0]
         assert 'ground' in pair['protocol_pair']['query']
+
+
+@pytest.mark.slow
+def test_train_recipe_runs_on_wild_places_folders(tmp_path, capsys):
+    """config/train_wild_places.yaml, shrunk: polar stage, fusion fit and both joint stages read
+    a Wild-Places root through `hotfloc train` (about 30 s on one thread)."""
+    import yaml
+
+    from hotfloc_ros.cli import main
+
+    root = tmp_path / 'root'
+    world = _world(np.random.default_rng(0), (-35.0, 0.0))
+    for k, name in enumerate(('V-01', 'V-02', 'V-03')):
+        write_sequence(root / 'Venman' / name, world, _venman_track(8, y=0.8 * k, yaw=0.4 * k),
+                       t0=T0 + 10 ** 6 * k, seed=k)
+    cfg = yaml.safe_load(open('config/train_wild_places.yaml'))
+    tr = cfg['train']
+    tr.update(data=[str(root)], val_data=[str(root)], cache_dir=str(tmp_path / 'cache'),
+              out_dir=str(tmp_path / 'run'), device='cpu', num_threads=1, val_queries=4)
+    tr['polar'].update(fusion_data=[str(root)], steps=2, val_every=1, anchors_per_world=4)
+    for stage in ('stage1', 'stage2'):
+        tr[stage].update(epochs=1, steps_per_epoch=1, batch_pairs=4)
+    (tmp_path / 'cfg.yaml').write_text(yaml.safe_dump(cfg))
+    assert main(['train', str(tmp_path / 'cfg.yaml'), '--max-minutes', '5']) == 0
+    out = capsys.readouterr().out
+    assert 'train split' in out and 'global step 2' in out
