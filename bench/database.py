@@ -5,6 +5,13 @@ written with MapDatabaseWriter; each map is then opened in a fresh subprocess so
 increase is that of opening and querying alone. Prints a Markdown table (docs/database.md).
 
     .venv/bin/python bench/database.py [--sizes 1000,10000,100000] [--points 64,32,8]
+
+``--verify`` measures the integrity checks instead: hashlib sha256 throughput, and per map the
+cheap open, open with ``verify=True`` (every whole-file sha256), and the worst-case location of
+damaged entries (every per-entry checksum recomputed, as when every file is damaged), each in a
+fresh process (the map files are in the page cache: just written).
+
+    .venv/bin/python bench/database.py --verify --sizes 1000,10000 [--points 4096,1024,256]
 """
 
 from __future__ import annotations
@@ -104,19 +111,90 @@ def measure(path: Path, index: str, queries: int = 200) -> dict:
             'index': db.index_kind}
 
 
+def sha256_throughput(mb: int = 256) -> float:
+    """hashlib sha256 over an in-memory buffer, MB/s (best of 3)."""
+    import hashlib
+
+    buf = np.random.default_rng(0).integers(0, 256, mb << 20, dtype=np.uint8).tobytes()
+    best = float('inf')
+    for _ in range(3):
+        t = time.perf_counter()
+        hashlib.sha256(buf).digest()
+        best = min(best, time.perf_counter() - t)
+    return mb / best
+
+
+def measure_verify(path: Path) -> dict:
+    """Run in a fresh process: cheap open, open(verify=True), locate every entry's sums."""
+    import faiss  # noqa: F401
+    import torch  # noqa: F401
+
+    from hotfloc_core.database import MapDatabase
+    from hotfloc_core.database_format import entry_row_ranges, entry_sums_of, level_of
+
+    t = time.perf_counter()
+    MapDatabase.open(path)
+    open_s = time.perf_counter() - t
+    t = time.perf_counter()
+    db = MapDatabase.open(path, verify=True)
+    open_verify_s = time.perf_counter() - t
+    t = time.perf_counter()
+    for name in db.manifest['entry_sums']['columns']:
+        s = level_of(name)
+        off = None if s is None else db.array(f'level{s}_offsets')
+        entry_sums_of(db.array(name), entry_row_ranges(name, len(db), off))
+    locate_s = time.perf_counter() - t
+    return {'open_s': open_s, 'open_verify_s': open_verify_s, 'locate_all_s': locate_s}
+
+
+def main_verify(args, points: list[int], root: Path, env: dict) -> int:
+    rate = sha256_throughput()
+    rows = []
+    for n in [int(s) for s in args.sizes.split(',')]:
+        path = root / f'map_{n}'
+        row = {'entries': n, **build(path, n, points)}
+        out = subprocess.run([sys.executable, __file__, '--measure-verify', str(path)],
+                             check=True, capture_output=True, text=True, env=env)
+        rows.append({**row, **json.loads(out.stdout.strip().splitlines()[-1])})
+        shutil.rmtree(path)
+    print(f'sha256 (hashlib, 256 MB in memory): {rate:.0f} MB/s; points per level per entry '
+          f'{points}, dims {LEVEL_DIMS}, descriptor {DESC_DIM}')
+    print('| entries | size MB | kB per entry | open s | open + verify s | verify MB/s | '
+          'locate every entry s |')
+    print('|---|---|---|---|---|---|---|')
+    for r in rows:
+        v = r['open_verify_s'] - r['open_s']
+        print(f"| {r['entries']} | {r['size_mb']:.0f} | {1024 * r['size_mb'] / r['entries']:.0f}"
+              f" | {r['open_s']:.3f} | {r['open_verify_s']:.3f} | "
+              f"{r['size_mb'] / max(v, 1e-9):.0f} | {r['locate_all_s']:.2f} |")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--sizes', default='1000,10000,100000')
     ap.add_argument('--points', default='64,32,8', help='octants per level per entry')
     ap.add_argument('--dir', default=None, help='where to write the maps (default: a temp dir)')
+    ap.add_argument('--verify', action='store_true',
+                    help='measure sha256 throughput and the open + verify times instead')
     ap.add_argument('--measure', nargs=2, metavar=('MAP', 'INDEX'), help=argparse.SUPPRESS)
+    ap.add_argument('--measure-verify', metavar='MAP', help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.measure:
         print(json.dumps(measure(Path(args.measure[0]), args.measure[1])))
         return 0
+    if args.measure_verify:
+        print(json.dumps(measure_verify(Path(args.measure_verify))))
+        return 0
     points = [int(p) for p in args.points.split(',')]
     root = Path(args.dir or tempfile.mkdtemp(prefix='hotfloc-bench-db-'))
     env = {**os.environ, 'OMP_NUM_THREADS': os.environ.get('OMP_NUM_THREADS', '1')}
+    if args.verify:
+        try:
+            return main_verify(args, points, root, env)
+        finally:
+            if not args.dir:
+                shutil.rmtree(root, ignore_errors=True)
     rows = []
     try:
         for n in [int(s) for s in args.sizes.split(',')]:
