@@ -55,6 +55,14 @@ def test_offline_and_via_ros_publish_the_same(tmp_path, capsys):
     assert ros['via_ros'] is True and off['via_ros'] is False
     a, b = _counts(off['results']['none']), _counts(ros['results']['none'])
     assert a == {'localised': 2, 'wrong': 1, 'silent': 2}     # the session is built for this
+    # the offline curve re-gates the real registrations: at the shipped threshold it is the
+    # localiser's decision, at the lowest recorded inlier count it publishes more
+    curve = off['results']['none']['pr_curve']
+    op = curve['operating_point']
+    assert op['threshold'] == NODE_OVERRIDES.get('accept', {}).get('min_inliers', 70)
+    assert (op['recall'], op['wrong']) == (pytest.approx(0.4), pytest.approx(0.2))
+    assert curve['threshold'][0] < op['threshold'] < curve['threshold'][-1]
+    assert 'pr_curve' not in ros['results']['none']       # no rejected poses over DDS
     for k in a:
         assert abs(a[k] - b[k]) <= 1, (k, a, b)
     # query by query: the same accept decision, and the same pose where published
