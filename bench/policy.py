@@ -24,16 +24,24 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-# name -> (selection, max_registrations, confident_inliers)
+# name -> (selection, max_registrations, confident_inliers); adaptive uses the config's
+# accept.free_registrations / accept.promising_inliers
 POLICIES = {
     'all 20, most inliers': ('most_inliers', 20, 0),
     'top 5, most inliers': ('most_inliers', 5, 0),
-    'top 3, most inliers': ('most_inliers', 3, 0),
     'top 2, most inliers': ('most_inliers', 2, 0),
     'top 1': ('first_passing', 1, 0),
-    'top 5, stop at 150 inliers': ('most_inliers', 5, 150),
-    'top 20, stop at 150 inliers': ('most_inliers', 20, 150),
+    'top 5, first passing': ('first_passing', 5, 0),
+    'adaptive, up to 5 (default)': ('adaptive', 5, 0),
 }
+
+
+def _counted(fn, name: str, calls: dict):
+    """``fn`` that also counts its calls in ``calls[name]``."""
+    def counting(*a, **k):
+        calls[name] += 1
+        return fn(*a, **k)
+    return counting
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     net = load_network(args.weights)
     identity = Preprocessor(min_range_m=0.0, crop_radius_m=1e3, voxel_size_m=1e-3,
                             max_points=10 ** 7, min_points=1)
-    rows = {name: {'success': [], 'accepted': [], 'registrations': [], 'ms': []}
+    rows = {name: {'success': [], 'accepted': [], 'registrations': [], 'refinements': [],
+                   'ms': []}
             for name in POLICIES}
     with tempfile.TemporaryDirectory() as tmp:
         for w, world in enumerate(args.data):
@@ -83,21 +92,16 @@ def main(argv: list[str] | None = None) -> int:
                                   np.arange(len(db)), world)
             loc = Localiser.from_config(cfg, path, args.weights, rerankers=(reranker,))
             loc.preprocessor = identity
-            calls = {'n': 0}
-            register_pair = loc._register_pair
-
-            def counting(*a, _f=register_pair, _calls=calls, **k):
-                _calls['n'] += 1
-                return _f(*a, **k)
-
-            loc._register_pair = counting
+            calls = {'_register_pair': 0, '_refine_pair': 0}
+            for method in calls:
+                setattr(loc, method, _counted(getattr(loc, method), method, calls))
             for q in tqdm(qs, desc=Path(world).name, leave=False):
                 query = loc.encode(Submap(data.points[q], int(q)))
                 T_gt = data.poses[q]
                 for name, (selection, n_reg, confident) in POLICIES.items():
                     loc.selection, loc.max_registrations = selection, n_reg
                     loc.confident_inliers = confident
-                    calls['n'] = 0
+                    calls.update(dict.fromkeys(calls, 0))
                     t0 = time.perf_counter()
                     res = loc.localise_encoded(query, reranker)
                     ms = (time.perf_counter() - t0) * 1e3
@@ -107,24 +111,28 @@ def main(argv: list[str] | None = None) -> int:
                     r = rows[name]
                     r['success'].append(ok)
                     r['accepted'].append(res.accepted)
-                    r['registrations'].append(calls['n'])
+                    r['registrations'].append(calls['_register_pair'])
+                    r['refinements'].append(calls['_refine_pair'])
                     r['ms'].append(ms)
     out = {'weights': args.weights, 'reranker': reranker, 'data': args.data,
            'threads': args.threads, 'policies': {}}
     print(f'{len(rows["top 1"]["success"])} queries, reranker {reranker}, '
           f'{args.threads} thread(s); SR all = settled pose within 2 m / 5 deg (gates ignored)')
-    print(f"{'policy':<30} SR all  localised  wrong  silent  registrations  ms (rerank+reg)")
+    print(f"{'policy':<30} SR all  localised  wrong  silent  registrations  ICP  "
+          'ms (rerank+reg)')
     for name, r in rows.items():
         s, a = np.array(r['success']), np.array(r['accepted'])
         m = {'sr_all': float(s.mean()), 'localised': float((s & a).mean()),
              'wrong': float((~s & a).mean()), 'silent': float((~a).mean()),
              'registrations_mean': float(np.mean(r['registrations'])),
+             'refinements_mean': float(np.mean(r['refinements'])),
              'ms_mean': float(np.mean(r['ms'])), 'ms_p95': float(np.percentile(r['ms'], 95)),
              'policy': dict(zip(('selection', 'max_registrations', 'confident_inliers'),
                                 POLICIES[name]))}
         out['policies'][name] = m
         print(f"{name:<30} {m['sr_all']:.3f}   {m['localised']:.3f}      {m['wrong']:.3f}  "
               f"{m['silent']:.3f}   {m['registrations_mean']:5.2f}          "
+              f"{m['refinements_mean']:4.2f} "
               f"{m['ms_mean']:.0f} (p95 {m['ms_p95']:.0f})")
     if args.json:
         write_json(out, args.json)

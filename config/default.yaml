@@ -83,7 +83,9 @@ retrieval:  # Global-descriptor search over the map database (faiss inner produc
   ivf_nprobe: 16  # lists, range [1, 4096]
 accept:  # Gates a registration must pass for the pose to be published.
   max_registrations: 5  # candidates, range [1, 100]
-  selection: most_inliers  # one of most_inliers|first_passing
+  selection: adaptive  # one of adaptive|most_inliers|first_passing
+  free_registrations: 2  # candidates, range [1, 100]
+  promising_inliers: 40  # correspondences, range [0, 100000]
   min_inliers: 70  # correspondences, range [3, 100000]
   confident_inliers: 0  # correspondences, range [0, 100000]
   min_inlier_ratio: 0.05  # range [0.0, 1.0]

@@ -17,7 +17,9 @@
     retrieval.ivf_threshold: 100000  # retrieval.ivf_threshold; unit entries; range [1000, ]
     retrieval.ivf_nprobe: 16  # retrieval.ivf_nprobe; unit lists; range [1, 4096]
     accept.max_registrations: 5  # re-ranked candidates registered per submap (bench/policy.py: 5 localise as many as all 20 at a third of the time); unit candidates; range [1, 100]
-    accept.selection: most_inliers  # most_inliers: register all max_registrations candidates, keep the passing one with most inliers; first_passing: stop at the first that passes; one of most_inliers|first_passing
+    accept.selection: adaptive  # adaptive: register in re-ranked order, ICP-refine the promising attempts, stop at the first that passes; after free_registrations attempts go on only while one was promising (bench/policy.py); most_inliers: register all max_registrations candidates, keep the passing one with most inliers; first_passing: refine every attempt, stop at the first passing; one of adaptive|most_inliers|first_passing
+    accept.free_registrations: 2  # adaptive: attempts made before a query without a promising attempt is given up; unit candidates; range [1, 100]
+    accept.promising_inliers: 40  # adaptive: head inliers (before ICP) that make an attempt worth refining, and worth going on past free_registrations (bench/policy.py: below 40 none of 261 validation attempts passed after ICP); unit correspondences; range [0, 100000]
     accept.min_inliers: 70  # accept.min_inliers; unit correspondences; range [3, 100000]
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
     accept.min_inlier_ratio: 0.05  # accept.min_inlier_ratio; range [0.0, 1.0]
@@ -28,7 +30,7 @@
     accept.odometry.translation_per_m: 0.05  # odometry drift: tolerance added per metre of odometry path since the reference fix; unit m per m travelled; range [0.0, 10.0]
     accept.odometry.yaw_per_m_deg: 0.1  # odometry yaw drift: tolerance added per metre travelled; unit deg per m travelled; range [0.0, 180.0]
     accept.odometry.max_gap_s: 120.0  # a reference (or held) fix older than this is not trusted: the next fix is published unchecked and becomes the reference; unit s; range [0.0, 86400.0]
-    refine.candidates: 3  # most_inliers: refine the registrations with most inliers, then gate and select on the inliers recounted under the refined poses (the others are not selected); first_passing: refine each attempt before its gate; 0 = off; unit registrations; range [0, 100]
+    refine.candidates: 3  # most_inliers: refine the registrations with most inliers, then gate and select on the inliers recounted under the refined poses (the others are not selected); first_passing / adaptive: refine each (adaptive: each promising) attempt before its gate; 0 = off; unit registrations; range [0, 100]
     refine.radii_m: [3.0, 2.0, 1.0]  # ICP match radius of each stage, coarse to fine; unit m; range [0.05, 50.0]
     refine.iterations: 10  # ICP steps per radius at most; range [1, 100]
     refine.tolerance_m: 0.02  # a radius stage ends when no point moves more than this; unit m; range [0.0, 1.0]

@@ -18,7 +18,8 @@ from hotfloc_core.errors import ConfigError
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / 'config' / 'default.yaml'
 
 
-POSE_SELECTIONS = ('most_inliers', 'first_passing')  # accept.selection (hotfloc_core.localiser)
+# accept.selection (hotfloc_core.localiser)
+POSE_SELECTIONS = ('adaptive', 'most_inliers', 'first_passing')
 # model.registration.hypotheses (hotfloc_core.model.lgr.local_to_global): full 6-DoF Kabsch,
 # yaw-only (4-DoF), or both per patch.
 LGR_HYPOTHESES = ('full', 'yaw', 'both')
@@ -222,10 +223,21 @@ class AcceptConfig:
                                   doc='re-ranked candidates registered per submap '
                                       '(bench/policy.py: 5 localise as many as all 20 at a '
                                       'third of the time)')
-    selection: str = spec('most_inliers', choices=POSE_SELECTIONS,
-                          doc='most_inliers: register all max_registrations candidates, keep '
-                              'the passing one with most inliers; first_passing: stop at the '
-                              'first that passes')
+    selection: str = spec('adaptive', choices=POSE_SELECTIONS,
+                          doc='adaptive: register in re-ranked order, ICP-refine the promising '
+                              'attempts, stop at the first that passes; after '
+                              'free_registrations attempts go on only while one was promising '
+                              '(bench/policy.py); most_inliers: register all max_registrations '
+                              'candidates, keep the passing one with most inliers; '
+                              'first_passing: refine every attempt, stop at the first passing')
+    free_registrations: int = spec(2, lo=1, hi=100, unit='candidates',
+                                   doc='adaptive: attempts made before a query without a '
+                                       'promising attempt is given up')
+    promising_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
+                                  doc='adaptive: head inliers (before ICP) that make an attempt '
+                                      'worth refining, and worth going on past '
+                                      'free_registrations (bench/policy.py: below 40 none of '
+                                      '261 validation attempts passed after ICP)')
     min_inliers: int = spec(70, lo=3, hi=100_000, unit='correspondences')
     confident_inliers: int = spec(0, lo=0, hi=100_000, unit='correspondences',
                                   doc='most_inliers: stop registering at a passing candidate '
@@ -242,7 +254,8 @@ class RefineConfig:
     candidates: int = spec(3, lo=0, hi=100, unit='registrations',
                            doc='most_inliers: refine the registrations with most inliers, then '
                                'gate and select on the inliers recounted under the refined '
-                               'poses (the others are not selected); first_passing: refine each '
+                               'poses (the others are not selected); first_passing / adaptive: '
+                               'refine each (adaptive: each promising) '
                                'attempt before its gate; 0 = off')
     radii_m: list[float] = spec([3.0, 2.0, 1.0], lo=0.05, hi=50.0, unit='m',
                                 doc='ICP match radius of each stage, coarse to fine')

@@ -4,8 +4,9 @@ preprocess -> encode -> retrieve top-k -> re-rank -> register candidates in re-r
 one passes the gates -> pose T_map_query = T_map_cand @ T_cand_query, covariance in the map frame.
 
 When no registration passes the gates the result has ``accepted=False``, ``T_map_query`` and
-``covariance`` None, and ``registration`` / ``matched_index`` hold the first attempt (the
-re-ranked top-1, the pair the paper's protocol scores) so evaluation can still measure it.
+``covariance`` None, and ``registration`` / ``matched_index`` hold the attempt the localiser
+settled on (``accept.selection`` adaptive / most_inliers: the most inliers; first_passing: the
+first) so evaluation can still measure it.
 """
 
 from __future__ import annotations
@@ -110,6 +111,8 @@ class Localiser:
                  selection: str = _DEFAULTS.accept.selection,
                  candidate_cache: int = _DEFAULTS.runtime.candidate_cache,
                  confident_inliers: int = _DEFAULTS.accept.confident_inliers,
+                 free_registrations: int = _DEFAULTS.accept.free_registrations,
+                 promising_inliers: int = _DEFAULTS.accept.promising_inliers,
                  refine: RefineSettings | None = None,
                  device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
@@ -118,6 +121,8 @@ class Localiser:
             raise InputError(f"selection '{selection}' is not one of {list(POSE_SELECTIONS)}")
         self.selection = selection
         self.confident_inliers = int(confident_inliers)
+        self.free_registrations = int(free_registrations)
+        self.promising_inliers = int(promising_inliers)
         self.refine = refine if refine is not None else RefineSettings.from_config(
             _DEFAULTS.refine)
         self.candidate_cache = CandidateCache(candidate_cache)
@@ -168,6 +173,8 @@ class Localiser:
                    min_inlier_ratio=a.min_inlier_ratio, min_rerank_score=a.min_rerank_score,
                    selection=a.selection, candidate_cache=cfg.runtime.candidate_cache,
                    confident_inliers=a.confident_inliers,
+                   free_registrations=a.free_registrations,
+                   promising_inliers=a.promising_inliers,
                    refine=RefineSettings.from_config(cfg.refine), device=dev)
 
     # ------------------------------------------------------------------ database
@@ -301,6 +308,8 @@ class Localiser:
         attempt the localiser settled on (first_passing: the first; most_inliers: the most
         inliers) so evaluation can score it.
         """
+        if self.selection == 'adaptive':
+            return self._register_adaptive(query, candidates, cand_levels, db)
         attempts = []                       # (rank, candidate, registration, levels)
         reasons = []
         first_passing = self.selection == 'first_passing'
@@ -325,11 +334,7 @@ class Localiser:
         passing = [a for a in gated if not a[3]]
         if passing:
             rank, cand, reg, _ = passing[0] if first_passing else max(passing, key=_most_inliers)
-            T_map_query = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
-            return LocalisationResult(
-                query.stamp_ns, True, T_map_query,
-                covariance_to_map(reg.covariance, cand.T_map_cand), candidates, reg,
-                cand.index, {}, reason='')
+            return self._accepted(query, candidates, cand, reg)
         if not candidates:
             reasons.append('map returned no candidates')
         settled = None
@@ -339,6 +344,55 @@ class Localiser:
             query.stamp_ns, False, None, None, candidates,
             settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted')
+
+    def _register_adaptive(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,
+                           db) -> LocalisationResult:
+        """``adaptive``: register in re-ranked order and stop at the first attempt that passes.
+
+        An attempt is *promising* when the head found at least ``promising_inliers`` inliers;
+        only promising attempts are ICP-refined (refinement did not lift a single weaker one
+        over the gates on the validation split, bench/policy.py). After ``free_registrations``
+        attempts, registering goes on (up to ``max_registrations``) only while some attempt
+        was promising: a near miss says the right place may be next, a query whose first
+        attempts found nothing is given up. Not accepted: the result carries the attempt with
+        most inliers (refined ones counted after refinement).
+        """
+        attempts, reasons = [], []          # attempts: (rank, candidate, registration)
+        promising = False
+        for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
+                                                  cand_levels)):
+            if rank >= self.free_registrations and not promising:
+                reasons.append(f'stopped after {rank} attempts: none had '
+                               f'{self.promising_inliers} head inliers')
+                break
+            try:
+                reg = self._register_pair(query.levels, levels, db, cand.index)
+                if reg.inlier_count >= self.promising_inliers:
+                    promising = True
+                    reg = self._refine_pair(query.levels, levels, reg)
+            except (RegistrationError, InputError) as exc:
+                reasons.append(f'#{rank} (map {cand.index}): {exc}')
+                continue
+            attempts.append((rank, cand, reg))
+            why = self._gate(reg, cand)
+            if not why:
+                return self._accepted(query, candidates, cand, reg)
+            reasons.append(f'#{rank} (map {cand.index}): {why}')
+        if not candidates:
+            reasons.append('map returned no candidates')
+        settled = max(attempts, key=lambda a: (int(a[2].inlier_count), -a[0]), default=None)
+        return LocalisationResult(
+            query.stamp_ns, False, None, None, candidates,
+            settled[2] if settled else None, settled[1].index if settled else None, {},
+            reason='; '.join(reasons) or 'no registration attempted')
+
+    @staticmethod
+    def _accepted(query: EncodedQuery, candidates: list[Candidate], cand: Candidate,
+                  reg) -> LocalisationResult:
+        T_map_query = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
+        return LocalisationResult(
+            query.stamp_ns, True, T_map_query, covariance_to_map(reg.covariance, cand.T_map_cand),
+            candidates, reg, cand.index, {}, reason='')
 
     def _refine_most_inliers(self, query: EncodedQuery, attempts: list, reasons: list) -> list:
         """The ``refine.candidates`` attempts with most inliers, ICP-refined (rank order)."""

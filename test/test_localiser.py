@@ -134,9 +134,10 @@ def test_constructor_defaults_are_the_config_defaults():
     assert (loc.top_k, loc.default_reranker) == (cfg.retrieval.top_k, cfg.reranker)
     a = cfg.accept
     assert (loc.max_registrations, loc.selection, loc.min_inliers, loc.min_inlier_ratio,
-            loc.min_rerank_score, loc.confident_inliers) == (
+            loc.min_rerank_score, loc.confident_inliers, loc.free_registrations,
+            loc.promising_inliers) == (
         a.max_registrations, a.selection, a.min_inliers, a.min_inlier_ratio,
-        a.min_rerank_score, a.confident_inliers)
+        a.min_rerank_score, a.confident_inliers, a.free_registrations, a.promising_inliers)
     assert loc.refine == RefineSettings.from_config(cfg.refine)
     assert loc.candidate_cache.size == cfg.runtime.candidate_cache
 
@@ -235,6 +236,36 @@ def test_refinement_selects_on_recounted_inliers_among_the_refined():
     loc.selection = 'first_passing'               # each attempt refined before its gate
     res = loc.localise(submap(2.0))
     assert res.accepted and res.matched_index == 2 and res.registration.inlier_count == 99
+
+
+def test_adaptive_stops_at_the_first_passing_and_gives_up_without_a_promising_attempt():
+    loc, net = make(max_registrations=4, selection='adaptive', free_registrations=2,
+                    promising_inliers=40, refine=RefineSettings(candidates=1))
+    T = make_transform(rotation_z(0.1), [0.5, 0.0, 0.0])
+    # re-ranked order 2, 0, 1, 3; entry 2 weak, entry 0 passes
+    net.registration.table = {2: (T, 12, 0.05), 0: (T, 60, 0.5), 1: (T, 90, 0.5),
+                              3: (T, 95, 0.5)}
+    net.registration.corr = {0: _corr_set(T, 55)}
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0]          # stops at the first passing attempt
+    assert res.accepted and res.matched_index == 0
+    assert res.registration.refined and res.registration.inlier_count == 55  # promising: ICP
+    # nothing promising in the first two (all < 40 head inliers): the rest is never tried
+    net.registration.calls.clear()
+    net.registration.table.update({2: (T, 12, 0.5), 0: (T, 30, 0.5)})
+    loc.min_inliers = 35
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0] and not res.accepted
+    assert 'stopped after 2 attempts' in res.reason
+    assert res.matched_index == 0 and res.registration.inlier_count == 30   # most inliers
+    assert not res.registration.refined              # not promising: not refined
+    # a near miss (promising, gated out by the ratio) keeps the search going past the free two
+    net.registration.calls.clear()
+    net.registration.table.update({0: (T, 45, 0.01), 1: (T, 20, 0.5)})
+    net.registration.corr = {}
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0, 1, 3]
+    assert res.accepted and res.matched_index == 3
 
 
 def test_registration_errors_are_reasons_not_crashes():
