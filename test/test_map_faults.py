@@ -291,3 +291,122 @@ def test_map_deleted_while_open_keeps_serving(map_dir):
         assert torch.equal(got.feats, want)
     with pytest.raises(MapDatabaseError):
         MapDatabase.open(map_dir)
+
+
+@pytest.fixture(scope='module')
+def net_map(tmp_path_factory):
+    """A 4-entry map built by a seeded random network from views of one synthetic forest,
+    plus a folder dataset of queries (the map views themselves)."""
+    import yaml
+
+    from hotfloc_core.config import load_config
+    from hotfloc_core.geometry import apply, invert, make_transform, rotation_z
+    from hotfloc_core.io.folders import write_folder_dataset
+    from hotfloc_core.model.network import HOTFLoc, save_network
+    from hotfloc_core.preprocess import Preprocessor
+
+    root = tmp_path_factory.mktemp('netmap')
+    rng = np.random.default_rng(3)
+    g = rng.uniform(-40, 40, size=(4000, 2))
+    trunks = [np.c_[c[0] + 0.4 * np.cos(a), c[1] + 0.4 * np.sin(a), rng.uniform(0, 9, 80)]
+              for c, a in ((rng.uniform(-40, 40, 2), rng.uniform(0, 6.3, 80))
+                           for _ in range(50))]
+    world = np.vstack([np.c_[g, 0.05 * rng.normal(size=len(g))], *trunks])
+    poses = [make_transform(rotation_z(0.4 * i), [-15.0 + 10.0 * i, 0.0, 0.0])
+             for i in range(4)]
+    views = []
+    for T in poses:
+        body = apply(invert(T), world)
+        views.append(body[np.linalg.norm(body[:, :2], axis=1) < 18].astype(np.float32))
+    write_folder_dataset(root / 'queries', views, poses, [100 + i for i in range(4)])
+    cfg_path = root / 'cfg.yaml'
+    cfg_path.write_text(yaml.safe_dump({'preprocess': {'max_points': 500},
+                                        'retrieval': {'top_k': 4},
+                                        'accept': {'max_registrations': 1}}))
+    cfg = load_config(cfg_path)
+    torch.manual_seed(0)
+    net = HOTFLoc.from_config(cfg.model).eval()
+    weights = root / 'w.safetensors'
+    save_network(net, weights)
+    pre = Preprocessor.from_config(cfg.preprocess)
+    with torch.inference_mode(), MapDatabaseWriter(root / 'map', net.fingerprint(),
+                                                   net.level_dims, 'net') as w:
+        for i, (v, T) in enumerate(zip(views, poses)):
+            enc = net.encode([torch.from_numpy(pre(v))])
+            polar = None if enc.polar_maps is None else enc.polar_maps[0]
+            w.add(enc.cloud(0), enc.global_desc[0], T, 100 + i, polar)
+    return root, cfg, cfg_path, weights
+
+
+def test_skip_damaged_in_localiser_and_evaluate(net_map, tmp_path, capsys, caplog):
+    """The query is map entry 2's own cloud; entry 2 damaged: refused by default, and with
+    skip_damaged never a candidate (the Localiser) and evaluate runs with a warning."""
+    from hotfloc_core.io import open_source
+    from hotfloc_core.localiser import Localiser
+    from hotfloc_ros.cli import main
+
+    root, cfg, cfg_path, weights = net_map
+    bad = tmp_path / 'map'
+    shutil.copytree(root / 'map', bad)
+    submap = [s for s, _ in open_source(root / 'queries')][2]
+    good = Localiser.from_config(cfg, root / 'map', weights, rerankers=('none',))
+    assert 2 in [c.index for c in good.localise(submap, 'none').candidates]
+    _flip_in_entry(bad, 'level0_feats', 2)
+    with pytest.raises(MapDatabaseError, match=r'level0_feats.npy \(entry 2\)'):
+        Localiser.from_config(cfg, bad, weights, rerankers=('none',))
+    loc = Localiser.from_config(cfg, bad, weights, rerankers=('none',), skip_damaged=True)
+    result = loc.localise(submap, 'none')
+    assert [c.index for c in result.candidates] and \
+        2 not in [c.index for c in result.candidates] and result.matched_index != 2
+    args = ['evaluate', str(root / 'queries'), '--map', str(bad), '--weights', str(weights),
+            '--config', str(cfg_path), '--reranker', 'none', '--every', '2', '--no-progress']
+    capsys.readouterr()
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'level0_feats.npy (entry 2)' in err[0]
+    caplog.clear()
+    assert main(args + ['--skip-damaged']) == 0
+    assert any('1 of 4 entries dropped as damaged' in r.getMessage() and
+               r.levelname == 'WARNING' for r in caplog.records)
+
+
+def test_node_reload_with_skip_damaged_entries(net_map, tmp_path):
+    """In-process node (real rclpy): with skip_damaged_entries the damaged map loads with the
+    drop named in the answer and the entry is never a candidate; without it the reload is
+    refused and the previous map kept."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from ros_harness import unique_domain_id
+
+    from hotfloc_core.io import open_source
+    from hotfloc_ros.localiser_node import LocaliserNode
+
+    root, cfg, cfg_path, weights = net_map
+    bad = tmp_path / 'map'
+    shutil.copytree(root / 'map', bad)
+    _flip_in_entry(bad, 'poses', 2)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=unique_domain_id())
+    node = LocaliserNode(context=ctx, parameter_overrides=[
+        Parameter('weights', value=str(weights)), Parameter('skip_damaged_entries', value=True),
+        Parameter('preprocess.max_points', value=500)])
+    try:
+        def reload():
+            return node._on_reload_map(None, type('R', (), {})())
+
+        node.set_parameters([Parameter('map_path', value=str(bad))])
+        res = reload()
+        assert res.success, res.message
+        assert '1 damaged entries dropped: checksum mismatch in poses.npy (entry 2)' in res.message
+        submap = [s for s, _ in open_source(root / 'queries')][2]
+        cands = node._localiser.localise(submap, 'none').candidates
+        assert cands and 2 not in [c.index for c in cands]
+        node.set_parameters([Parameter('skip_damaged_entries', value=False)])
+        res = reload()
+        assert not res.success and 'poses.npy (entry 2)' in res.message
+        assert 'keeping the previous map' in res.message
+        assert node._localiser.database.dropped_entries == {2}
+    finally:
+        node.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
