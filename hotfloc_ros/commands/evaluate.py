@@ -181,6 +181,8 @@ def run(args: argparse.Namespace) -> int:
             for source in sources:
                 map_clouds.update(load_map_clouds(source, localiser.database,
                                                   localiser.preprocessor))
+            for i in getattr(localiser.database, 'dropped_entries', ()):   # --skip-damaged
+                map_clouds.pop(i, None)     # the peers search the same entries as we do
         every = max(1, args.every)
         run_data = run_evaluation(localiser, islice(queries, 0, None, every), rerankers, peers,
                                   map_clouds,
