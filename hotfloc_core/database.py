@@ -346,7 +346,8 @@ def _load(path: Path, expected_fingerprint: str | None, tolerate: bool
 
 
 def damage_error(path: Path, damage: MapDamage) -> MapDatabaseError:
-    hint = ' (or use it without the damaged entries: --skip-damaged)' if damage.located else ''
+    hint = (' (or use it without the damaged entries: --skip-damaged, node '
+            'skip_damaged_entries:=true)' if damage.located else '')
     return MapDatabaseError(f'{path}: {damage.describe()}; the map is corrupt, rebuild it with '
                             f'`hotfloc build-map`{hint}')
 

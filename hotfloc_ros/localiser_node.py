@@ -176,8 +176,8 @@ class LocaliserNode(Node):
                 loc.swap_database(db)
                 self._gate_reset.set()   # the worker's next fix starts a new reference
                 n = len(db)
-                with self._lock:
-                    self._map_error = ''
+                with self._lock:   # a map used without damaged entries stays a WARN
+                    self._map_error = _dropped_note(loc)[2:]
         except (HotflocError, OSError, ValueError) as exc:
             kept = 'keeping the previous map' if loc is not None else 'no map loaded'
             response.success = False
@@ -248,7 +248,7 @@ class LocaliserNode(Node):
                                     verify_map=cfg.node.verify_map,
                                     skip_damaged=cfg.node.skip_damaged_entries)
         with self._lock:
-            self._localiser, self._map_error = loc, ''
+            self._localiser, self._map_error = loc, _dropped_note(loc)[2:]
         note = _dropped_note(loc)
         (self.get_logger().warning if note else self.get_logger().info)(
             f'loaded map {cfg.node.map_path!r} ({len(loc.database)} entries{note}) in '
@@ -356,7 +356,8 @@ def _dropped_note(loc) -> str:
     dropped = getattr(db, 'dropped_entries', ())
     if not dropped:
         return ''
-    return f', {len(dropped)} damaged entries dropped: {db.damage.describe()}'
+    noun = 'entry' if len(dropped) == 1 else 'entries'
+    return f', {len(dropped)} damaged {noun} dropped: {db.damage.describe()}'
 
 
 def build_parser() -> argparse.ArgumentParser:

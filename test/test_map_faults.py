@@ -379,6 +379,7 @@ def test_node_reload_with_skip_damaged_entries(net_map, tmp_path):
     from ros_harness import unique_domain_id
 
     from hotfloc_core.io import open_source
+    from hotfloc_ros import diagnostics as diag
     from hotfloc_ros.localiser_node import LocaliserNode
 
     root, cfg, cfg_path, weights = net_map
@@ -397,7 +398,9 @@ def test_node_reload_with_skip_damaged_entries(net_map, tmp_path):
         node.set_parameters([Parameter('map_path', value=str(bad))])
         res = reload()
         assert res.success, res.message
-        assert '1 damaged entries dropped: checksum mismatch in poses.npy (entry 2)' in res.message
+        assert '1 damaged entry dropped: checksum mismatch in poses.npy (entry 2)' in res.message
+        status = node.heartbeat_status()     # a degraded map stays visible on /diagnostics
+        assert status.level == diag.WARN and 'poses.npy (entry 2)' in status.message
         submap = [s for s, _ in open_source(root / 'queries')][2]
         cands = node._localiser.localise(submap, 'none').candidates
         assert cands and 2 not in [c.index for c in cands]
