@@ -291,7 +291,8 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
             r = refine_registration(r, q_lv[lv].xyz.numpy(), c_lv[lv].xyz.numpy(),
                                     head.acceptance_radius_m, tuple(refine_cfg.radii_m),
                                     refine_cfg.iterations, refine_cfg.tolerance_m,
-                                    refine_cfg.hypotheses, refine_cfg.screen_points)
+                                    refine_cfg.hypotheses, refine_cfg.screen_points,
+                                    refine_cfg.fine_points)
             icp_ms = _elapsed(t)
             row = results.setdefault(f'head learned ({default_mode}) + ICP refine', Outcome())
             row.add_elapsed(r.T_cand_query, p.T_cand_query,

@@ -93,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
                                       db_levels[c][head.fine_level].xyz.numpy(),
                                       head.acceptance_radius_m, tuple(cfg.refine.radii_m),
                                       cfg.refine.iterations, cfg.refine.tolerance_m,
-                                      cfg.refine.hypotheses, cfg.refine.screen_points)
+                                      cfg.refine.hypotheses, cfg.refine.screen_points,
+                                      cfg.refine.fine_points)
             row.update(inliers=int(res.inlier_count), ratio=float(res.inlier_ratio),
                        success=success(res.T_cand_query, T_gt),
                        inliers_refined=int(ref.inlier_count),

@@ -104,6 +104,7 @@ refine:  # ICP refinement of the best registrations on the fine-level octant cen
   tolerance_m: 0.02  # m, range [0.0, 1.0]
   hypotheses: 5  # hypotheses, range [0, 8]
   screen_points: 512  # points, range [0, 1000000]
+  fine_points: 1024  # points, range [0, 1000000]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)
   device: cpu
   num_threads: 1  # threads, range [1, 256]

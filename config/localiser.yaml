@@ -36,6 +36,7 @@
     refine.tolerance_m: 0.02  # a radius stage ends when no point moves more than this; unit m; range [0.0, 1.0]
     refine.hypotheses: 5  # runner-up LGR hypotheses also refined per registration (the most recounted inliers wins); 0 = only the head's pose; unit hypotheses; range [0, 8]
     refine.screen_points: 512  # query points of the first ICP stage, which only picks the start among the hypotheses; 0 = all; unit points; range [0, 1000000]
+    refine.fine_points: 1024  # query points of the finer ICP stages (evenly spread); 0 = all (validation split: same successes at 1024, 19 % less CPU); unit points; range [0, 1000000]
     runtime.device: cpu  # runtime.device; read-only at run time
     runtime.num_threads: 1  # torch CPU threads; 1 is the robust choice (docs/performance.md: 2 threads only pay on an otherwise idle machine with OMP_WAIT_POLICY unset); unit threads; range [1, 256]; read-only at run time
     runtime.candidate_cache: 32  # LRU of map entries (features + registration preparation) reused by consecutive queries; 0 = off; ~6 MB per entry; unit map entries; range [0, 100000]; read-only at run time

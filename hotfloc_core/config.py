@@ -268,6 +268,9 @@ class RefineConfig:
     screen_points: int = spec(512, lo=0, hi=1_000_000, unit='points',
                               doc='query points of the first ICP stage, which only picks the '
                                   'start among the hypotheses; 0 = all')
+    fine_points: int = spec(1024, lo=0, hi=1_000_000, unit='points',
+                            doc='query points of the finer ICP stages (evenly spread); 0 = all '
+                                '(validation split: same successes at 1024, 19 % less CPU)')
 
     def validate(self, path: str) -> None:
         if not self.radii_m:

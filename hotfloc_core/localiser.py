@@ -75,12 +75,13 @@ class RefineSettings:
     tolerance_m: float = _REFINE_DEFAULTS.tolerance_m
     hypotheses: int = _REFINE_DEFAULTS.hypotheses
     screen_points: int = _REFINE_DEFAULTS.screen_points
+    fine_points: int = _REFINE_DEFAULTS.fine_points
 
     @classmethod
     def from_config(cls, cfg) -> RefineSettings:
         return cls(int(cfg.candidates), tuple(float(r) for r in cfg.radii_m),
                    int(cfg.iterations), float(cfg.tolerance_m), int(cfg.hypotheses),
-                   int(cfg.screen_points))
+                   int(cfg.screen_points), int(cfg.fine_points))
 
 
 # One source of defaults: a hand-built Localiser behaves like the node with the default config.
@@ -420,7 +421,8 @@ class Localiser:
         return refine_registration(
             reg, q_levels[lv].xyz.detach().cpu().numpy(), levels[lv].xyz.detach().cpu().numpy(),
             head.acceptance_radius_m, self.refine.radii_m, self.refine.iterations,
-            self.refine.tolerance_m, self.refine.hypotheses, self.refine.screen_points)
+            self.refine.tolerance_m, self.refine.hypotheses, self.refine.screen_points,
+            self.refine.fine_points)
 
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""

@@ -110,6 +110,12 @@ def test_refine_recovers_from_a_runner_up_hypothesis(monkeypatch):
     assert sizes == [len(query) // 10] * 3 + [len(query)]   # 3 starts screened, 1 finished
     np.testing.assert_allclose(screened.T_cand_query, both.T_cand_query, atol=1e-6)
     assert screened.inlier_count == 150
+    # the finer stages on a fifth of the query points: same pose to a few mm
+    sizes.clear()
+    thin = refine_registration(reg, query, cand, 2.0, iterations=30, tol_m=1e-6, hypotheses=2,
+                               screen_points=len(query) // 10, fine_points=len(query) // 5)
+    assert sizes == [len(query) // 10] * 3 + [len(query) // 5]
+    assert rte_m(thin.T_cand_query, T_true) < 0.01 and thin.inlier_count == 150
 
 
 def test_numpy_kabsch_matches_the_torch_one():

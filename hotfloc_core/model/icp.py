@@ -101,10 +101,18 @@ def _inlier_mask(T: np.ndarray, src: np.ndarray, dst: np.ndarray, radius_m: floa
     return ((_apply(T, src) - dst) ** 2).sum(1) < radius_m ** 2
 
 
+def _spread(xyz: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` of the (N, 3) points, evenly spaced in stored order (all when n <= 0)."""
+    if 0 < n < len(xyz):
+        return xyz[np.linspace(0, len(xyz) - 1, n).astype(int)]
+    return xyz
+
+
 def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz: np.ndarray,
                         acceptance_radius_m: float, radii_m: tuple[float, ...] = (3.0, 2.0, 1.0),
                         iterations: int = 10, tol_m: float = 0.02,
-                        hypotheses: int = 0, screen_points: int = 0) -> RegistrationResult:
+                        hypotheses: int = 0, screen_points: int = 0,
+                        fine_points: int = 0) -> RegistrationResult:
     """ICP-refined copy of a head registration, inliers and covariance recounted under it.
 
     query_xyz / cand_xyz: (N, 3) / (M, 3) fine-level octant centroids (body frames, metres).
@@ -114,7 +122,8 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
     within ``acceptance_radius_m``) and only the one with most inliers (ties: the head's pose
     first) runs the finer stages; the result is re-scored the same way. ``screen_points`` > 0:
     that first stage (which only picks the start) runs on at most that many query points,
-    evenly spaced in their stored (Morton, i.e. spatially spread) order. Covariance
+    evenly spaced in their stored (Morton, i.e. spatially spread) order; ``fine_points`` > 0:
+    the finer stages likewise run on at most that many query points. Covariance
     from the winner's inliers (``registration_covariance``); fitness as the head defines it. A
     failed registration (< 3 inliers) or one without a correspondence set is returned unchanged.
     """
@@ -128,16 +137,14 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
     # Every start runs the first (widest) ICP stage; only the one with most recounted inliers
     # runs the finer stages (with one start this is the plain ICP schedule).
     best_T, best_n = None, -1
-    screen_xyz = query_xyz
-    if 0 < screen_points < len(query_xyz):
-        screen_xyz = query_xyz[np.linspace(0, len(query_xyz) - 1, screen_points).astype(int)]
+    screen_xyz, fine_xyz = _spread(query_xyz, screen_points), _spread(query_xyz, fine_points)
     for start in starts:
         T_try = icp_point_to_point(screen_xyz, cand_xyz, start, tuple(radii_m[:1]), iterations,
                                    dst_tree=tree, tol_m=tol_m).T_dst_src
         n_try = int(_inlier_mask(T_try, src, dst, acceptance_radius_m).sum())
         if n_try > best_n:
             best_T, best_n = T_try, n_try
-    T = icp_point_to_point(query_xyz, cand_xyz, best_T, tuple(radii_m[1:]), iterations,
+    T = icp_point_to_point(fine_xyz, cand_xyz, best_T, tuple(radii_m[1:]), iterations,
                            dst_tree=tree, tol_m=tol_m).T_dst_src
     inl = _inlier_mask(T, src, dst, acceptance_radius_m)
     n_in = int(inl.sum())
