@@ -111,25 +111,37 @@ def run_benchmark(b: Benchmark, out: Path, args) -> dict:
 
 
 def mean_table(payloads: list[dict], radius: str) -> str:
-    """Mean over benchmarks of R@1, R@5 (at ``radius``), SR succ / all, RTE, RRE per method."""
+    """Mean over benchmarks per method: what the node publishes (localised / wrong / silent;
+    gated peers on the test half of the queries), then the paper protocol (R@1, R@5 at
+    ``radius``, SR succ / all, RTE, RRE)."""
     from hotfloc_core.eval.report import method_rows
 
     acc: dict[str, list[dict]] = {}
     for p in payloads:
         for label, m in method_rows(p):
             acc.setdefault(label, []).append(m)
+        for name, v in p['results'].get('peers', {}).items():
+            if 'gated' in v:       # the peer behind a gate tuned to our precision (test half)
+                acc.setdefault(f"peer: {name}, gated ({v['gated']['gate']})", []).append(
+                    {'published': v['gated']['published'], 'recall_at_1': {},
+                     'recall_at_5': {}, 'success_rate_succ': None, 'success_rate_all': None,
+                     'rte_m': None, 'rre_deg': None})
 
     def avg(vals):
         vals = [v for v in vals if v is not None]
         return sum(vals) / len(vals) if vals else None
 
-    lines = [f'| method | R@1 {radius} m | R@5 {radius} m | selected {radius} m | SR succ | '
-             'SR all | RTE m | RRE deg | total ms |', '|---|---|---|---|---|---|---|---|---|']
+    lines = ['| method | **localised** | **wrong** | silent | '
+             f'R@1 {radius} m | R@5 {radius} m | selected {radius} m | SR succ | '
+             'SR all | RTE m | RRE deg | total ms |',
+             '|---|---|---|---|---|---|---|---|---|---|---|---|']
     for label, ms in acc.items():
+        pub = [m.get('published') or {} for m in ms]
+        published = [avg([q.get(k) for q in pub]) for k in ('localised', 'wrong', 'silent')]
         r1 = avg([m['recall_at_1'].get(radius) for m in ms])
         r5 = avg([m['recall_at_5'].get(radius) for m in ms])
         sel = avg([m.get('recall_at_1_selected', {}).get(radius) for m in ms])
-        cells = [r1, r5, sel, avg([m['success_rate_succ'] for m in ms]),
+        cells = [*published, r1, r5, sel, avg([m['success_rate_succ'] for m in ms]),
                  avg([m['success_rate_all'] for m in ms])]
         txt = ['-' if c is None else f'{100 * c:.1f}' for c in cells]
         for key in ('rte_m', 'rre_deg'):
@@ -163,12 +175,16 @@ def write_docs(path: Path, done: list[tuple[Benchmark, dict]], args, seconds: fl
         + (f', every {args.every}-th query' if args.every > 1 else '')
         + (f', first {args.limit} queries per benchmark' if args.limit else ''), '',
         '### Protocol', '',
+        'Localised / wrong / silent: what the node publishes with the shipped gates (a published '
+        'pose within 2 m / 5 deg / outside / none), over all queries; peers publish every '
+        'estimate, and "gated" peers are scored behind a threshold on their own confidence '
+        'tuned to our precision on the even queries, on the odd ones (`peer_gate` in the JSON). '
         'Paper protocol (HOTFLoc++ IV-A): Recall@N = a top-N candidate within r metres (2-D); '
         'queries with no map entry within the smallest r are skipped. Registration success = '
         'RTE < 2 m and RRE < 5 deg of the pose of the registration the localiser settled on '
         '(acceptance gates ignored, as in the paper; with the default `accept.selection: '
-        'most_inliers` that is the most-inliers registration of the re-ranked top '
-        '`accept.max_registrations`); SR succ counts queries whose top-1 is '
+        'adaptive` that is the first passing attempt, else the one with most inliers); '
+        'SR succ counts queries whose top-1 is '
         'within the largest r, SR all every evaluated query. "selected" = the map entry '
         'the settled registration was made against lies within r (not a re-ranker recall: '
         'the inlier count over all registered candidates chose it). RTE/RRE are means over all '
