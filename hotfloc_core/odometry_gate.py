@@ -94,6 +94,12 @@ class OdometryTrack:
                 drop = len(self._stamps) - self.max_samples
                 del self._stamps[:drop], self._poses[:drop], self._cum[:drop]
 
+    def samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the samples: stamps (M,) int64 ns, T_odom_body (M, 4, 4) float64."""
+        with self._lock:
+            return (np.asarray(self._stamps, np.int64),
+                    np.asarray(self._poses, np.float64).reshape(-1, 4, 4))
+
     def _bracket(self, stamp_ns: int) -> tuple[int, int, float] | None:
         """(i, j, alpha) of the samples to interpolate at ``stamp_ns`` (lock held)."""
         st = self._stamps

@@ -2,9 +2,11 @@
 
 A localiser node is started as a subprocess (use_sim_time, reliable cloud QoS, private ROS
 domain). For each query the replayer publishes ``/clock`` = the query stamp, then the submap as
-PointCloud2, and waits until the node reports that stamp on ``/diagnostics`` (OK, WARN or ERROR)
-and, when accepted, its ``~/pose``. Queries are sent in lockstep (none dropped, so every query is
-scored); ``rate`` > 0 additionally caps the replay at ``rate`` x bag time.
+PointCloud2 (after the bag's odometry up to that stamp, when it has a nav_msgs/Odometry topic,
+on the node's ``odom`` topic for its odometry gate), and waits until the node reports that stamp
+on ``/diagnostics`` (OK, WARN or ERROR) and, when accepted, its ``~/pose``. Queries are sent in
+lockstep (none dropped, so every query is scored); ``rate`` > 0 additionally caps the replay at
+``rate`` x bag time.
 """
 
 from __future__ import annotations
@@ -117,6 +119,7 @@ def replay_via_ros(queries: str | Path, map_path: str | Path, weights: str | Pat
     ``python -m hotfloc_ros.localiser_node``.
     """
     import rclpy
+    from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
@@ -152,6 +155,11 @@ def replay_via_ros(queries: str | Path, map_path: str | Path, weights: str | Pat
             topic = cfg.node.cloud_topic
             cloud_pub = node.create_publisher(PointCloud2, '/' + topic.lstrip('/'), reliable)
             clock_pub = node.create_publisher(Clock, '/clock', 10)
+            odom = _bag_odometry(cfg, queries, source)
+            odom_pub = None if odom is None else node.create_publisher(
+                Odometry, '/' + cfg.node.odom_topic.lstrip('/'), QoSProfile(
+                    depth=200, reliability=ReliabilityPolicy.RELIABLE))
+            odom_sent = 0
             if not col.wait(lambda: col.node_ok or col.node_error or proc.poll() is not None,
                             timeout_s):
                 raise HotflocError(f'localiser node did not load the map in {timeout_s} s; '
@@ -162,6 +170,8 @@ def replay_via_ros(queries: str | Path, map_path: str | Path, weights: str | Pat
                 raise HotflocError(f'localiser node exited ({proc.returncode}): '
                                    f'{_tail(Path(tmp) / "node.log")}')
             _wait_matched(cloud_pub, timeout_s)
+            if odom_pub is not None:
+                _wait_matched(odom_pub, timeout_s)
             total = len(source) if limit is None else min(limit, len(source))
             last_stamp, last_wall = None, 0.0
             for n, (submap, _T_gt) in enumerate(tqdm(source, total=total, disable=not progress,
@@ -175,6 +185,8 @@ def replay_via_ros(queries: str | Path, map_path: str | Path, weights: str | Pat
                         time.sleep(wait)
                 last_stamp, last_wall = stamp, time.monotonic()
                 clock_pub.publish(Clock(clock=ns_to_stamp(stamp)))
+                if odom_pub is not None:
+                    odom_sent = _publish_odometry(odom_pub, odom, odom_sent, stamp)
                 cloud_pub.publish(points_to_pointcloud2(submap.points, stamp, submap.frame_id))
                 answered = col.wait(lambda s=stamp: s in col.reports, timeout_s)
                 report = col.reports.get(stamp, {})
@@ -193,6 +205,38 @@ def replay_via_ros(queries: str | Path, map_path: str | Path, weights: str | Pat
             stop_process(proc)
             log_file.close()
     return results
+
+
+def _bag_odometry(cfg: HotflocConfig, queries, source):
+    """(stamps, T_odom_body) of the query bag's odometry for the node's gate, or None (gate
+    off, no odometry topic, folder dataset): what `hotfloc evaluate` gates with in process."""
+    if not cfg.accept.odometry.enabled:
+        return None
+    from hotfloc_core.odometry_gate import read_bag_odometry
+
+    odo = read_bag_odometry(queries, exclude=(str(source.pose_topic),))
+    return None if odo is None else odo.track.samples()
+
+
+def _publish_odometry(pub, odom, start: int, stamp_ns: int) -> int:
+    """Publish odometry samples from index ``start`` up to the first one at or after
+    ``stamp_ns`` (the node interpolates at the submap stamp); returns the next index."""
+    from nav_msgs.msg import Odometry
+
+    from hotfloc_ros.conversions import matrix_to_pose, ns_to_stamp
+
+    stamps, poses = odom
+    i = start
+    while i < len(stamps):
+        msg = Odometry()
+        msg.header.stamp = ns_to_stamp(int(stamps[i]))
+        msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
+        msg.pose.pose = matrix_to_pose(poses[i])
+        pub.publish(msg)
+        i += 1
+        if stamps[i - 1] >= stamp_ns:
+            break
+    return i
 
 
 def _spin(executor, context) -> None:

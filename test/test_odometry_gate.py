@@ -351,3 +351,33 @@ def test_node_holds_a_jump_and_publishes_the_confirmed_kidnap():
         node.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.ros
+def test_via_ros_replay_sends_the_odometry_up_to_each_submap(tmp_path):
+    """--via-ros feeds the node's gate the same bag odometry: each submap is preceded by the
+    odometry up to the first sample at or after its stamp (the node interpolates there)."""
+    from hotfloc_core.config import HotflocConfig
+    from hotfloc_core.io import open_source
+    from hotfloc_core.sim.writers import write_bag
+    from hotfloc_ros.conversions import pose_to_matrix, stamp_to_ns
+    from hotfloc_ros.replay_ros import _bag_odometry, _publish_odometry
+
+    session = _kidnap_session()
+    write_bag(tmp_path / 'kidnap', session)
+    cfg = HotflocConfig()
+    odom = _bag_odometry(cfg, tmp_path / 'kidnap', open_source(tmp_path / 'kidnap'))
+    assert odom is not None and len(odom[0]) == 300
+    sent = []
+    pub = SimpleNamespace(publish=sent.append)
+    nxt = 0
+    for stamp in session.stamps_ns[:3]:
+        nxt = _publish_odometry(pub, odom, nxt, int(stamp))
+        assert stamp_to_ns(sent[-1].header.stamp) >= stamp
+        assert stamp_to_ns(sent[-2].header.stamp) < stamp
+    got = [stamp_to_ns(m.header.stamp) for m in sent]
+    assert got == sorted(set(got)) and got[0] == int(session.trajectory.stamps_ns[0])
+    np.testing.assert_allclose(pose_to_matrix(sent[40].pose.pose), session.T_odom_body[40],
+                               atol=1e-6)
+    off = load_config(None, {'accept': {'odometry': {'enabled': False}}})
+    assert _bag_odometry(off, tmp_path / 'kidnap', open_source(tmp_path / 'kidnap')) is None
