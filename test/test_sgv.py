@@ -76,3 +76,29 @@ def test_nan_point_gives_finite_scores_and_ranks_last():
     order, scores = SGVReranker(level=0, d_thresh_m=1.0).rerank(query, [broken, pos, negs[1]],
                                                        np.ones(3))
     assert np.all(np.isfinite(scores)) and order[0] == 1 and scores[0] == 0.0
+
+
+@pytest.mark.parametrize('grad', [False, True])
+def test_transposed_consistency_is_bit_identical(grad):
+    """M^T layout (row-vector power iteration) gives exactly the plain results, masks and
+    confidences included, with and without autograd."""
+    from hotfloc_core.rerank.spectral import (
+        consistency_matrix,
+        leading_eigenvector,
+        spectral_score,
+    )
+
+    gen = torch.Generator().manual_seed(7)
+    q = torch.randn(1, 200, 3, generator=gen) * 15.0
+    p = (q + 0.3 * torch.randn(6, 200, 3, generator=gen)).requires_grad_(grad)
+    valid = torch.rand(6, 200, generator=gen) > 0.1
+    conf = torch.rand(6, 200, generator=gen)
+    with torch.set_grad_enabled(grad):
+        m = consistency_matrix(q, p, 2.0, valid, conf)
+        mt = consistency_matrix(q, p, 2.0, valid, conf, transposed=True)
+        assert torch.equal(mt, m.transpose(1, 2))
+        assert not torch.equal(m, m.transpose(1, 2))   # not symmetric bit for bit: a real test
+        v = leading_eigenvector(m, valid, 5)
+        assert torch.equal(leading_eigenvector(mt, valid, 5, transposed=True), v)
+        assert torch.equal(spectral_score(mt, v, valid, transposed=True),
+                           spectral_score(m, v, valid))

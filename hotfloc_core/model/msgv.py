@@ -232,11 +232,13 @@ class MSGV(nn.Module):
         out_v, out_sc = [], []
         for i in range(0, len(cands), chunk):
             part = slice(i, i + chunk)
+            # M^T (bit for bit): the power iteration's products run as row-vector GEMMs.
             m = consistency_matrix(corr_q[part], corr_p[part], self.sigma_d_m[s], valid[part],
-                                   conf[part] if self.soft_matching else None)  # (c, lam, lam)
-            v = leading_eigenvector(m, valid[part], self.power_iterations)
+                                   conf[part] if self.soft_matching else None,
+                                   transposed=True)                          # (c, lam, lam)
+            v = leading_eigenvector(m, valid[part], self.power_iterations, transposed=True)
             out_v.append(sorted_minmax(v, valid[part]))
-            out_sc.append(spectral_score(m, v, valid[part]))
+            out_sc.append(spectral_score(m, v, valid[part], transposed=True))
         return torch.cat(out_v), torch.cat(out_sc)
 
     def _match_all(self, q_xyz: torch.Tensor, fq: torch.Tensor | None, p_xyz: torch.Tensor,

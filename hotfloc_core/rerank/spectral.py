@@ -62,64 +62,88 @@ def capped_concat(levels: list, cap: int) -> tuple[torch.Tensor, torch.Tensor, l
     return xyz, feats, counts
 
 
-def pairwise_distance(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
+def pairwise_distance(x: torch.Tensor, inplace: bool = False,
+                      transposed: bool = False) -> torch.Tensor:
     """Euclidean distances (B, n, n) between the points of x (B, n, 3); finite gradients at 0.
 
-    ``inplace`` (no autograd) reuses the one (B, n, n) buffer for every step.
+    ``inplace`` (no autograd) reuses the one (B, n, n) buffer for every step. ``transposed``
+    returns the transpose of the plain result, bit for bit (entry (i, j) is computed as the
+    plain entry (j, i): |x_j|^2 - 2 x_i.x_j, then + |x_i|^2), as contiguous rows.
     """
     sq = (x * x).sum(-1)
-    d2 = torch.baddbmm(sq[:, :, None], x, x.transpose(1, 2), alpha=-2.0)
+    first, second = (sq[:, None, :], sq[:, :, None]) if transposed else \
+        (sq[:, :, None], sq[:, None, :])
+    d2 = torch.baddbmm(first, x, x.transpose(1, 2), alpha=-2.0)
     if inplace:
-        return d2.add_(sq[:, None, :]).clamp_(min=1e-12).sqrt_()
-    return torch.sqrt((d2 + sq[:, None, :]).clamp(min=1e-12))
+        return d2.add_(second).clamp_(min=1e-12).sqrt_()
+    return torch.sqrt((d2 + second).clamp(min=1e-12))
 
 
 def consistency_matrix(q_xyz: torch.Tensor, p_xyz: torch.Tensor, sigma_d_m: float,
-                       valid: torch.Tensor, confidence: torch.Tensor | None = None
-                       ) -> torch.Tensor:
+                       valid: torch.Tensor, confidence: torch.Tensor | None = None,
+                       transposed: bool = False) -> torch.Tensor:
     """Pairwise length-consistency M (B, n, n) in [0, 1] of correspondences (q_i, p_i).
 
     m_ij = max(0, 1 - c_ij^2 / sigma_d^2) * w_i * w_j, c_ij = | |q_i - q_j| - |p_i - p_j| |.
     q_xyz (B or 1, n, 3), p_xyz (B, n, 3): metres in the query / candidate frame; valid: (B, n);
     confidence w: optional (B, n) in [0, 1] (ones when None). Rows and columns of invalid
     correspondences are zero (diagonal included). Without autograd it runs in place.
+
+    ``transposed``: return M^T instead, bit for bit the transpose of the plain result (M is
+    symmetric up to float32 rounding); pass it with ``transposed=True`` to
+    ``leading_eigenvector`` and ``spectral_score``, whose products M v then run as row-vector
+    GEMMs (v^T M^T): several times faster on CPU than the batched matrix-vector product, with
+    the same summation order (identical results).
     """
     inplace = not (torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in (q_xyz, p_xyz, confidence)))
     # q_xyz may have batch 1 (the same query points for every candidate, as in SGV): its
     # distance matrix is then computed once and broadcast.
-    c = pairwise_distance(p_xyz, inplace)
+    c = pairwise_distance(p_xyz, inplace, transposed)
     if inplace:
-        m = c.sub_(pairwise_distance(q_xyz, inplace)).square_()
+        m = c.sub_(pairwise_distance(q_xyz, inplace, transposed)).square_()
         m = m.mul_(-1.0 / (sigma_d_m * sigma_d_m)).add_(1.0).clamp_(min=0.0)
     else:
-        c = c - pairwise_distance(q_xyz)
+        c = c - pairwise_distance(q_xyz, transposed=transposed)
         m = (1.0 - c * c / (sigma_d_m * sigma_d_m)).clamp(min=0.0)
     w = None if bool(valid.all()) else valid.to(m.dtype)
     if confidence is not None:
         w = confidence if w is None else confidence * w
     if w is not None:
-        m = m.mul_(w[:, :, None]).mul_(w[:, None, :]) if inplace else \
-            m * w[:, :, None] * w[:, None, :]
+        # m_ij = (m_ij * w_i) * w_j; the transpose multiplies in the same order per entry.
+        first, second = (w[:, None, :], w[:, :, None]) if transposed else \
+            (w[:, :, None], w[:, None, :])
+        m = m.mul_(first).mul_(second) if inplace else m * first * second
     return m
 
 
-def leading_eigenvector(m: torch.Tensor, valid: torch.Tensor, iterations: int) -> torch.Tensor:
+def _times_vector(m: torch.Tensor, v: torch.Tensor, transposed: bool) -> torch.Tensor:
+    """M v (B, n) for M (B, n, n), or for m = M^T when ``transposed`` (as v^T M^T)."""
+    if transposed:
+        return torch.bmm(v[:, None, :], m)[:, 0]
+    return torch.bmm(m, v[:, :, None])[:, :, 0]
+
+
+def leading_eigenvector(m: torch.Tensor, valid: torch.Tensor, iterations: int,
+                        transposed: bool = False) -> torch.Tensor:
     """Leading eigenvector (B, n) of non-negative symmetric M (B, n, n) by power iteration.
 
     Starts from ones on valid entries; a fixed number of steps (no early exit, so results do not
     depend on the other candidates in the batch). Unit norm, non-negative, zero where invalid.
+    ``transposed``: m holds M^T (``consistency_matrix(..., transposed=True)``).
     """
     v = valid.to(m.dtype)
     for _ in range(iterations):
-        v = torch.bmm(m, v[:, :, None])[:, :, 0]
+        v = _times_vector(m, v, transposed)
         v = v / (v.norm(dim=1, keepdim=True) + 1e-6)
     return v
 
 
-def spectral_score(m: torch.Tensor, v: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Spatial-consistency score (B,) = v^T M v / n_valid, in [0, 1] for M in [0, 1]."""
-    vmv = (v * torch.bmm(m, v[:, :, None])[:, :, 0]).sum(1)
+def spectral_score(m: torch.Tensor, v: torch.Tensor, valid: torch.Tensor,
+                   transposed: bool = False) -> torch.Tensor:
+    """Spatial-consistency score (B,) = v^T M v / n_valid, in [0, 1] for M in [0, 1]
+    (``transposed``: m holds M^T)."""
+    vmv = (v * _times_vector(m, v, transposed)).sum(1)
     return vmv / valid.sum(1).clamp(min=1).to(m.dtype)
 
 
