@@ -76,8 +76,11 @@ def _scaling_sinkhorn(padded: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.
     finite)."""
     valid = rows[:, :, None] & cols[:, None, :]
     z = padded.to(dtype)
-    shift = z.masked_fill(~valid, float('-inf')).amax((1, 2), keepdim=True)
-    K = torch.exp(z - shift).masked_fill(~valid, 0.0)
+    # Masked entries hold _NEG and the dustbin corner is always valid: the plain max is the
+    # max over valid entries. They are zeroed before the exp (exp of ~-1e12 takes the slow,
+    # out-of-range path of the vectorised exp: ~6x the cost) and after it (K = 0 there).
+    shift = z.amax((1, 2), keepdim=True)
+    K = torch.exp((z - shift).masked_fill_(~valid, 0.0)).masked_fill(~valid, 0.0)
     tiny = torch.finfo(dtype).tiny
     floor = tiny if floor is None else floor
     row_ok = (K.amax(2) > floor) | ~rows
@@ -92,9 +95,12 @@ def _scaling_sinkhorn(padded: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.
     # relative change of v below 1e-6, float32 round-off). On registration patches this happens
     # after ~15-20 of the 50 iterations, and the assignment then equals the full run's to ~1e-6.
     early = not (torch.is_grad_enabled() and K.requires_grad)
+    # K v and K^T u as row-vector products (v^T K^T, u^T K) on contiguous K^T / K: on CPU
+    # 3-6x faster than the batched matrix-vector products (same values to float rounding).
+    Kt = K.transpose(1, 2).contiguous()
     for it in range(iterations):
-        u = mu / (K @ v[:, :, None])[..., 0].clamp(min=tiny)
-        v_new = nu / (K.transpose(1, 2) @ u[:, :, None])[..., 0].clamp(min=tiny)
+        u = mu / torch.bmm(v[:, None, :], Kt)[:, 0].clamp(min=tiny)
+        v_new = nu / torch.bmm(u[:, None, :], K)[:, 0].clamp(min=tiny)
         if early and it % 5 == 4 and bool(
                 ((v_new - v).abs() <= 1e-6 * v_new.abs().clamp(min=tiny)).all()):
             v = v_new
