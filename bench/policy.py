@@ -25,15 +25,17 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 # name -> (selection, max_registrations, confident_inliers); adaptive uses the config's
-# accept.free_registrations / accept.promising_inliers
+# accept.free_registrations / promising_inliers / agree_* (agreement off where named)
 POLICIES = {
     'all 20, most inliers': ('most_inliers', 20, 0),
     'top 5, most inliers': ('most_inliers', 5, 0),
     'top 2, most inliers': ('most_inliers', 2, 0),
     'top 1': ('first_passing', 1, 0),
     'top 5, first passing': ('first_passing', 5, 0),
+    'adaptive, up to 5, no agreement': ('adaptive', 5, 0),
     'adaptive, up to 5 (default)': ('adaptive', 5, 0),
 }
+AGREEMENT_OFF = {'adaptive, up to 5, no agreement'}    # accept.agree_inliers 0
 
 
 def _counted(fn, name: str, calls: dict):
@@ -101,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
                 for name, (selection, n_reg, confident) in POLICIES.items():
                     loc.selection, loc.max_registrations = selection, n_reg
                     loc.confident_inliers = confident
+                    loc.agree_inliers = 0 if name in AGREEMENT_OFF else \
+                        cfg.accept.agree_inliers
                     calls.update(dict.fromkeys(calls, 0))
                     t0 = time.perf_counter()
                     res = loc.localise_encoded(query, reranker)

@@ -239,6 +239,14 @@ class AcceptConfig:
                                       'free_registrations (bench/policy.py: below 40 none of '
                                       '261 validation attempts passed after ICP)')
     min_inliers: int = spec(70, lo=3, hi=100_000, unit='correspondences')
+    agree_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
+                              doc='adaptive: two attempts against different map entries, each '
+                                  'with at least this many inliers (and passing the other '
+                                  'gates), whose map poses agree within agree_m / agree_deg '
+                                  'are accepted (the one with more inliers); 0 = off '
+                                  '(bench/policy.py)')
+    agree_m: float = spec(1.0, lo=0.0, hi=100.0, unit='m')
+    agree_deg: float = spec(2.0, lo=0.0, hi=180.0, unit='deg')
     confident_inliers: int = spec(0, lo=0, hi=100_000, unit='correspondences',
                                   doc='most_inliers: stop registering at a passing candidate '
                                       'with at least this many inliers; 0 = register all')

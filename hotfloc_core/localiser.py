@@ -23,6 +23,7 @@ import torch
 from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
 from hotfloc_core.errors import InputError, RegistrationError
+from hotfloc_core.geometry import rre_deg, rte_m
 from hotfloc_core.model.icp import refine_registration
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
@@ -114,6 +115,9 @@ class Localiser:
                  confident_inliers: int = _DEFAULTS.accept.confident_inliers,
                  free_registrations: int = _DEFAULTS.accept.free_registrations,
                  promising_inliers: int = _DEFAULTS.accept.promising_inliers,
+                 agree_inliers: int = _DEFAULTS.accept.agree_inliers,
+                 agree_m: float = _DEFAULTS.accept.agree_m,
+                 agree_deg: float = _DEFAULTS.accept.agree_deg,
                  refine: RefineSettings | None = None,
                  device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
@@ -124,6 +128,8 @@ class Localiser:
         self.confident_inliers = int(confident_inliers)
         self.free_registrations = int(free_registrations)
         self.promising_inliers = int(promising_inliers)
+        self.agree_inliers = int(agree_inliers)
+        self.agree_m, self.agree_deg = float(agree_m), float(agree_deg)
         self.refine = refine if refine is not None else RefineSettings.from_config(
             _DEFAULTS.refine)
         self.candidate_cache = CandidateCache(candidate_cache)
@@ -175,7 +181,8 @@ class Localiser:
                    selection=a.selection, candidate_cache=cfg.runtime.candidate_cache,
                    confident_inliers=a.confident_inliers,
                    free_registrations=a.free_registrations,
-                   promising_inliers=a.promising_inliers,
+                   promising_inliers=a.promising_inliers, agree_inliers=a.agree_inliers,
+                   agree_m=a.agree_m, agree_deg=a.agree_deg,
                    refine=RefineSettings.from_config(cfg.refine), device=dev)
 
     # ------------------------------------------------------------------ database
@@ -283,11 +290,13 @@ class Localiser:
         # Re-ranker contract: scores[i] belongs to candidate i (input order).
         return order, np.asarray(rr_scores, dtype=np.float64).reshape(-1)
 
-    def _gate(self, reg, cand: Candidate) -> str:
-        """'' when the registration passes every gate, else the reasons."""
+    def _gate(self, reg, cand: Candidate, min_inliers: int | None = None) -> str:
+        """'' when the registration passes every gate, else the reasons (``min_inliers``:
+        instead of the configured inlier gate)."""
         reasons = []
-        if reg.inlier_count < self.min_inliers:
-            reasons.append(f'inliers {reg.inlier_count} < {self.min_inliers}')
+        need = self.min_inliers if min_inliers is None else min_inliers
+        if reg.inlier_count < need:
+            reasons.append(f'inliers {reg.inlier_count} < {need}')
         if reg.inlier_ratio < self.min_inlier_ratio:
             reasons.append(f'inlier ratio {reg.inlier_ratio:.3f} < {self.min_inlier_ratio:.3f}')
         if cand.rerank_score is not None and cand.rerank_score < self.min_rerank_score:
@@ -355,10 +364,14 @@ class Localiser:
         over the gates on the validation split, bench/policy.py). After ``free_registrations``
         attempts, registering goes on (up to ``max_registrations``) only while some attempt
         was promising: a near miss says the right place may be next, a query whose first
-        attempts found nothing is given up. Not accepted: the result carries the attempt with
-        most inliers (refined ones counted after refinement).
+        attempts found nothing is given up. Two attempts against different map entries that
+        each have ``agree_inliers`` (and pass the other gates) and put the query at the same
+        map pose (within ``agree_m`` / ``agree_deg``) confirm each other: the one with more
+        inliers is accepted. Not accepted: the result carries the attempt with most inliers
+        (refined ones counted after refinement).
         """
         attempts, reasons = [], []          # attempts: (rank, candidate, registration)
+        near = []                           # (candidate, registration, T_map_query) for agreement
         promising = False
         for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
                                                   cand_levels)):
@@ -379,6 +392,11 @@ class Localiser:
             if not why:
                 return self._accepted(query, candidates, cand, reg)
             reasons.append(f'#{rank} (map {cand.index}): {why}')
+            pair = self._agreeing(near, cand, reg)
+            if pair is not None:
+                log.debug('map entries %d and %d agree on the pose', *(c.index for c, _ in pair))
+                best = max(pair, key=lambda a: int(a[1].inlier_count))
+                return self._accepted(query, candidates, *best)
         if not candidates:
             reasons.append('map returned no candidates')
         settled = max(attempts, key=lambda a: (int(a[2].inlier_count), -a[0]), default=None)
@@ -386,6 +404,21 @@ class Localiser:
             query.stamp_ns, False, None, None, candidates,
             settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted')
+
+    def _agreeing(self, near: list, cand: Candidate, reg) -> tuple | None:
+        """((cand, reg), (cand, reg)) when ``reg`` agrees with an earlier near miss in
+        ``near`` (which it joins when it qualifies), else None."""
+        if not self.agree_inliers or reg.inlier_count < self.agree_inliers:
+            return None
+        if self._gate(reg, cand, min_inliers=0):       # every gate but the inlier count
+            return None
+        T = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
+        for c, r, T_other in near:
+            if c.index != cand.index and rte_m(T, T_other) < self.agree_m and \
+                    rre_deg(T, T_other) < self.agree_deg:
+                return (c, r), (cand, reg)
+        near.append((cand, reg, T))
+        return None
 
     @staticmethod
     def _accepted(query: EncodedQuery, candidates: list[Candidate], cand: Candidate,

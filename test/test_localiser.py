@@ -135,9 +135,10 @@ def test_constructor_defaults_are_the_config_defaults():
     a = cfg.accept
     assert (loc.max_registrations, loc.selection, loc.min_inliers, loc.min_inlier_ratio,
             loc.min_rerank_score, loc.confident_inliers, loc.free_registrations,
-            loc.promising_inliers) == (
+            loc.promising_inliers, loc.agree_inliers, loc.agree_m, loc.agree_deg) == (
         a.max_registrations, a.selection, a.min_inliers, a.min_inlier_ratio,
-        a.min_rerank_score, a.confident_inliers, a.free_registrations, a.promising_inliers)
+        a.min_rerank_score, a.confident_inliers, a.free_registrations, a.promising_inliers,
+        a.agree_inliers, a.agree_m, a.agree_deg)
     assert loc.refine == RefineSettings.from_config(cfg.refine)
     assert loc.candidate_cache.size == cfg.runtime.candidate_cache
 
@@ -266,6 +267,30 @@ def test_adaptive_stops_at_the_first_passing_and_gives_up_without_a_promising_at
     res = loc.localise(submap(2.0))
     assert net.registration.calls == [2, 0, 1, 3]
     assert res.accepted and res.matched_index == 3
+
+
+def test_adaptive_accepts_two_near_misses_that_agree_on_the_map_pose():
+    loc, net = make(max_registrations=4, selection='adaptive', free_registrations=2,
+                    promising_inliers=40, agree_inliers=40, agree_m=1.0, agree_deg=2.0)
+    loc.min_inliers = 70
+    # map entries lie at x = 10 i; the query is at x = 5: entry 2 sees it at -15, entry 0 at +5
+    at = {i: make_transform(np.eye(3), [5.0 - 10.0 * i, 0.0, 0.0]) for i in range(4)}
+    net.registration.table = {2: (at[2], 50, 0.5), 0: (at[0], 60, 0.5), 1: (at[1], 45, 0.01),
+                              3: (at[3], 90, 0.5)}
+    res = loc.localise(submap(2.0))                  # re-ranked order 2, 0, 1, 3
+    assert net.registration.calls == [2, 0]          # neither passes 70, but they agree
+    assert res.accepted and res.matched_index == 0 and res.registration.inlier_count == 60
+    np.testing.assert_allclose(res.T_map_query[:3, 3], [5.0, 0.0, 0.0])
+    # 3 m apart: no agreement; entry 1 agrees but fails the ratio gate; entry 3 passes alone
+    net.registration.calls.clear()
+    net.registration.table[0] = (make_transform(np.eye(3), [8.0, 0.0, 0.0]), 60, 0.5)
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0, 1, 3] and res.matched_index == 3
+    loc.agree_inliers = 0                            # off: the agreeing pair is not enough
+    net.registration.calls.clear()
+    net.registration.table.update({0: (at[0], 60, 0.5), 3: (at[3], 20, 0.5)})
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0, 1, 3] and not res.accepted
 
 
 def test_registration_errors_are_reasons_not_crashes():
