@@ -2,7 +2,8 @@
 
 Stages (process CPU ms, one thread):
 - ``msgv``: the MSGV re-ranker (``MSGVReranker.rerank``, polar fusion included) for k
-  retrieved candidates;
+  retrieved candidates seen for the first time; ``msgv_warm``: the same with the candidates'
+  sides memoised (map entries that the previous queries retrieved too);
 - ``register``: one ``RegistrationHead.register`` of the query against a candidate whose
   preparation (``prepare``) is done and with the query's preparation memoised (as for the
   2nd..kth candidate of a query, or a map entry in the candidate cache); split into
@@ -53,7 +54,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MAP = ROOT / 'bench_out/heldout/maps/eucalypt_dense_s1'
 SESSION = ROOT / 'bench_out/heldout/worlds/eucalypt_dense_1/folders/session_01'
 SUB_STAGES = ('decode', 'coarse', 'fine_weights', 'lgr', 'covariance', 'fitness')
-STAGES = ('msgv', 'register', *SUB_STAGES, 'icp', 'prepare_query', 'prepare_cand')
+STAGES = ('msgv', 'msgv_warm', 'register', *SUB_STAGES, 'icp', 'prepare_query', 'prepare_cand')
 
 
 class Timers:
@@ -143,11 +144,19 @@ def main() -> None:
             extra = polar_extra(loc, reranker, query, indices, db)
             if prof and args.profile == 'msgv':
                 prof.enable()
-            ms, (order, rr) = cpu_ms(args.repeats, reranker.rerank, query.levels, cands,
-                                     scores, **extra)
+            times = []
+            for _ in range(args.repeats):      # cold: no candidate side memoised
+                msgv.clear_candidate_memo()
+                t0 = time.process_time()
+                order, rr = reranker.rerank(query.levels, cands, scores, **extra)
+                times.append((time.process_time() - t0) * 1e3)
+            rows['msgv'].append(float(np.median(times)))
+            ms, (order_w, _) = cpu_ms(args.repeats, reranker.rerank, query.levels, cands,
+                                      scores, **extra)
             if prof:
                 prof.disable()
-            rows['msgv'].append(ms)
+            rows['msgv_warm'].append(ms)
+            assert np.array_equal(order, order_w)
             out['order'].append(np.asarray(order))
             out['rerank_score'].append(np.asarray(rr))
             out['msgv_logit'].append(msgv.logits(query.levels, cands).double().numpy())

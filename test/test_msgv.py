@@ -177,3 +177,39 @@ def test_from_config_defaults_and_errors():
     with pytest.raises(ModelError, match='levels'):
         msgv(random_levels(gen)[:2], [random_levels(gen)])
     assert msgv(random_levels(gen), []).shape == (0,)
+
+
+def test_candidate_memo_gives_identical_logits_and_follows_the_weights():
+    """Inference memoises each candidate's side per LevelFeatures object: a warm call (some
+    candidates seen, some new, one empty) equals the cold one bit for bit; a weight update, a
+    pickled copy or autograd never use a stale memo."""
+    import copy
+    import pickle
+
+    gen, query, pos, negs = scene(5, n_neg=4)
+    empty = [make_level(lv.xyz[:0], lv.feats[:0]) for lv in pos]
+    msgv = small_msgv(True).eval()
+    with torch.no_grad():
+        cold = msgv.logits(query, [pos] + negs[:2])
+        memo = msgv.__dict__['_candidate_memo']
+        assert len(memo) == 3 * msgv.num_levels
+        mixed = [negs[3], negs[0], empty, pos, negs[2]]   # hits, misses, an empty one
+        warm = msgv.logits(query, mixed)
+        msgv.clear_candidate_memo()
+        assert torch.equal(warm, msgv.logits(query, mixed))
+        assert torch.equal(msgv.logits(query, [pos] + negs[:2]), cold)
+        # a copy of the module pickles and deep-copies without its memo and agrees
+        clone = pickle.loads(pickle.dumps(copy.deepcopy(msgv)))
+        assert '_candidate_memo' not in clone.__dict__
+        assert torch.equal(clone.logits(query, mixed), warm)
+        # in-place weight update (as an optimiser step): the memo is not reused
+        w = msgv.feature_mlps[0].skip.weight
+        w.add_(0.5 * torch.randn(w.shape, generator=gen))
+        fresh = small_msgv(True).eval()
+        fresh.load_state_dict(msgv.state_dict())
+        assert torch.equal(msgv.logits(query, mixed), fresh.logits(query, mixed))
+        assert not torch.equal(msgv.logits(query, mixed), warm)
+    # with autograd the memo is bypassed and gradients reach the feature MLPs
+    msgv.train()
+    msgv.logits(query, [pos, negs[0]]).sum().backward()
+    assert msgv.feature_mlps[0].skip.weight.grad is not None

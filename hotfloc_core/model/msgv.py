@@ -16,6 +16,11 @@ matches similar and inconsistent ones dissimilar. Positions stay those of the ha
 a straight-through softmax-weighted position was tried and made training worse
 (docs/performance.md, re-ranking ablation). With ``soft_matching=False`` c_i = 1, as in the
 reference.
+
+At inference (no autograd, eval mode) the candidate side of every level (capped points and
+unit projected features, which depend only on the map entry and the weights) is memoised per
+LevelFeatures object: the localiser's candidate cache hands out the same objects for the same
+map entries, so consecutive queries re-use them (identical values, row by row).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import logging
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.weak import WeakIdKeyDictionary
 
 from hotfloc_core.config import MSGVConfig
 from hotfloc_core.errors import ModelError
@@ -220,8 +226,7 @@ class MSGV(nn.Module):
         fq = F.normalize(mlp(q_feat), dim=-1) if len(q_xyz) else None        # (Nq, D)
         # All candidates' capped points go through the MLP in one call and are matched in one
         # batched GEMM (padded to the largest candidate).
-        p_xyz, p_feat, counts = capped_concat(cands, self.max_points_per_level)
-        fp = F.normalize(mlp(p_feat), dim=-1) if len(p_xyz) else p_feat      # (M, D)
+        p_xyz, fp, counts = self._candidate_side(s, cands)                   # (M, 3), (M, D)
         corr_q, corr_p, conf, valid = self._match_all(q_xyz, fq, p_xyz, fp, counts, lam)
         # Chunks of candidates keep the (chunk, lam, lam) intermediates cache-sized: on CPU
         # that is several times faster than one (k, lam, lam) pass, with identical results.
@@ -240,6 +245,59 @@ class MSGV(nn.Module):
             out_v.append(sorted_minmax(v, valid[part]))
             out_sc.append(spectral_score(m, v, valid[part], transposed=True))
         return torch.cat(out_v), torch.cat(out_sc)
+
+    def _candidate_side(self, s: int, cands: list[LevelFeatures]
+                        ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+        """Capped xyz (M, 3) and unit projected features (M, D) of the k candidates at level s,
+        concatenated, with the per-candidate counts.
+
+        Without autograd and in eval mode each candidate's part is memoised on its
+        LevelFeatures object (weakly: the memo dies with the object) and on the level MLP's
+        parameter versions; the misses go through the MLP in one call. Rows do not depend on
+        the other rows of the batch (checked bit for bit on the shipped weights), so the result
+        is the same as one pass over all candidates.
+        """
+        mlp = self.feature_mlps[s]
+        cap = self.max_points_per_level
+        if torch.is_grad_enabled() or self.training:
+            p_xyz, p_feat, counts = capped_concat(cands, cap)
+            fp = F.normalize(mlp(p_feat), dim=-1) if len(p_xyz) else p_feat
+            return p_xyz, fp, counts
+        memo = self.__dict__.get('_candidate_memo')
+        if memo is None:
+            memo = self.__dict__['_candidate_memo'] = WeakIdKeyDictionary()
+        key = (s, cap, tuple(p._version for p in mlp.parameters()))
+        parts: list = [None] * len(cands)
+        misses = []
+        for i, lv in enumerate(cands):
+            hit = memo.get(lv)
+            if hit is not None and hit[0] == key:
+                parts[i] = hit[1:]
+            else:
+                misses.append(i)
+        if misses:
+            m_xyz, m_feat, m_counts = capped_concat([cands[i] for i in misses], cap)
+            m_fp = F.normalize(mlp(m_feat), dim=-1)
+            if len(misses) == len(cands):
+                parts = None
+            for i, x, f in zip(misses, m_xyz.split(m_counts), m_fp.split(m_counts)):
+                x, f = x.clone(), f.clone()    # own storage: no batch pinned by one entry
+                memo[cands[i]] = (key, x, f)
+                if parts is not None:
+                    parts[i] = (x, f)
+            if parts is None:
+                return m_xyz, m_fp, m_counts
+        counts = [int(x.shape[0]) for x, _ in parts]
+        return torch.cat([x for x, _ in parts]), torch.cat([f for _, f in parts]), counts
+
+    def clear_candidate_memo(self) -> None:
+        """Forget the memoised candidate sides (benchmarks time the cold path with it)."""
+        self.__dict__.pop('_candidate_memo', None)
+
+    def __getstate__(self) -> dict:
+        state = dict(super().__getstate__())
+        state.pop('_candidate_memo', None)   # weak references do not pickle or deep-copy
+        return state
 
     def _match_all(self, q_xyz: torch.Tensor, fq: torch.Tensor | None, p_xyz: torch.Tensor,
                    fp: torch.Tensor, counts: list[int], lam: int

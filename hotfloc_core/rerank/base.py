@@ -67,8 +67,9 @@ class MSGVReranker:
         if len(retrieval) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
         device = _module_device(self.msgv, query_levels)
-        query = [lv.to(device) for lv in query_levels]
-        cands = [[lv.to(device) for lv in c] for c in candidate_levels_list]
+        # Levels already on the device stay the same objects (MSGV memoises per object).
+        query = [_on(lv, device) for lv in query_levels]
+        cands = [[_on(lv, device) for lv in c] for c in candidate_levels_list]
         with torch.no_grad():
             logits = self.msgv.logits(query, cands)
             if self.needs_polar:
@@ -79,6 +80,10 @@ class MSGVReranker:
             logits = finite_scores(logits.double().cpu().numpy(), self.name)
         # Order by the logits: a saturated sigmoid would tie confident candidates.
         return order_by_score(logits, retrieval), 0.5 * (1.0 + np.tanh(0.5 * logits))
+
+
+def _on(lv: LevelFeatures, device: torch.device) -> LevelFeatures:
+    return lv if lv.xyz.device == device and lv.feats.device == device else lv.to(device)
 
 
 def _module_device(module: torch.nn.Module, levels: list[LevelFeatures]) -> torch.device:
