@@ -213,3 +213,27 @@ def test_candidate_memo_gives_identical_logits_and_follows_the_weights():
     msgv.train()
     msgv.logits(query, [pos, negs[0]]).sum().backward()
     assert msgv.feature_mlps[0].skip.weight.grad is not None
+
+
+def test_inference_best_matches_equal_the_batched_max():
+    """The per-candidate GEMM + amax + blockwise argmax gives the batched max-with-indices'
+    values and first-occurrence indices exactly (padding, ties, NaN, non-multiple widths)."""
+    from hotfloc_core.model.msgv import _best_matches, _first_argmax
+
+    gen = torch.Generator().manual_seed(11)
+    for width, counts in ((512, [512, 512, 300, 0]), (200, [200, 17, 200, 199])):
+        fq = F.normalize(torch.randn(300, 16, generator=gen), dim=-1)
+        fp = F.normalize(torch.randn(len(counts), width, 16, generator=gen), dim=-1)
+        fp[0, 100] = fp[0, 7]             # an exact tie: the first index wins
+        sim = torch.matmul(fq, fp.transpose(1, 2))
+        pad = torch.arange(width)[None, :] >= torch.tensor(counts)[:, None]
+        best, best_all = sim.masked_fill(pad[:, None, :], -2.0).max(dim=2)
+        sel = best.topk(128, dim=1).indices
+        got = _best_matches(fq, fp, counts, 128)
+        assert torch.equal(got[0], best) and torch.equal(got[1], sel)
+        assert torch.equal(got[2], torch.gather(best_all, 1, sel))
+    rows = torch.randn(50, 512, generator=gen)
+    rows[3, 70] = rows[3, 400] = 9.0
+    rows[5, 130] = rows[5, 200] = float('nan')
+    assert torch.equal(_first_argmax(rows), rows.max(1).indices)
+    assert int(_first_argmax(rows)[3]) == 70 and int(_first_argmax(rows)[5]) == 130

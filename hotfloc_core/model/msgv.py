@@ -306,8 +306,9 @@ class MSGV(nn.Module):
 
         q_xyz (Nq, 3) query-frame metres and fq (Nq, D) unit projected features; p_xyz (M, 3)
         and fp (M, D) the k candidates' capped points concatenated (``counts`` per candidate).
-        The candidates are padded to P = max(counts) and matched with one batched GEMM (k, Nq,
-        P): per-candidate GEMMs and reductions cost more in dispatch than in arithmetic on CPU.
+        The candidates are padded to P = max(counts); with autograd they are matched with one
+        batched GEMM (k, Nq, P) and one max-with-indices pass, at inference by
+        ``_best_matches`` (one candidate's (Nq, P) block at a time, in cache; same results).
 
         Returns corr_q (k, lam, 3), corr_p (k, lam, 3) candidate-frame metres of each query
         point's best match, conf (k, lam) feature confidence (1 + cos) / 2 in [0, 1] (ones when
@@ -331,16 +332,18 @@ class MSGV(nn.Module):
             xyz_pad[~padded] = p_xyz                                         # (k, P, 3)
         else:  # every candidate has P points (the usual case at capped levels): no copy
             fp_pad, xyz_pad = fp.view(k, width, -1), p_xyz.view(k, width, 3)
-        sim = torch.matmul(fq, fp_pad.transpose(1, 2))                       # (k, Nq, P)
-        if any_padded:
-            sim = sim.masked_fill(padded[:, None, :], -2.0)  # below any cosine: never a match
-        # One max-with-indices pass over all rows: on CPU it costs ~1/3 of amax + gathering
-        # the kept rows + argmax on them (argmax is several times slower than max). An empty
-        # candidate's rows are all -2 and end up invalid.
-        best_sim, best_all = sim.max(dim=2)                                  # (k, Nq)
         top = min(lam, nq)
-        sel = best_sim.topk(top, dim=1).indices                              # (k, top)
-        best_j = torch.gather(best_all, 1, sel)                              # (k, top)
+        if torch.is_grad_enabled() and (fq.requires_grad or fp_pad.requires_grad):
+            sim = torch.matmul(fq, fp_pad.transpose(1, 2))                   # (k, Nq, P)
+            if any_padded:
+                sim = sim.masked_fill(padded[:, None, :], -2.0)  # below any cosine: no match
+            # One max-with-indices pass over all rows. An empty candidate's rows are all -2
+            # and end up invalid.
+            best_sim, best_all = sim.max(dim=2)                              # (k, Nq)
+            sel = best_sim.topk(top, dim=1).indices                          # (k, top)
+            best_j = torch.gather(best_all, 1, sel)                          # (k, top)
+        else:
+            best_sim, sel, best_j = _best_matches(fq, fp_pad, counts, top)
         corr_q = q_xyz[sel]                                                  # (k, top, 3)
         corr_p = torch.gather(xyz_pad, 1, best_j[:, :, None].expand(k, top, 3))
         # Soft matching: the match's similarity (1 + cos) / 2 in [0, 1] weights M; it carries
@@ -353,3 +356,52 @@ class MSGV(nn.Module):
             conf = F.pad(conf, (0, pad))
         keep = valid.to(conf.dtype)
         return corr_q * keep[:, :, None], corr_p * keep[:, :, None], conf * keep, valid
+
+
+# Width of the column blocks of ``_first_argmax``.
+_ARGMAX_BLOCK = 64
+
+
+def _first_argmax(rows: torch.Tensor) -> torch.Tensor:
+    """Index (n,) of the first maximum of each row of rows (n, P), as ``rows.max(1)``.
+
+    With P a multiple of _ARGMAX_BLOCK, by block maxima (a vectorised amax), the first block
+    holding the row maximum and the first maximum inside it: the same index as one
+    max-with-indices pass (first occurrence, NaN counted as the maximum like torch.max), for
+    about a third of its cost on CPU.
+    """
+    n, width = rows.shape
+    if width % _ARGMAX_BLOCK or width == _ARGMAX_BLOCK:
+        return rows.argmax(1)
+    blocks = rows.view(n, width // _ARGMAX_BLOCK, _ARGMAX_BLOCK)
+    blk = blocks.amax(2).argmax(1)                                          # (n,)
+    inner = blocks[torch.arange(n, device=rows.device), blk].argmax(1)     # (n,)
+    return blk * _ARGMAX_BLOCK + inner
+
+
+def _best_matches(fq: torch.Tensor, fp_pad: torch.Tensor, counts: list[int], top: int
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Inference form of the best-match search of ``MSGV._match_all`` (no autograd).
+
+    fq (Nq, D) unit query features, fp_pad (k, P, D) padded unit candidate features (rows past
+    ``counts[c]`` unused). Returns best_sim (k, Nq) each query point's best cosine, sel (k, top)
+    the ``top`` query points with the highest ones (as ``best_sim.topk(top, dim=1)``) and
+    best_j (k, top) their best candidate points. One candidate at a time, so its (Nq, P)
+    similarities stay in cache between the GEMM, the row maxima (amax) and the argmax of the
+    selected rows only: the same values and indices as the batched GEMM + max-with-indices,
+    ~30 % cheaper on CPU.
+    """
+    k, nq, width = len(counts), int(fq.shape[0]), int(fp_pad.shape[1])
+    best_sim = fq.new_empty((k, nq))
+    sel = torch.empty((k, top), dtype=torch.long, device=fq.device)
+    best_j = torch.empty((k, top), dtype=torch.long, device=fq.device)
+    buf = fq.new_empty((nq, width))
+    fpt = fp_pad.transpose(1, 2)
+    for c in range(k):
+        torch.mm(fq, fpt[c], out=buf)
+        if counts[c] < width:
+            buf[:, counts[c]:] = -2.0        # below any cosine: never a match
+        torch.amax(buf, 1, out=best_sim[c])
+        sel[c] = best_sim[c:c + 1].topk(top, dim=1).indices[0]
+        best_j[c] = _first_argmax(buf.index_select(0, sel[c]))
+    return best_sim, sel, best_j
