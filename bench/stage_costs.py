@@ -146,7 +146,7 @@ def main() -> None:
                 prof.enable()
             times = []
             for _ in range(args.repeats):      # cold: no candidate side memoised
-                msgv.clear_candidate_memo()
+                getattr(msgv, 'clear_candidate_memo', lambda: None)()
                 t0 = time.process_time()
                 order, rr = reranker.rerank(query.levels, cands, scores, **extra)
                 times.append((time.process_time() - t0) * 1e3)

@@ -67,7 +67,11 @@ def weighted_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor)
     Returns (B, 4, 4) float64 T_dst_src. Equivalent to ``weighted_kabsch`` on the K*L flattened
     pairs but costs O(K L) instead of materialising them.
     """
-    src, dst, w, cs, cd = _dense_centroids(src, dst, w)
+    return _dense_full(*_dense_centroids(src, dst, w))
+
+
+def _dense_full(src, dst, w, cs, cd) -> torch.Tensor:
+    """``weighted_kabsch_dense`` from the output of ``_dense_centroids``."""
     H = (src - cs[:, None]).transpose(1, 2) @ w @ (dst - cd[:, None])
     return _kabsch_from_moments(cs, cd, H)
 
@@ -92,7 +96,11 @@ def weighted_yaw_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Ten
     maps the weighted source centroid onto the target one. For gravity-aligned-ish frames:
     a small patch constrains yaw far better than a full 3-D rotation.
     """
-    src, dst, w, cs, cd = _dense_centroids(src, dst, w)
+    return _dense_yaw(*_dense_centroids(src, dst, w))
+
+
+def _dense_yaw(src, dst, w, cs, cd) -> torch.Tensor:
+    """``weighted_yaw_kabsch_dense`` from the output of ``_dense_centroids``."""
     H = (src - cs[:, None])[..., :2].transpose(1, 2) @ w @ (dst - cd[:, None])[..., :2]
     yaw = torch.atan2(H[:, 0, 1] - H[:, 1, 0], H[:, 0, 0] + H[:, 1, 1])
     c, s_ = torch.cos(yaw), torch.sin(yaw)
@@ -136,9 +144,10 @@ def dense_hypotheses(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor,
     src (B, K, 3), dst (B, L, 3), w (B, K, L) as ``weighted_kabsch_dense``. Returns (B, 4, 4)
     float64 for 'full' (6-DoF) or 'yaw' (4-DoF), (2B, 4, 4) for 'both' (full ones first).
     """
-    solvers = {'full': (weighted_kabsch_dense,), 'yaw': (weighted_yaw_kabsch_dense,),
-               'both': (weighted_kabsch_dense, weighted_yaw_kabsch_dense)}[hypotheses]
-    return torch.cat([solve(src, dst, w) for solve in solvers])
+    solvers = {'full': (_dense_full,), 'yaw': (_dense_yaw,),
+               'both': (_dense_full, _dense_yaw)}[hypotheses]
+    moments = _dense_centroids(src, dst, w)     # shared by both kinds
+    return torch.cat([solve(*moments) for solve in solvers])
 
 
 def spectral_hypotheses(src: torch.Tensor, dst: torch.Tensor, sigma_m: float, top: int,
@@ -210,23 +219,26 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
     Without correspondences the result is the identity with an empty set.
     """
     dev = src_patches.device
-    w = corr_weights.detach().to(torch.float64)
-    b_idx, k_idx, l_idx = torch.nonzero(w > 0, as_tuple=True)
+    cw = corr_weights.detach()
+    selected = cw > 0                    # (B, K, L); float64 only for the selected entries
+    # flat nonzero + unravel: the same (row-major) order as a 3-D nonzero, half its cost
+    b_idx, k_idx, l_idx = torch.unravel_index(torch.nonzero(selected.view(-1))[:, 0],
+                                              selected.shape)
     src = src_patches.detach().to(torch.float64)[b_idx, k_idx]
     dst = dst_patches.detach().to(torch.float64)[b_idx, l_idx]
-    weights = w[b_idx, k_idx, l_idx]
+    weights = cw[b_idx, k_idx, l_idx].to(torch.float64)
     eye = torch.eye(4, dtype=torch.float64, device=dev)
     if weights.numel() == 0:
         return LGRResult(eye, src, dst, weights, torch.zeros(0, dtype=torch.bool, device=dev), 0)
 
     tau2 = float(acceptance_radius_m) ** 2
-    counts = (w > 0).sum((1, 2))
+    counts = selected.sum((1, 2))
     proposing = torch.nonzero(counts >= correspondence_threshold, as_tuple=True)[0]
     if hypotheses not in LGR_HYPOTHESES:
         raise ValueError(f"hypotheses '{hypotheses}' is not one of {list(LGR_HYPOTHESES)}")
     if proposing.numel() > 0:
-        hyps = dense_hypotheses(src_patches[proposing], dst_patches[proposing], w[proposing],
-                                hypotheses)
+        hyps = dense_hypotheses(src_patches[proposing], dst_patches[proposing],
+                                cw[proposing].to(torch.float64), hypotheses)
         if spectral_top > 0:
             hyps = torch.cat([hyps, spectral_hypotheses(src, dst, acceptance_radius_m,
                                                         spectral_top, hypotheses, weights)])

@@ -67,6 +67,11 @@ class Matching:
     lgr: LGRResult
 
 
+def _fine_tree(xyz: torch.Tensor) -> cKDTree:
+    """cKDTree of (n, 3) fine octant centroids (float64), for the registration fitness."""
+    return cKDTree(xyz.detach().cpu().numpy().astype(np.float64))
+
+
 def _decoder(in_dim: int, out_dim: int) -> nn.Module:
     """MLP(in -> 2 in -> out) with GELU (the reference's coarse / fine decoders)."""
     return nn.Sequential(nn.Linear(in_dim, 2 * in_dim), nn.GELU(), nn.Linear(2 * in_dim, out_dim))
@@ -181,8 +186,10 @@ class RegistrationHead(nn.Module):
     @torch.no_grad()
     def prepare(self, levels: list[LevelFeatures]) -> dict:
         """The inference work that depends on one cloud only: {'prefix': transformer prefix
-        (geometric embedding + leading self blocks), 'fine': fine features, 'patches'}. Pass it
-        as ``cand_prepared`` to reuse a map entry's preparation across queries."""
+        (geometric embedding + leading self blocks), 'fine': fine features, 'patches'}; the
+        first registration against it adds 'fine_tree' (cKDTree of the fine octants, for the
+        fitness). Pass it as ``cand_prepared`` to reuse a map entry's preparation across
+        queries."""
         self._check_levels(levels, 'cloud')
         with eval_mode(self):
             c, f = levels[-1], levels[self.fine_level]
@@ -300,6 +307,11 @@ class RegistrationHead(nn.Module):
         if n_in < 3:
             return self._failed(n_corr)
         T = lgr.T_dst_src.cpu().numpy()
+        tree = None
+        if cand_prepared is not None:     # built once per prepared candidate, then reused
+            tree = cand_prepared.get('fine_tree')
+            if tree is None:
+                tree = cand_prepared['fine_tree'] = _fine_tree(cand_levels[self.fine_level].xyz)
         inl = lgr.inliers.cpu().numpy()
         src, dst = lgr.src.cpu().numpy(), lgr.dst.cpu().numpy()
         cov = registration_covariance(src[inl], dst[inl], T)
@@ -307,7 +319,7 @@ class RegistrationHead(nn.Module):
                                   correspondences=n_corr,
                                   fitness=self._fitness(query_levels[self.fine_level].xyz,
                                                         cand_levels[self.fine_level].xyz,
-                                                        lgr.T_dst_src),
+                                                        lgr.T_dst_src, tree),
                                   covariance=cov, corr_query=src, corr_cand=dst,
                                   alternatives=None if lgr.alternatives is None
                                   else lgr.alternatives.cpu().numpy())
@@ -342,10 +354,15 @@ class RegistrationHead(nn.Module):
                 'correspondences': float(res.numel()), 'rte_m': rte_m(T_est, T_gt),
                 'rre_deg': rre_deg(T_est, T_gt)}
 
-    def _fitness(self, xyz_q: torch.Tensor, xyz_p: torch.Tensor, T: torch.Tensor) -> float:
-        """Fraction of query fine octants with a candidate octant within tau_a after T."""
+    def _fitness(self, xyz_q: torch.Tensor, xyz_p: torch.Tensor, T: torch.Tensor,
+                 tree: cKDTree | None = None) -> float:
+        """Fraction of query fine octants with a candidate octant within tau_a after T.
+
+        ``tree``: ``prepare(cand_levels)['fine_tree']`` (built from xyz_p when None). The
+        search stops at tau_a (farther neighbours count as misses either way)."""
         moved = transform_points(T, xyz_q).cpu().numpy()
-        dist, _ = cKDTree(xyz_p.detach().cpu().numpy().astype(np.float64)).query(moved, k=1)
+        tree = _fine_tree(xyz_p) if tree is None else tree
+        dist, _ = tree.query(moved, k=1, distance_upper_bound=self.acceptance_radius_m)
         return float(np.mean(dist < self.acceptance_radius_m))
 
     @staticmethod
