@@ -33,8 +33,9 @@ def coarse_matches(feats_q: torch.Tensor, feats_p: torch.Tensor, valid_q: torch.
 
 def _kth_largest(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
     """k-th largest value along ``dim`` (keepdim) by k max passes: for the small k used here
-    ~4x faster than ``topk`` on CPU (2 ms vs 9 ms for (256, 64, 64), k = 2)."""
-    kth, _ = x.max(dim=dim, keepdim=True)
+    ~4x faster than ``topk`` on CPU (2 ms vs 9 ms for (256, 64, 64), k = 2). amax, not max:
+    the same values without the (3x slower) index tracking."""
+    kth = x.amax(dim=dim, keepdim=True)
     for _ in range(k - 1):
         x = x.masked_fill(x >= kth, float('-inf'))
         kth = x.amax(dim=dim, keepdim=True)
@@ -61,5 +62,7 @@ def fine_correspondence_weights(log_assign: torch.Tensor, row_mask: torch.Tensor
         & (la > (math.log(threshold) if threshold > 0 else -math.inf)) \
         & row_mask[:, :, None] & col_mask[:, None, :]
     out = torch.zeros(la.shape, dtype=la.dtype, device=la.device)
-    out[sel] = torch.exp(la[sel])
+    # one flat nonzero for both the read and the write (boolean indexing does one each)
+    idx = torch.unravel_index(torch.nonzero(sel.view(-1))[:, 0], sel.shape)
+    out[idx] = torch.exp(la[idx])
     return out
