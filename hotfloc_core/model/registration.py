@@ -220,8 +220,12 @@ class RegistrationHead(nn.Module):
                          mask_p: torch.Tensor) -> torch.Tensor:
         """Sinkhorn log assignment (B, K + 1, K + 1) of B patch pairs given fine features
         (n, d) and patch index / mask rows (B, K)."""
-        f_q = gather_padded(fine_q, index_q)  # (B, K, d)
-        f_p = gather_padded(fine_p, index_p)
+        return self._assign(gather_padded(fine_q, index_q), gather_padded(fine_p, index_p),
+                            mask_q, mask_p)
+
+    def _assign(self, f_q: torch.Tensor, f_p: torch.Tensor, mask_q: torch.Tensor,
+                mask_p: torch.Tensor) -> torch.Tensor:
+        """``patch_assignment`` from the gathered patch features f_q (B, K, d), f_p (B, L, d)."""
         scores = f_q @ f_p.transpose(1, 2) / math.sqrt(f_q.shape[-1])
         return self.optimal_transport(scores, mask_q, mask_p)
 
@@ -243,6 +247,9 @@ class RegistrationHead(nn.Module):
         size = torch.maximum(count_q, count_p)
         out = torch.zeros(mask_q.shape + mask_p.shape[1:], dtype=fine_q.dtype,
                           device=fine_q.device)
+        # padded once for all groups (``gather_padded`` per group would copy them each time)
+        pad_q = torch.cat([fine_q, fine_q.new_zeros((1, fine_q.shape[1]))])
+        pad_p = torch.cat([fine_p, fine_p.new_zeros((1, fine_p.shape[1]))])
         lo = 0
         for hi in (*buckets, max(mask_q.shape[1], mask_p.shape[1])):
             sel = torch.nonzero((size > lo) & (size <= hi), as_tuple=True)[0]
@@ -251,8 +258,8 @@ class RegistrationHead(nn.Module):
                 continue
             kw, lw = int(count_q[sel].max()), int(count_p[sel].max())
             mq, mp = mask_q[sel, :kw], mask_p[sel, :lw]
-            log_assign = self.patch_assignment(fine_q, fine_p, index_q[sel, :kw], mq,
-                                               index_p[sel, :lw], mp)
+            log_assign = self._assign(pad_q[index_q[sel, :kw]], pad_p[index_p[sel, :lw]], mq,
+                                      mp)
             out[sel, :kw, :lw] = fine_correspondence_weights(
                 log_assign, mq, mp, self.mutual_topk, self.confidence_threshold)
         return out
