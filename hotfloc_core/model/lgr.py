@@ -123,16 +123,28 @@ def squared_residuals(T: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> 
 
     Expanded as |s|^2 + |d|^2 + |t|^2 + 2 (R^T t).s - 2 t.d - 2 vec(R).vec(d s^T): one
     (H, 15) x (15, M) GEMM instead of H batched point transforms (many hypotheses are cheap)."""
-    single = T.dim() == 2
-    T = T.to(torch.float64).reshape(-1, 4, 4)
+    return residuals_from_terms(T, residual_terms(src, dst))
+
+
+def residual_terms(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The per-pair part of ``squared_residuals``: basis (15, M) and |s|^2 + |d|^2 (1, M),
+    float64; compute once for many transforms of the same pairs."""
     src = src.to(torch.float64)
     dst = dst.to(torch.float64)
+    basis = torch.cat([src, dst, (dst[:, :, None] * src[:, None, :]).reshape(-1, 9)], 1)
+    return basis.T, ((src ** 2).sum(1) + (dst ** 2).sum(1))[None]
+
+
+def residuals_from_terms(T: torch.Tensor, terms: tuple[torch.Tensor, torch.Tensor]
+                         ) -> torch.Tensor:
+    """``squared_residuals`` from ``residual_terms(src, dst)`` (the same values)."""
+    basis_t, sq = terms
+    single = T.dim() == 2
+    T = T.to(torch.float64).reshape(-1, 4, 4)
     R, t = T[:, :3, :3], T[:, :3, 3]
     coef = torch.cat([2.0 * (R.transpose(1, 2) @ t[..., None])[..., 0], -2.0 * t,
                       -2.0 * R.reshape(-1, 9)], 1)  # (H, 15)
-    basis = torch.cat([src, dst, (dst[:, :, None] * src[:, None, :]).reshape(-1, 9)], 1)
-    res = coef @ basis.T + ((src ** 2).sum(1) + (dst ** 2).sum(1))[None] \
-        + (t ** 2).sum(1)[:, None]
+    res = coef @ basis_t + sq + (t ** 2).sum(1)[:, None]
     res = res.clamp(min=0.0)
     return res[0] if single else res
 
@@ -232,7 +244,8 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
         return LGRResult(eye, src, dst, weights, torch.zeros(0, dtype=torch.bool, device=dev), 0)
 
     tau2 = float(acceptance_radius_m) ** 2
-    counts = selected.sum((1, 2))
+    terms = residual_terms(src, dst)      # shared by every hypothesis and refinement step
+    counts = torch.bincount(b_idx, minlength=int(cw.shape[0]))   # = selected.sum((1, 2))
     proposing = torch.nonzero(counts >= correspondence_threshold, as_tuple=True)[0]
     if hypotheses not in LGR_HYPOTHESES:
         raise ValueError(f"hypotheses '{hypotheses}' is not one of {list(LGR_HYPOTHESES)}")
@@ -242,7 +255,7 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
         if spectral_top > 0:
             hyps = torch.cat([hyps, spectral_hypotheses(src, dst, acceptance_radius_m,
                                                         spectral_top, hypotheses, weights)])
-        counts = torch.cat([(squared_residuals(hyps[s:s + hypothesis_chunk], src, dst)
+        counts = torch.cat([(residuals_from_terms(hyps[s:s + hypothesis_chunk], terms)
                              < tau2).sum(1) for s in range(0, hyps.shape[0], hypothesis_chunk)])
         # Best first; ties keep the earlier hypothesis (torch.argmax's choice).
         order = torch.sort(-counts, stable=True).indices
@@ -253,9 +266,9 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
         runners_up = torch.zeros(0, 4, 4, dtype=torch.float64, device=dev)
 
     for _ in range(refinement_steps):
-        inl = squared_residuals(T, src, dst) < tau2
+        inl = residuals_from_terms(T, terms) < tau2
         if int(inl.sum()) < 3:
             break
         T = weighted_kabsch(src, dst, weights * inl)
-    inliers = squared_residuals(T, src, dst) < tau2
+    inliers = residuals_from_terms(T, terms) < tau2
     return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()), runners_up)
