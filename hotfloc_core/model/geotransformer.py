@@ -98,7 +98,10 @@ class GeometricSelfAttention(nn.Module):
         # q_i . (W_p r_ij + b_p) = (W_p^T q_i) . r_ij + const_i; the constant cancels in the
         # softmax, so project q into the embedding space instead of projecting N^2 embeddings.
         q_geo = torch.einsum('ihd,hdc->ihc', q, self.p.weight.view(self.h, self.dh, -1))
-        logits = torch.einsum('ihd,jhd->hij', q, k) + torch.einsum('ihc,ijc->hij', q_geo, geo)
+        # (W_p^T q_i) . r_ij as one bmm over i on a transposed view of geo (the einsum's
+        # route copied the (N, N, dim) embedding first; same products, same values).
+        geo_logits = torch.bmm(q_geo, geo.transpose(1, 2)).transpose(0, 1)  # (h, N, N)
+        logits = torch.einsum('ihd,jhd->hij', q, k) + geo_logits
         attn = torch.softmax(logits / math.sqrt(self.dh), dim=-1)
         o = torch.einsum('hij,jhd->ihd', attn, v).reshape(N, -1)
         return self.ffn(self.norm(x + self.out(o)))
