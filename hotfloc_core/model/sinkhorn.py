@@ -39,7 +39,8 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
     a = alpha.to(dt).reshape(1, 1, 1)
     padded = torch.cat([scores, a.expand(B, M, 1)], dim=2)
     padded = torch.cat([padded, a.expand(B, 1, N + 1)], dim=1)
-    padded = padded.masked_fill(~(rows[:, :, None] & cols[:, None, :]), _NEG)
+    invalid = ~(rows[:, :, None] & cols[:, None, :])  # (B, M + 1, N + 1)
+    padded = padded.masked_fill_(invalid, _NEG)         # in place: padded is cat's fresh output
 
     m = row_mask.to(dt).sum(1).clamp(min=1.0)  # (B,) valid rows
     n = col_mask.to(dt).sum(1).clamp(min=1.0)  # (B,) valid columns
@@ -54,7 +55,7 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
         # spread < ~69), else float64 (spread < ~700), else the log domain below.
         for dtype, floor in ((torch.float32, 1e-30), (torch.float64, None)):
             fast = _scaling_sinkhorn(padded, log_mu, log_nu, rows, cols, iterations, dtype,
-                                     floor)
+                                     floor, invalid)
             if fast is not None:
                 return fast - norm[:, None, None]
     u = torch.zeros_like(log_mu)
@@ -68,19 +69,22 @@ def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tens
 def _scaling_sinkhorn(padded: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
                       rows: torch.Tensor, cols: torch.Tensor, iterations: int,
                       dtype: torch.dtype = torch.float64,
-                      floor: float | None = None) -> torch.Tensor | None:
+                      floor: float | None = None,
+                      invalid: torch.Tensor | None = None) -> torch.Tensor | None:
     """Same iterations as the log domain, as matrix scaling (u = mu / K v, v = nu / K^T u) in
     ``dtype`` with K = exp(scores - max) per batch: ~5-8x faster on CPU. Returns None (caller
     falls back) when the largest entry of a valid row or column of K is not above ``floor``
     (default: the dtype's smallest normal; float32 callers pass a margin so that u, v stay
-    finite)."""
-    valid = rows[:, :, None] & cols[:, None, :]
+    finite). ``invalid``: ~(rows x cols) when the caller has it."""
+    if invalid is None:
+        invalid = ~(rows[:, :, None] & cols[:, None, :])
     z = padded.to(dtype)
     # Masked entries hold _NEG and the dustbin corner is always valid: the plain max is the
     # max over valid entries. They are zeroed before the exp (exp of ~-1e12 takes the slow,
     # out-of-range path of the vectorised exp: ~6x the cost) and after it (K = 0 there).
     shift = z.amax((1, 2), keepdim=True)
-    K = torch.exp((z - shift).masked_fill_(~valid, 0.0)).masked_fill(~valid, 0.0)
+    K = torch.exp((z - shift).masked_fill_(invalid, 0.0))
+    K = K.masked_fill_(invalid, 0.0) if not K.requires_grad else K.masked_fill(invalid, 0.0)
     tiny = torch.finfo(dtype).tiny
     floor = tiny if floor is None else floor
     row_ok = (K.amax(2) > floor) | ~rows
