@@ -89,6 +89,27 @@ def test_query_side_memo_matches_fresh_computation_and_expires_with_training():
     np.testing.assert_array_equal(after.T_cand_query, want.T_cand_query)
 
 
+def test_prepared_candidate_keeps_its_fitness_tree_and_gives_the_same_result():
+    """The first registration against a prepared candidate stores its fine-level cKDTree;
+    later ones reuse it, with the same fitness as a tree built per call and as the brute-force
+    count of query octants within tau_a of a candidate octant."""
+    q, c, _ = oracle_pair(0, noise_m=0.02, crop=0.3)
+    head = _head().eval()
+    prep = head.prepare(c)
+    assert 'fine_tree' not in prep
+    first = head.register(q, c, cand_prepared=prep)
+    tree = prep['fine_tree']
+    again = head.register(q, c, cand_prepared=prep)
+    plain = head.register(q, c)
+    assert prep['fine_tree'] is tree and first.inlier_count > 0
+    assert first.fitness == again.fitness == plain.fitness
+    np.testing.assert_array_equal(first.T_cand_query, plain.T_cand_query)
+    moved = q[0].xyz.double() @ torch.as_tensor(first.T_cand_query[:3, :3]).T \
+        + torch.as_tensor(first.T_cand_query[:3, 3])
+    near = torch.cdist(moved, c[0].xyz.double()).amin(1) < head.acceptance_radius_m
+    assert first.fitness == pytest.approx(float(near.double().mean()), abs=1e-12)
+
+
 def test_bucketed_fine_weights_equal_the_padded_computation():
     """Grouping patch pairs by size and cutting the padding changes nothing but the cost."""
     from hotfloc_core.model.registration_matching import (
