@@ -63,9 +63,10 @@ def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
         if len(p_xyz):
             corr_p[b] = p_xyz[nearest_feature_matches(fq, F.normalize(p_feat, dim=-1), buf)]
             valid[b] = True
-    m = consistency_matrix(q_xyz[None], corr_p, d_thresh_m, valid)          # (B, n, n)
-    v = leading_eigenvector(m, valid, power_iterations)
-    return spectral_score(m, v, valid)
+    # M^T bit for bit: the power iteration's products run as row-vector GEMMs (faster on CPU)
+    m = consistency_matrix(q_xyz[None], corr_p, d_thresh_m, valid, transposed=True)
+    v = leading_eigenvector(m, valid, power_iterations, transposed=True)
+    return spectral_score(m, v, valid, transposed=True)
 
 
 class SGVReranker:
