@@ -26,6 +26,7 @@ map entries, so consecutive queries re-use them (identical values, row by row).
 from __future__ import annotations
 
 import logging
+import threading
 
 import torch
 import torch.nn.functional as F
@@ -45,6 +46,9 @@ from hotfloc_core.rerank.spectral import (
 from hotfloc_core.types import LevelFeatures
 
 log = logging.getLogger(__name__)
+
+# Guards every MSGV's candidate memo (lookups and stores only; the MLP runs outside it).
+_MEMO_LOCK = threading.Lock()
 
 
 class FeatureMLP(nn.Module):
@@ -263,18 +267,19 @@ class MSGV(nn.Module):
             p_xyz, p_feat, counts = capped_concat(cands, cap)
             fp = F.normalize(mlp(p_feat), dim=-1) if len(p_xyz) else p_feat
             return p_xyz, fp, counts
-        memo = self.__dict__.get('_candidate_memo')
-        if memo is None:
-            memo = self.__dict__['_candidate_memo'] = WeakIdKeyDictionary()
         key = (s, cap, tuple(p._version for p in mlp.parameters()))
         parts: list = [None] * len(cands)
         misses = []
-        for i, lv in enumerate(cands):
-            hit = memo.get(lv)
-            if hit is not None and hit[0] == key:
-                parts[i] = hit[1:]
-            else:
-                misses.append(i)
+        with _MEMO_LOCK:
+            memo = self.__dict__.get('_candidate_memo')
+            if memo is None:
+                memo = self.__dict__['_candidate_memo'] = WeakIdKeyDictionary()
+            for i, lv in enumerate(cands):
+                hit = memo.get(lv)
+                if hit is not None and hit[0] == key:
+                    parts[i] = hit[1:]
+                else:
+                    misses.append(i)
         if misses:
             m_xyz, m_feat, m_counts = capped_concat([cands[i] for i in misses], cap)
             m_fp = F.normalize(mlp(m_feat), dim=-1)
@@ -282,7 +287,8 @@ class MSGV(nn.Module):
                 parts = None
             for i, x, f in zip(misses, m_xyz.split(m_counts), m_fp.split(m_counts)):
                 x, f = x.clone(), f.clone()    # own storage: no batch pinned by one entry
-                memo[cands[i]] = (key, x, f)
+                with _MEMO_LOCK:
+                    memo[cands[i]] = (key, x, f)
                 if parts is not None:
                     parts[i] = (x, f)
             if parts is None:
@@ -292,7 +298,8 @@ class MSGV(nn.Module):
 
     def clear_candidate_memo(self) -> None:
         """Forget the memoised candidate sides (benchmarks time the cold path with it)."""
-        self.__dict__.pop('_candidate_memo', None)
+        with _MEMO_LOCK:
+            self.__dict__.pop('_candidate_memo', None)
 
     def __getstate__(self) -> dict:
         state = dict(super().__getstate__())
