@@ -186,9 +186,12 @@ def main() -> None:
                     rows[s].append(float(np.median(sub[s])))
                 qx, cx = query.levels[fl].xyz.numpy(), c[fl].xyz.numpy()
                 r = loc.refine
+                # as Localiser._refine_pair calls it (fine_points where the settings have it)
+                extra_icp = {'fine_points': r.fine_points} if hasattr(r, 'fine_points') else {}
                 ms, refined = cpu_ms(
                     args.repeats, refine_registration, reg, qx, cx, head.acceptance_radius_m,
-                    r.radii_m, r.iterations, r.tolerance_m, r.hypotheses, r.screen_points)
+                    r.radii_m, r.iterations, r.tolerance_m, r.hypotheses, r.screen_points,
+                    **extra_icp)
                 rows['icp'].append(ms)
                 out['inliers'].append(reg.inlier_count)
                 out['correspondences'].append(reg.correspondences)
