@@ -116,6 +116,8 @@ def main() -> None:
                     help='best re-ranked candidates registered per query')
     ap.add_argument('--repeats', type=int, default=5)
     ap.add_argument('--threads', type=int, default=1)
+    ap.add_argument('--fine-points', type=int, default=None,
+                    help="ICP fine_points (default: the localiser's refine settings)")
     ap.add_argument('--profile', choices=('msgv', 'register'), default=None,
                     help='cProfile that stage (top functions by own time)')
     ap.add_argument('--save', type=Path, default=None)
@@ -187,7 +189,9 @@ def main() -> None:
                 qx, cx = query.levels[fl].xyz.numpy(), c[fl].xyz.numpy()
                 r = loc.refine
                 # as Localiser._refine_pair calls it (fine_points where the settings have it)
-                extra_icp = {'fine_points': r.fine_points} if hasattr(r, 'fine_points') else {}
+                fine = getattr(r, 'fine_points', None) if args.fine_points is None \
+                    else args.fine_points
+                extra_icp = {} if fine is None else {'fine_points': fine}
                 ms, refined = cpu_ms(
                     args.repeats, refine_registration, reg, qx, cx, head.acceptance_radius_m,
                     r.radii_m, r.iterations, r.tolerance_m, r.hypotheses, r.screen_points,
