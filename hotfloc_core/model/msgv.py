@@ -228,8 +228,8 @@ class MSGV(nn.Module):
         mlp = self.feature_mlps[s]
         q_xyz, q_feat = self._capped(query)                                  # (Nq, 3), (Nq, C)
         fq = F.normalize(mlp(q_feat), dim=-1) if len(q_xyz) else None        # (Nq, D)
-        # All candidates' capped points go through the MLP in one call and are matched in one
-        # batched GEMM (padded to the largest candidate).
+        # The candidates' capped points go through the MLP in one call (memoised at inference)
+        # and are matched against the query (padded to the largest candidate, see _match_all).
         p_xyz, fp, counts = self._candidate_side(s, cands)                   # (M, 3), (M, D)
         corr_q, corr_p, conf, valid = self._match_all(q_xyz, fq, p_xyz, fp, counts, lam)
         # Chunks of candidates keep the (chunk, lam, lam) intermediates cache-sized: on CPU
