@@ -122,7 +122,7 @@ def mean_table(payloads: list[dict], radius: str) -> str:
             acc.setdefault(label, []).append(m)
         for name, v in p['results'].get('peers', {}).items():
             if 'gated' in v:       # the peer behind a gate tuned to our precision (test half)
-                acc.setdefault(f"peer: {name}, gated ({v['gated']['gate']})", []).append(
+                acc.setdefault(f'peer: {name}, gated (tuned to our precision)', []).append(
                     {'published': v['gated']['published'], 'recall_at_1': {},
                      'recall_at_5': {}, 'success_rate_succ': None, 'success_rate_all': None,
                      'rte_m': None, 'rre_deg': None})

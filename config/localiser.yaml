@@ -25,7 +25,7 @@
     accept.agree_m: 1.0  # accept.agree_m; unit m; range [0.0, 100.0]
     accept.agree_deg: 2.0  # accept.agree_deg; unit deg; range [0.0, 180.0]
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
-    accept.min_inlier_ratio: 0.05  # accept.min_inlier_ratio; range [0.0, 1.0]
+    accept.min_inlier_ratio: 0.02  # inliers / correspondences; correspondences grow with point density, so dense forests (plantations) have right poses at 0.03-0.05 (docs/evaluation.md); range [0.0, 1.0]
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
     accept.odometry.enabled: true  # hold a fix that the odometry since the last published fix contradicts until the next fix confirms it
     accept.odometry.max_translation_m: 4.0  # allowed distance between a fix and the last published fix carried forward by odometry, before drift; unit m; range [0.0, 1000.0]

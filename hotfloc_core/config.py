@@ -250,7 +250,10 @@ class AcceptConfig:
     confident_inliers: int = spec(0, lo=0, hi=100_000, unit='correspondences',
                                   doc='most_inliers: stop registering at a passing candidate '
                                       'with at least this many inliers; 0 = register all')
-    min_inlier_ratio: float = spec(0.05, lo=0.0, hi=1.0)
+    min_inlier_ratio: float = spec(0.02, lo=0.0, hi=1.0,
+                                   doc='inliers / correspondences; correspondences grow with '
+                                       'point density, so dense forests (plantations) have '
+                                       'right poses at 0.03-0.05 (docs/evaluation.md)')
     min_rerank_score: float = spec(0.0, lo=0.0, hi=1.0)
     odometry: OdometryGateConfig = section(OdometryGateConfig)
 
