@@ -112,7 +112,7 @@ def test_disk_full_during_build(tmp_path, old_map, monkeypatch):
         calls['n'] += 1
         if calls['n'] > 40:
             raise OSError(errno.ENOSPC, 'No space left on device')
-        real_write(self, rows)
+        return real_write(self, rows)
 
     monkeypatch.setattr(database_format.ArrayStream, 'write', failing_write)
     with pytest.raises(MapDatabaseError, match='No space left.*nothing was changed'):
