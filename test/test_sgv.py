@@ -79,9 +79,11 @@ def test_nan_point_gives_finite_scores_and_ranks_last():
 
 
 @pytest.mark.parametrize('grad', [False, True])
-def test_transposed_consistency_is_bit_identical(grad):
-    """M^T layout (row-vector power iteration) gives exactly the plain results, masks and
-    confidences included, with and without autograd."""
+def test_transposed_consistency_matches_the_plain_layout(grad):
+    """M^T layout (row-vector power iteration) gives the plain results, masks and confidences
+    included, with and without autograd: the matrix bit for bit, the eigenvector and score up to
+    float rounding (the two GEMM layouts sum in a CPU-dependent order: bit-identical on some
+    CPUs, not on all)."""
     from hotfloc_core.rerank.spectral import (
         consistency_matrix,
         leading_eigenvector,
@@ -99,6 +101,9 @@ def test_transposed_consistency_is_bit_identical(grad):
         assert torch.equal(mt, m.transpose(1, 2))
         assert not torch.equal(m, m.transpose(1, 2))   # not symmetric bit for bit: a real test
         v = leading_eigenvector(m, valid, 5)
-        assert torch.equal(leading_eigenvector(mt, valid, 5, transposed=True), v)
-        assert torch.equal(spectral_score(mt, v, valid, transposed=True),
-                           spectral_score(m, v, valid))
+        v_t = leading_eigenvector(mt, valid, 5, transposed=True)
+        torch.testing.assert_close(v_t, v, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(spectral_score(mt, v, valid, transposed=True),
+                                   spectral_score(m, v, valid), rtol=1e-5, atol=1e-6)
+        assert not torch.allclose(v_t, valid.float() / valid.float().norm(dim=1, keepdim=True),
+                                  atol=1e-3)   # the iteration moved: a real comparison

@@ -63,7 +63,8 @@ def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
         if len(p_xyz):
             corr_p[b] = p_xyz[nearest_feature_matches(fq, F.normalize(p_feat, dim=-1), buf)]
             valid[b] = True
-    # M^T bit for bit: the power iteration's products run as row-vector GEMMs (faster on CPU)
+    # M^T (bit for bit); the power iteration's products run as row-vector GEMMs (faster on
+    # CPU; equal to the plain layout up to float rounding, which is CPU-dependent)
     m = consistency_matrix(q_xyz[None], corr_p, d_thresh_m, valid, transposed=True)
     v = leading_eigenvector(m, valid, power_iterations, transposed=True)
     return spectral_score(m, v, valid, transposed=True)
