@@ -23,14 +23,6 @@ TRAIN_SEEDS = '1000-1219'
 VAL_SEEDS = '2000-2003'
 
 
-def seed_range(text: str) -> list[int]:
-    out: list[int] = []
-    for part in filter(None, text.split(',')):
-        lo, _, hi = part.partition('-')
-        out += list(range(int(lo), int(hi or lo) + 1))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('out', help='output folder (train/mixed_<seed>, val/mixed_<seed>)')
@@ -43,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from hotfloc_core.sim import generate
+    from hotfloc_core.train.worlds import seed_range
 
     out = Path(args.out)
     jobs = [('train', s) for s in seed_range(args.train_seeds)] + \

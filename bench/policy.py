@@ -2,7 +2,9 @@
 
 Per validation world a map of session 0 is built with the weights (``write_map_from_clouds``,
 the build-map path) and every later-session submap with a map entry within --radius is
-localised by the real ``Localiser`` once per policy (one encoding per query, shared). Per policy:
+localised by the real ``Localiser`` once per policy (a fresh Localiser and encoding per policy, so
+no policy's time benefits from caches another one warmed; within a policy the candidate cache
+works across queries as in the node). Per policy:
 success of the settled pose (SR all: RTE < 2 m and RRE < 5 deg, gates ignored), what the node
 would publish (localised / wrong / silent), registrations per query and the mean time of the
 re-rank + register stages.
@@ -56,9 +58,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--cache', default='cache/train')
     ap.add_argument('--limit', type=int, default=None, help='queries per world (smoke runs)')
     ap.add_argument('--json', default=None)
+    ap.add_argument('--policies', default=None,
+                    help="'|'-separated policy-name substrings (default: every policy)")
+    ap.add_argument('--head', nargs='*', default=[], metavar='KEY=VALUE',
+                    help='registration head inference settings (model.registration names)')
     args = ap.parse_args(argv)
+    policies = {name: p for name, p in POLICIES.items()
+                if args.policies is None or any(s in name for s in args.policies.split('|'))}
+    if not policies:
+        raise SystemExit(f'--policies {args.policies!r} names none of {list(POLICIES)}')
 
     import torch
+    from _head_settings import apply_head_settings
     from tqdm import tqdm
 
     from hotfloc_core.config import HotflocConfig
@@ -80,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                             max_points=10 ** 7, min_points=1)
     rows = {name: {'success': [], 'accepted': [], 'registrations': [], 'refinements': [],
                    'ms': []}
-            for name in POLICIES}
+            for name in policies}
     with tempfile.TemporaryDirectory() as tmp:
         for w, world in enumerate(args.data):
             data = SubmapSet.load([world], Preprocessor.from_config(cfg.preprocess), args.cache)
@@ -92,24 +103,25 @@ def main(argv: list[str] | None = None) -> int:
             write_map_from_clouds(path, net.encode, net.fingerprint(), net.level_dims, identity,
                                   [data.points[i] for i in db], data.poses[db],
                                   np.arange(len(db)), world)
-            loc = Localiser.from_config(cfg, path, args.weights, rerankers=(reranker,))
-            loc.preprocessor = identity
-            calls = {'_register_pair': 0, '_refine_pair': 0}
-            for method in calls:
-                setattr(loc, method, _counted(getattr(loc, method), method, calls))
-            for q in tqdm(qs, desc=Path(world).name, leave=False):
-                query = loc.encode(Submap(data.points[q], int(q)))
-                T_gt = data.poses[q]
-                for name, (selection, n_reg, confident) in POLICIES.items():
-                    loc.selection, loc.max_registrations = selection, n_reg
-                    loc.confident_inliers = confident
-                    loc.agree_inliers = 0 if name in AGREEMENT_OFF else \
-                        cfg.accept.agree_inliers
+            for name, (selection, n_reg, confident) in policies.items():
+                # a fresh Localiser and query encoding per policy: no policy runs on the
+                # candidate cache, MSGV memo or query context another one warmed
+                loc = Localiser.from_config(cfg, path, args.weights, rerankers=(reranker,))
+                loc.preprocessor = identity
+                apply_head_settings(loc.network.registration, args.head)
+                loc.selection, loc.max_registrations = selection, n_reg
+                loc.confident_inliers = confident
+                loc.agree_inliers = 0 if name in AGREEMENT_OFF else cfg.accept.agree_inliers
+                calls = {'_register_pair': 0, '_refine_pair': 0}
+                for method in calls:
+                    setattr(loc, method, _counted(getattr(loc, method), method, calls))
+                for q in tqdm(qs, desc=f'{Path(world).name}: {name}', leave=False):
+                    query = loc.encode(Submap(data.points[q], int(q)))
                     calls.update(dict.fromkeys(calls, 0))
                     t0 = time.perf_counter()
                     res = loc.localise_encoded(query, reranker)
                     ms = (time.perf_counter() - t0) * 1e3
-                    T = estimate_pose(res, loc.database)
+                    T, T_gt = estimate_pose(res, loc.database), data.poses[q]
                     ok = T is not None and rte_m(T, T_gt) < cfg.eval.success_rte_m and \
                         rre_deg(T, T_gt) < cfg.eval.success_rre_deg
                     r = rows[name]
@@ -119,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
                     r['refinements'].append(calls['_refine_pair'])
                     r['ms'].append(ms)
     out = {'weights': args.weights, 'reranker': reranker, 'data': args.data,
-           'threads': args.threads, 'policies': {}}
-    print(f'{len(rows["top 1"]["success"])} queries, reranker {reranker}, '
+           'threads': args.threads, 'head': args.head, 'policies': {}}
+    print(f'{len(next(iter(rows.values()))["success"])} queries, reranker {reranker}, '
+          f'head settings {args.head or "as shipped"}, '
           f'{args.threads} thread(s); SR all = settled pose within 2 m / 5 deg (gates ignored)')
     print(f"{'policy':<30} SR all  localised  wrong  silent  registrations  ICP  "
           'ms (rerank+reg)')

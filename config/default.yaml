@@ -208,3 +208,10 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
     train_val_worlds: 4  # worlds, range [0, 10000]
     fusion_data: []
     fusion_top_k: 20  # candidates, range [2, 1000]
+  generate:  # Simulator worlds `hotfloc train` writes first where missing (train/worlds.py).
+    train_seeds: ''
+    fusion_seeds: ''
+    val_worlds: false
+    preset: mixed
+    sessions: 2  # sessions per world, range [1, 50]
+    submaps: 50  # submaps per session, range [2, 100000]

@@ -1,9 +1,9 @@
 # Recipe of the polar descriptor in weights/cpu-small.safetensors (see weights/MODEL_CARD.md).
-# Data: .venv/bin/python bench/make_training_data.py data/train     # train + val worlds
-#       .venv/bin/python bench/make_training_data.py data/fusion --train-seeds 3000-3011 \
-#           --val-seeds ''                                                  # fusion worlds
-# Run:  .venv/bin/hotfloc train config/train_polar.yaml --resume \
-#           --export weights/cpu-small.safetensors
+# One command (resumable; first writes the 236 simulator worlds of train.generate that are
+# missing, ~45 min, then caches BEV images and trains):
+#   .venv/bin/hotfloc train config/train_polar.yaml --resume \
+#       --export weights/cpu-small.safetensors
+# (bench/make_training_data.py writes the same worlds on its own.)
 # Trains only model.polar (the yaw-invariant global descriptor) on cached polar BEV images, then
 # fits MSGV's polar fusion on the fusion worlds; the octree backbone, MSGV's own layers and the
 # registration head are taken from train.polar.init_from unchanged.
@@ -19,6 +19,8 @@ train:
   val_radius_m: 3.0
   stage1: {epochs: 0}
   stage2: {epochs: 0}
+  generate: {train_seeds: 1000-1219, fusion_seeds: 3000-3011, val_worlds: true,
+             preset: mixed, sessions: 2, submaps: 50}
   polar:
     steps: 1600
     init_from: weights/cpu-small.safetensors

@@ -412,6 +412,20 @@ class TrainPolarConfig:
 
 
 @dataclass
+class TrainGenerateConfig:
+    """Simulator worlds `hotfloc train` writes first where missing (train/worlds.py)."""
+
+    train_seeds: str = spec('', doc="seed ranges ('1000-1219,1300') of the worlds written into "
+                                    "the first train.data folder as <preset>_<seed>; '' = none")
+    fusion_seeds: str = spec('', doc='likewise, into the first train.polar.fusion_data folder')
+    val_worlds: bool = spec(False, doc='also write every missing train.val_data folder named '
+                                       '<preset>_<seed> (e.g. data/train/val/mixed_2000)')
+    preset: str = spec('mixed', doc='simulator preset of the seeded worlds (hotfloc_core.sim)')
+    sessions: int = spec(2, lo=1, hi=50, unit='sessions per world')
+    submaps: int = spec(50, lo=2, hi=100_000, unit='submaps per session')
+
+
+@dataclass
 class TrainConfig:
     """`hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 joint), losses."""
 
@@ -450,6 +464,7 @@ class TrainConfig:
     stage2: TrainStageConfig = section(TrainStageConfig)
     augment: TrainAugmentConfig = section(TrainAugmentConfig)
     polar: TrainPolarConfig = section(TrainPolarConfig)
+    generate: TrainGenerateConfig = section(TrainGenerateConfig)
 
 
 @dataclass

@@ -1,7 +1,9 @@
 """`hotfloc train CONFIG [--resume] [--out DIR]`: training from a YAML config.
 
-With ``train.polar.steps`` > 0 the polar descriptor stage runs first (train/polar_trainer.py);
-then the two joint stages (stage 1 PR, stage 2 joint) run when they have epochs."""
+Missing simulator worlds named by ``train.generate`` are written first (train/worlds.py), so one
+command makes the data and trains. With ``train.polar.steps`` > 0 the polar descriptor stage
+runs first (train/polar_trainer.py); then the two joint stages (stage 1 PR, stage 2 joint) run
+when they have epochs."""
 
 from __future__ import annotations
 
@@ -41,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = {'train': {'device': args.device}} if args.device else None
     cfg = wild_places_data(load_config(args.config, overrides))
+    _generate_worlds(cfg)
     out = Path(args.out or cfg.train.out_dir)
     net = None
     if cfg.train.polar.steps > 0:
@@ -76,6 +79,18 @@ def run(args: argparse.Namespace) -> int:
     print(f'hotfloc train: run folder {out} (stage {trainer.progress.stage}, '
           f'global step {trainer.progress.global_step})')
     return 0
+
+
+def _generate_worlds(cfg) -> None:
+    """Write the simulator worlds ``train.generate`` asks for that are missing (progress bar)."""
+    from hotfloc_core.train.worlds import ensure_worlds, planned_worlds
+
+    planned = planned_worlds(cfg.train)
+    if not planned:
+        return
+    made = ensure_worlds(cfg.train)
+    print(f'hotfloc train: {len(planned)} simulator worlds planned by train.generate, '
+          f'{len(made)} written now, {len(planned) - len(made)} already there')
 
 
 def wild_places_data(cfg):
