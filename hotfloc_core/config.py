@@ -415,8 +415,9 @@ class TrainPolarConfig:
 class TrainGenerateConfig:
     """Simulator worlds `hotfloc train` writes first where missing (train/worlds.py)."""
 
-    train_seeds: str = spec('', doc="seed ranges ('1000-1219,1300') of the worlds written into "
-                                    "the first train.data folder as <preset>_<seed>; '' = none")
+    train_seeds: str = spec('', doc="seed ranges, a string ('1000-1219,1300'; quote a single "
+                                    "seed: '7') of the worlds written into the first "
+                                    "train.data folder as <preset>_<seed>; '' = none")
     fusion_seeds: str = spec('', doc='likewise, into the first train.polar.fusion_data folder')
     val_worlds: bool = spec(False, doc='also write every missing train.val_data folder named '
                                        '<preset>_<seed> (e.g. data/train/val/mixed_2000)')
