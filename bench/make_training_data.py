@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
-import time
 from pathlib import Path
 
 TRAIN_SEEDS = '1000-1219'
@@ -32,25 +32,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--submaps', type=int, default=50, help='submaps per session')
     args = ap.parse_args(argv)
 
-    from tqdm import tqdm
+    from hotfloc_core.train.worlds import WorldJob, seed_range, write_worlds
 
-    from hotfloc_core.sim import generate
-    from hotfloc_core.train.worlds import seed_range
-
+    logging.basicConfig(format='%(message)s')
+    logging.getLogger('hotfloc_core.train.worlds').setLevel(logging.INFO)   # a line per world
     out = Path(args.out)
-    jobs = [('train', s) for s in seed_range(args.train_seeds)] + \
-           [('val', s) for s in seed_range(args.val_seeds)]
-    manifest = []
-    for split, seed in tqdm(jobs, desc='worlds'):
-        run = out / split / f'mixed_{seed}'
-        if (run / 'world.json').is_file():
-            manifest.append(json.loads((run / 'world.json').read_text())['preset'])
-            continue
-        t0 = time.perf_counter()
-        generate(run, 'mixed', seed, num_sessions=args.sessions, num_submaps=args.submaps,
-                 write_bags=False, aerial=False, summary=False)
-        manifest.append(f'mixed_{seed}')
-        print(f'{split} mixed_{seed}: {time.perf_counter() - t0:.1f} s', flush=True)
+    write_worlds([WorldJob(out / split / f'mixed_{seed}', 'mixed', seed)
+                  for split, seeds in (('train', args.train_seeds), ('val', args.val_seeds))
+                  for seed in seed_range(seeds)], args.sessions, args.submaps)
     (out / 'MANIFEST.json').write_text(json.dumps({
         'train_seeds': seed_range(args.train_seeds), 'val_seeds': seed_range(args.val_seeds),
         'sessions': args.sessions, 'submaps_per_session': args.submaps, 'preset': 'mixed'},

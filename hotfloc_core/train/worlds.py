@@ -75,11 +75,18 @@ def planned_worlds(train_cfg) -> list[WorldJob]:
 
 def ensure_worlds(train_cfg, progress: bool = True) -> list[WorldJob]:
     """Write the missing worlds of ``planned_worlds`` (progress bar); returns those written."""
+    gen = train_cfg.generate
+    return write_worlds(planned_worlds(train_cfg), gen.sessions, gen.submaps, progress)
+
+
+def write_worlds(jobs: list[WorldJob], sessions: int, submaps: int,
+                 progress: bool = True) -> list[WorldJob]:
+    """Simulate each of ``jobs`` that is not done yet (``sessions`` x ``submaps`` submaps, no
+    bags, no aerial tiles; progress bar, one log line per world); returns those written."""
     from hotfloc_core.sim import generate
     from hotfloc_core.sim.presets import PRESET_NAMES
 
-    gen = train_cfg.generate
-    jobs = [j for j in planned_worlds(train_cfg) if not j.done]
+    jobs = [j for j in jobs if not j.done]
     if not jobs:
         return []
     bad = sorted({j.preset for j in jobs} - set(PRESET_NAMES))
@@ -95,7 +102,7 @@ def ensure_worlds(train_cfg, progress: bool = True) -> list[WorldJob]:
         jobs_iter = jobs
     for job in jobs_iter:
         t0 = time.perf_counter()
-        generate(job.folder, job.preset, job.seed, num_sessions=gen.sessions,
-                 num_submaps=gen.submaps, write_bags=False, aerial=False, summary=False)
+        generate(job.folder, job.preset, job.seed, num_sessions=sessions, num_submaps=submaps,
+                 write_bags=False, aerial=False, summary=False)
         log.info('%s: %.1f s', job.folder, time.perf_counter() - t0)
     return jobs

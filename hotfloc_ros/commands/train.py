@@ -83,12 +83,13 @@ def run(args: argparse.Namespace) -> int:
 
 def _generate_worlds(cfg) -> None:
     """Write the simulator worlds ``train.generate`` asks for that are missing (progress bar)."""
-    from hotfloc_core.train.worlds import ensure_worlds, planned_worlds
+    from hotfloc_core.train.worlds import planned_worlds, write_worlds
 
     planned = planned_worlds(cfg.train)
     if not planned:
         return
-    made = ensure_worlds(cfg.train)
+    gen = cfg.train.generate
+    made = write_worlds(planned, gen.sessions, gen.submaps)
     print(f'hotfloc train: {len(planned)} simulator worlds planned by train.generate, '
           f'{len(made)} written now, {len(planned) - len(made)} already there')
 
