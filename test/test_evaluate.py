@@ -10,17 +10,12 @@ import json
 
 import numpy as np
 import pytest
-import torch
-import yaml
+from net_maps import write_net_map
 
-from hotfloc_core.config import load_config
-from hotfloc_core.database_writer import MapDatabaseWriter
 from hotfloc_core.geometry import apply, invert, make_transform, rotation_z
 from hotfloc_core.io import open_source
 from hotfloc_core.io.folders import write_folder_dataset
 from hotfloc_core.localiser import Localiser, estimate_pose
-from hotfloc_core.model.network import HOTFLoc, save_network
-from hotfloc_core.preprocess import Preprocessor
 from hotfloc_ros.cli import main
 
 METRIC_KEYS = {'recall_at_1', 'recall_at_5', 'success_rate_succ', 'success_rate_all', 'rte_m',
@@ -58,21 +53,9 @@ def setup(tmp_path_factory):
                          [1000 + i for i in range(5)])
     write_folder_dataset(root / 'queries', [view(world, T) for T in query_poses], query_poses,
                          [5000 + i for i in range(3)])
-    cfg_path = root / 'cfg.yaml'
-    cfg_path.write_text(yaml.safe_dump({'preprocess': {'max_points': 600},
-                                        'retrieval': {'top_k': 4},
-                                        'accept': {'max_registrations': 1}}))
-    cfg = load_config(cfg_path)
-    torch.manual_seed(0)
-    net = HOTFLoc.from_config(cfg.model).eval()
-    weights = root / 'w.safetensors'
-    save_network(net, weights)
-    pre = Preprocessor.from_config(cfg.preprocess)
-    with MapDatabaseWriter(root / 'map', net.fingerprint(), net.level_dims,
-                           str(root / 'map_src')) as w:
-        for submap, T in open_source(root / 'map_src'):
-            enc = net.encode([torch.from_numpy(pre(submap.points))])
-            w.add(enc.cloud(0), enc.global_desc[0], T, submap.stamp_ns, enc.polar_maps[0])
+    cfg, cfg_path, weights = write_net_map(
+        root, [(s.points, T, s.stamp_ns) for s, T in open_source(root / 'map_src')], 600,
+        str(root / 'map_src'))
     return root, cfg, cfg_path, weights
 
 

@@ -297,13 +297,10 @@ def test_map_deleted_while_open_keeps_serving(map_dir):
 def net_map(tmp_path_factory):
     """A 4-entry map built by a seeded random network from views of one synthetic forest,
     plus a folder dataset of queries (the map views themselves)."""
-    import yaml
+    from net_maps import write_net_map
 
-    from hotfloc_core.config import load_config
     from hotfloc_core.geometry import apply, invert, make_transform, rotation_z
     from hotfloc_core.io.folders import write_folder_dataset
-    from hotfloc_core.model.network import HOTFLoc, save_network
-    from hotfloc_core.preprocess import Preprocessor
 
     root = tmp_path_factory.mktemp('netmap')
     rng = np.random.default_rng(3)
@@ -319,22 +316,8 @@ def net_map(tmp_path_factory):
         body = apply(invert(T), world)
         views.append(body[np.linalg.norm(body[:, :2], axis=1) < 18].astype(np.float32))
     write_folder_dataset(root / 'queries', views, poses, [100 + i for i in range(4)])
-    cfg_path = root / 'cfg.yaml'
-    cfg_path.write_text(yaml.safe_dump({'preprocess': {'max_points': 500},
-                                        'retrieval': {'top_k': 4},
-                                        'accept': {'max_registrations': 1}}))
-    cfg = load_config(cfg_path)
-    torch.manual_seed(0)
-    net = HOTFLoc.from_config(cfg.model).eval()
-    weights = root / 'w.safetensors'
-    save_network(net, weights)
-    pre = Preprocessor.from_config(cfg.preprocess)
-    with torch.inference_mode(), MapDatabaseWriter(root / 'map', net.fingerprint(),
-                                                   net.level_dims, 'net') as w:
-        for i, (v, T) in enumerate(zip(views, poses)):
-            enc = net.encode([torch.from_numpy(pre(v))])
-            polar = None if enc.polar_maps is None else enc.polar_maps[0]
-            w.add(enc.cloud(0), enc.global_desc[0], T, 100 + i, polar)
+    cfg, cfg_path, weights = write_net_map(
+        root, [(v, T, 100 + i) for i, (v, T) in enumerate(zip(views, poses))], 500, 'net')
     return root, cfg, cfg_path, weights
 
 
