@@ -351,6 +351,7 @@ def write_plot(res: dict, title: str, path: Path, rte_ok: float = 2.0,
 
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     rows = {k: v for k, v in res.items() if not k.startswith('_')}
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.8))
@@ -362,6 +363,11 @@ def write_plot(res: dict, title: str, path: Path, rte_ok: float = 2.0,
         bx.scatter(np.maximum(v['rte_m'], 1e-3), np.maximum(v['rre_deg'], 1e-3), s=14,
                    c=colour, label=name, alpha=0.75)
     ax.set_xscale('log')
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())   # no overlapping labels
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.set_xticks([t for t in (50, 100, 200, 500, 1000, 2000, 5000)
+                   if min(v['cpu_ms_mean'] for v in rows.values()) / 1.5 < t
+                   < 1.5 * max(v['cpu_ms_mean'] for v in rows.values())])
     ax.set_xlabel('CPU ms per pair (log; head rows exclude the backbone encoding)')
     ax.set_ylabel(f'success (RTE < {rte_ok:g} m, RRE < {rre_ok:g} deg)')
     ax.set_ylim(-0.05, 1.05)

@@ -67,6 +67,7 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     refinement_steps: 5  # range [1, 50]
     hypotheses: both  # one of full|yaw|both
     spectral_top: 50  # correspondences, range [0, 4096]
+    ground_levelling: true
     fine_level: 0  # range [0, 8]
     matching_radius_m: 1.6  # m, range [0.01, 50.0]
     positive_overlap: 0.1  # range [0.0, 1.0]

@@ -28,7 +28,8 @@ LGR_HYPOTHESES = ('full', 'yaw', 'both')
 REGISTRATION_INFERENCE_KEYS = ('num_correspondences', 'acceptance_radius_m', 'hypotheses',
                                'spectral_top', 'confidence_threshold', 'mutual_topk',
                                'correspondence_threshold', 'refinement_steps',
-                               'sinkhorn_iterations', 'patch_mode', 'patch_size')
+                               'sinkhorn_iterations', 'patch_mode', 'patch_size',
+                               'ground_levelling')
 
 
 @dataclass
@@ -164,6 +165,10 @@ class RegistrationConfig:
                              doc='LGR also tries Kabsch on the most length-consistent '
                                  'correspondences of the whole set (leading eigenvector of their '
                                  'consistency matrix); 0 = patch hypotheses only')
+    ground_levelling: bool = spec(True, doc='LGR refines with the tilt fixed by the ground '
+                                  'planes of both clouds (yaw + translation free) when both '
+                                  'planes are reliable and the 6-DoF pose disagrees with them '
+                                  'by 2-10 deg; false = 6-DoF refinement only')
     fine_level: int = spec(0, lo=0, hi=8)
     matching_radius_m: float = spec(1.6, lo=0.01, hi=50.0, unit='m')
     positive_overlap: float = spec(0.1, lo=0.0, hi=1.0)

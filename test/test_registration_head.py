@@ -7,6 +7,7 @@ import torch
 from hotfloc_core.config import RegistrationConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import rre_deg, rte_m
+from hotfloc_core.model import lgr as lgr_module
 from hotfloc_core.model.oracle_levels import oracle_pair, voxel_pyramid
 from hotfloc_core.model.registration import RegistrationHead
 from hotfloc_core.model.registration_losses import node_overlaps, overlap_circle_loss
@@ -137,12 +138,32 @@ def test_bucketed_fine_weights_equal_the_padded_computation():
     assert torch.equal(bucketed > 0, padded > 0)
 
 
+def test_ground_levelling_follows_its_setting_and_is_prepared_once_per_cloud(monkeypatch):
+    """Both toy clouds have a ground: with every disagreement inside the levelling window, LGR
+    refines levelled (and as accurately) when the setting is on, 6-DoF only when it is off; a
+    prepared candidate keeps its levelling rotation."""
+    monkeypatch.setattr(lgr_module, 'LEVELLING_WINDOW_DEG', (0.0, 10.0))
+    q, c, T = oracle_pair(0, noise_m=0.02, crop=0.3, max_angle_rad=0.1)   # tilted <= 6 deg
+    head = _head().eval()
+    on = head.match(q, c, ideal=True).lgr
+    head.ground_levelling = False
+    off = head.match(q, c, ideal=True).lgr
+    assert on.levelled and not off.levelled
+    for lgr in (on, off):
+        assert rre_deg(lgr.T_dst_src.numpy(), T) < 0.5 and rte_m(lgr.T_dst_src.numpy(), T) < 0.1
+    prep = head.prepare(c)
+    rot = head._levelling(c, prep)
+    assert rot is not None and prep['ground'] is rot and head._levelling(c, prep) is rot
+    torch.testing.assert_close(rot @ rot.T, torch.eye(3, dtype=torch.float64))
+
+
 def test_from_config_maps_fields():
     cfg = RegistrationConfig(patch_mode='nearest', patch_size=32, num_correspondences=16,
-                             spectral_top=9)
+                             spectral_top=9, ground_levelling=False)
     head = RegistrationHead.from_config(cfg, [16, 24, 40])
     assert head.patch_mode == 'nearest' and head.patch_size == 32
     assert head.num_correspondences == 16 and head.spectral_top == 9
+    assert not head.ground_levelling
     assert head.coarse_decoder[0].in_features == 40 and head.fine_decoder[0].in_features == 16
 
 

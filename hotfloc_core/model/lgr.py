@@ -21,6 +21,11 @@ SPECTRAL_ITERATIONS = 10
 # the same results within one query (docs/evaluation.md "Spectral hypothesis"); the dense
 # forests' spectral step went from 11 to 4 ms per registration.
 SPECTRAL_MAX_CORRESPONDENCES = 800
+# The levelled refinement applies when the 6-DoF pose and the two ground normals disagree by
+# this much (deg): below 2 deg the normals (~0.7 deg median error, p90 1.8) are no better than
+# the correspondences (oracle features: median RRE 0.12 deg 6-DoF, 0.69 levelled); above 10
+# deg a normal or the pose is wrong. 60 `bench/register.py` pairs: head alone 0.83 -> 0.92.
+LEVELLING_WINDOW_DEG = (2.0, 10.0)
 
 
 def _kabsch_from_moments(src_centroid: torch.Tensor, dst_centroid: torch.Tensor,
@@ -112,6 +117,50 @@ def _dense_yaw(src, dst, w, cs, cd) -> torch.Tensor:
     return T
 
 
+def weighted_yaw_kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """As ``weighted_kabsch`` with the rotation about z only (4 DoF: yaw + translation).
+
+    src, dst: (N, 3) paired points (metres); w: (N,) non-negative weights (not all zero).
+    Returns (4, 4) float64 T_dst_src.
+    """
+    src, dst, w = src.to(torch.float64), dst.to(torch.float64), w.to(torch.float64)
+    w = w / w.sum().clamp(min=1e-300)
+    cs, cd = (w[:, None] * src).sum(0), (w[:, None] * dst).sum(0)
+    H = ((src - cs)[:, :2] * w[:, None]).T @ (dst - cd)[:, :2]
+    yaw = torch.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    T = torch.eye(4, dtype=torch.float64, device=src.device)
+    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = torch.cos(yaw), -torch.sin(yaw), torch.sin(yaw), \
+        torch.cos(yaw)
+    T[:3, 3] = cd - T[:3, :3] @ cs
+    return T
+
+
+def levelled_yaw_kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor,
+                        levelling: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Weighted Kabsch with the tilt fixed by two ground normals: (4, 4) float64 T_dst_src.
+
+    levelling: (A_src, A_dst) (3, 3) float64 rotations taking each frame's ground normal to +z
+    (``ground.levelling_rotation``); yaw and translation are fitted between the levelled point
+    sets, so T maps the source ground normal exactly onto the destination one.
+    """
+    a_src, a_dst = levelling
+    L_src = torch.eye(4, dtype=torch.float64, device=src.device)
+    L_dst = L_src.clone()
+    L_src[:3, :3], L_dst[:3, :3] = a_src, a_dst
+    T_lev = weighted_yaw_kabsch(src.to(torch.float64) @ a_src.T, dst.to(torch.float64) @ a_dst.T,
+                                w)
+    return L_dst.T @ T_lev @ L_src
+
+
+def tilt_disagreement_deg(T: torch.Tensor, levelling: tuple[torch.Tensor, torch.Tensor]
+                          ) -> float:
+    """Angle (deg) between T's image of the source ground normal and the destination one."""
+    a_src, a_dst = levelling
+    n_src, n_dst = a_src[2], a_dst[2]       # A^T z: row 2 of A is the normal it levels
+    cos = float((T[:3, :3].to(torch.float64) @ n_src) @ n_dst)
+    return float(torch.rad2deg(torch.arccos(torch.tensor(min(1.0, max(-1.0, cos))))))
+
+
 def transform_points(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     """Apply (…, 4, 4) T to (…, N, 3) points (float64 result)."""
     T = T.to(torch.float64)
@@ -200,7 +249,8 @@ class LGRResult:
     float64 confidences; inliers (M,) bool under the final transform (residual < tau_a);
     num_hypotheses: patches that proposed a transform; alternatives: (A, 4, 4) float64 the
     runner-up hypotheses by global inlier count, best first, unrefined (A <= ``alternatives``
-    of ``local_to_global``; starting points for a refinement that may recover a wrong winner).
+    of ``local_to_global``; starting points for a refinement that may recover a wrong winner);
+    levelled: the final refinement fixed the tilt by the ground normals (``levelling``).
     """
 
     T_dst_src: torch.Tensor
@@ -210,13 +260,16 @@ class LGRResult:
     inliers: torch.Tensor
     num_hypotheses: int
     alternatives: torch.Tensor | None = None
+    levelled: bool = False
 
 
 def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
                     corr_weights: torch.Tensor, acceptance_radius_m: float,
                     correspondence_threshold: int = 3, refinement_steps: int = 5,
                     hypothesis_chunk: int = 128, hypotheses: str = 'full',
-                    alternatives: int = 8, spectral_top: int = 0) -> LGRResult:
+                    alternatives: int = 8, spectral_top: int = 0,
+                    levelling: tuple[torch.Tensor, torch.Tensor] | None = None
+                    ) -> LGRResult:
     """Local-to-global registration over B patch pairs.
 
     src_patches: (B, K, 3) query patch points; dst_patches: (B, L, 3) candidate patch points
@@ -228,6 +281,11 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
     ``refinement_steps`` times on its inliers (weights = confidence x inlier).
     ``spectral_top`` > 0 adds the ``spectral_hypotheses`` of the whole set (its ``top``
     most consistent correspondences, sigma = ``acceptance_radius_m``) to the competition.
+    ``levelling`` = (A_src, A_dst), the ground levelling rotations of both clouds
+    (``ground.levelling_rotation``): when the 6-DoF pose tilts the source ground away from the
+    destination's by an angle inside ``LEVELLING_WINDOW_DEG``, ``refinement_steps`` more steps
+    follow with the tilt fixed by the two normals (``levelled_yaw_kabsch``). The head's
+    rotation error is mostly tilt; this removes most of it (docs/performance.md).
     Without correspondences the result is the identity with an empty set.
     """
     dev = src_patches.device
@@ -270,5 +328,14 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
         if int(inl.sum()) < 3:
             break
         T = weighted_kabsch(src, dst, weights * inl)
+    low, high = LEVELLING_WINDOW_DEG
+    levelled = levelling is not None and low <= tilt_disagreement_deg(T, levelling) <= high
+    if levelled:
+        for _ in range(refinement_steps):
+            inl = residuals_from_terms(T, terms) < tau2
+            if int(inl.sum()) < 3:
+                break
+            T = levelled_yaw_kabsch(src, dst, weights * inl, levelling)
     inliers = residuals_from_terms(T, terms) < tau2
-    return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()), runners_up)
+    return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()), runners_up,
+                     levelled)

@@ -8,7 +8,9 @@ Pipeline for one (query, candidate) pair, levels ordered fine -> coarse:
 4. patches: fine octants per superpoint (octree parents or nearest centroid), fixed size + mask;
 5. per patch pair, cost F_q F_p^T / sqrt(d_fine) -> Sinkhorn with learnable dustbin;
 6. mutual top-k with confidence > gamma_z -> fine correspondences;
-7. LGR: weighted Kabsch per patch, the hypothesis with most global inliers, refined N_r times;
+7. LGR: weighted Kabsch per patch, the hypothesis with most global inliers, refined N_r times
+   (6-DoF), then N_r times more with the tilt fixed by both clouds' ground planes
+   (``ground_levelling``; hotfloc_core.model.ground);
 8. covariance from the inlier geometry.
 
 ``register(..., ideal=True)`` bypasses the learned layers (steps 1-2): the input features are used
@@ -30,6 +32,7 @@ from hotfloc_core.config import LGR_HYPOTHESES, RegistrationConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.geotransformer import GeometricTransformer
+from hotfloc_core.model.ground import ground_normal, levelling_rotation
 from hotfloc_core.model.icp import FAILED_COVARIANCE
 from hotfloc_core.model.layers import eval_mode
 from hotfloc_core.model.lgr import (
@@ -96,7 +99,8 @@ class RegistrationHead(nn.Module):
                  matching_radius_m: float = _CFG.matching_radius_m,
                  positive_overlap: float = _CFG.positive_overlap,
                  num_gt_patches: int = _CFG.num_gt_patches, hypotheses: str = _CFG.hypotheses,
-                 spectral_top: int = _CFG.spectral_top) -> None:
+                 spectral_top: int = _CFG.spectral_top,
+                 ground_levelling: bool = _CFG.ground_levelling) -> None:
         """Keyword defaults are ``RegistrationConfig()``'s (one source of defaults); ``blocks``
         None = the config's block list."""
         super().__init__()
@@ -105,6 +109,7 @@ class RegistrationHead(nn.Module):
                                     f'{list(LGR_HYPOTHESES)}')
         self.hypotheses = hypotheses
         self.spectral_top = int(spectral_top)
+        self.ground_levelling = bool(ground_levelling)
         if len(level_dims) < 2:
             raise RegistrationError(f'registration needs >= 2 levels, got {len(level_dims)}')
         if not 0 <= fine_level < len(level_dims) - 1:
@@ -144,7 +149,7 @@ class RegistrationHead(nn.Module):
                    refinement_steps=cfg.refinement_steps, fine_level=cfg.fine_level,
                    matching_radius_m=cfg.matching_radius_m, positive_overlap=cfg.positive_overlap,
                    num_gt_patches=cfg.num_gt_patches, hypotheses=cfg.hypotheses,
-                   spectral_top=cfg.spectral_top)
+                   spectral_top=cfg.spectral_top, ground_levelling=cfg.ground_levelling)
 
     # ------------------------------------------------------------------ features
     def _check_levels(self, levels: list[LevelFeatures], name: str) -> None:
@@ -285,6 +290,12 @@ class RegistrationHead(nn.Module):
                                          self.num_correspondences)
         fine_xyz_q = query_levels[self.fine_level].xyz
         fine_xyz_p = cand_levels[self.fine_level].xyz
+        levelling = None
+        if self.ground_levelling:
+            a_q = self._levelling(query_levels, None if ideal else self._query_context(
+                query_levels))
+            a_p = self._levelling(cand_levels, cand_prepared)
+            levelling = None if a_q is None or a_p is None else (a_q, a_p)
         if idx_q.numel() == 0:
             empty = torch.zeros(0, pq.index.shape[1], pp.index.shape[1], device=fine_q.device)
             lgr = local_to_global(torch.zeros(0, pq.index.shape[1], 3, device=fine_q.device),
@@ -297,8 +308,20 @@ class RegistrationHead(nn.Module):
                               gather_padded(fine_xyz_p, pp.index[idx_p]), weights,
                               self.acceptance_radius_m, self.correspondence_threshold,
                               self.refinement_steps, hypotheses=self.hypotheses,
-                              spectral_top=self.spectral_top)
+                              spectral_top=self.spectral_top, levelling=levelling)
         return Matching(idx_q, idx_p, pq, pp, lgr)
+
+    def _levelling(self, levels: list[LevelFeatures], ctx: dict | None) -> torch.Tensor | None:
+        """(3, 3) float64 rotation levelling the cloud's ground plane (``ground``), None if no
+        reliable plane; kept in ``ctx`` (a ``prepare`` dict) when given."""
+        if ctx is not None and 'ground' in ctx:
+            return ctx['ground']
+        xyz = levels[self.fine_level].xyz
+        n = ground_normal(xyz)
+        rot = None if n is None else torch.as_tensor(levelling_rotation(n), device=xyz.device)
+        if ctx is not None:
+            ctx['ground'] = rot
+        return rot
 
     @torch.no_grad()
     def register(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
