@@ -32,6 +32,8 @@ def add_load_arguments(p: argparse.ArgumentParser, duration_s: float) -> None:
     p.add_argument('--max-points', type=int, default=None,
                    help='preprocess.max_points for the node (default: config default)')
     p.add_argument('--reliability', default='best_effort', choices=('best_effort', 'reliable'))
+    p.add_argument('--param', nargs='*', default=[], metavar='NAME=VALUE',
+                   help='further node parameters (YAML values), e.g. pipelined=false')
     p.add_argument('--json', default=None, help='write the figures as JSON here')
 
 
@@ -219,6 +221,9 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
               'reranker': args.reranker, 'reliability': args.reliability}
     if args.max_points:
         params['preprocess.max_points'] = args.max_points
+    for item in args.param:
+        name, _, value = item.partition('=')
+        params[name] = yaml.safe_load(value)
     params_file = tmp / 'params.yaml'
     params_file.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
     domain = random.SystemRandom().randrange(102, 200)

@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="'|'-separated policy-name substrings (default: every policy)")
     ap.add_argument('--head', nargs='*', default=[], metavar='KEY=VALUE',
                     help='registration head inference settings (model.registration names)')
+    ap.add_argument('--set', nargs='*', default=[], metavar='SECTION.KEY=VALUE',
+                    help='config overrides, e.g. refine.hypotheses=0 accept.min_inliers=60')
     args = ap.parse_args(argv)
     policies = {name: p for name, p in POLICIES.items()
                 if args.policies is None or any(s in name for s in args.policies.split('|'))}
@@ -69,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f'--policies {args.policies!r} names none of {list(POLICIES)}')
 
     import torch
-    from _head_settings import apply_head_settings
+    from _head_settings import apply_config_settings, apply_head_settings
     from tqdm import tqdm
 
     from hotfloc_core.config import HotflocConfig
@@ -83,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     from hotfloc_core.types import Submap
 
     cfg = HotflocConfig()
+    apply_config_settings(cfg, args.set)
     cfg.runtime.num_threads = args.threads
     torch.set_num_threads(args.threads)
     reranker = args.reranker or cfg.reranker

@@ -106,7 +106,7 @@ refine:  # ICP refinement of the best registrations on the fine-level octant cen
   radii_m: [3.0, 2.0, 1.0]  # m, range [0.05, 50.0]
   iterations: 10  # range [1, 100]
   tolerance_m: 0.02  # m, range [0.0, 1.0]
-  hypotheses: 5  # hypotheses, range [0, 8]
+  hypotheses: 2  # hypotheses, range [0, 8]
   screen_points: 512  # points, range [0, 1000000]
   fine_points: 1024  # points, range [0, 1000000]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)
@@ -133,6 +133,7 @@ node:  # ROS node wiring (only hotfloc_ros reads these).
   input_mode: submap  # one of submap|scans
   accumulate_distance_m: 20.0  # m, range [0.1, 1000.0]
   verify_map: true
+  pipelined: false
   skip_damaged_entries: false
 train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 joint), losses.
   data: []

@@ -37,7 +37,7 @@
     refine.radii_m: [3.0, 2.0, 1.0]  # ICP match radius of each stage, coarse to fine; unit m; range [0.05, 50.0]
     refine.iterations: 10  # ICP steps per radius at most; range [1, 100]
     refine.tolerance_m: 0.02  # a radius stage ends when no point moves more than this; unit m; range [0.0, 1.0]
-    refine.hypotheses: 5  # runner-up LGR hypotheses also refined per registration (the most recounted inliers wins); 0 = only the head's pose; unit hypotheses; range [0, 8]
+    refine.hypotheses: 2  # runner-up LGR hypotheses also refined per registration (the most recounted inliers wins); 0 = only the head's pose (validation: 2 and 5 localise the same queries, 2 for 15 % less time; 0 loses one); unit hypotheses; range [0, 8]
     refine.screen_points: 512  # query points of the first ICP stage, which only picks the start among the hypotheses; 0 = all; unit points; range [0, 1000000]
     refine.fine_points: 1024  # query points of the finer ICP stages (evenly spread); 0 = all (validation split: same successes at 1024, 19 % less CPU); unit points; range [0, 1000000]
     runtime.device: cpu  # runtime.device; read-only at run time
@@ -53,4 +53,5 @@
     input_mode: submap  # submap: cloud is a body-frame submap; scans: accumulate scans; one of submap|scans; read-only at run time
     accumulate_distance_m: 20.0  # scans mode: travel per accumulated submap; unit m; range [0.1, 1000.0]
     verify_map: true  # check every array checksum of the map before using it (at start and on reload_map); false for maps you trust
+    pipelined: false  # two worker threads: while one registers a submap, the other encodes and re-ranks the next (2 busy cores: +27 % submaps per second, 2x the latency); false = one worker does all; read-only at run time
     skip_damaged_entries: false  # use a damaged map without its damaged entries (named by the per-entry checksums; checks the map even with verify_map false); a warning says how many were dropped

@@ -278,9 +278,11 @@ class RefineConfig:
     iterations: int = spec(10, lo=1, hi=100, doc='ICP steps per radius at most')
     tolerance_m: float = spec(0.02, lo=0.0, hi=1.0, unit='m',
                               doc='a radius stage ends when no point moves more than this')
-    hypotheses: int = spec(5, lo=0, hi=8, unit='hypotheses',
+    hypotheses: int = spec(2, lo=0, hi=8, unit='hypotheses',
                            doc='runner-up LGR hypotheses also refined per registration (the '
-                               "most recounted inliers wins); 0 = only the head's pose")
+                               "most recounted inliers wins); 0 = only the head's pose "
+                               '(validation: 2 and 5 localise the same queries, 2 for 15 % '
+                               'less time; 0 loses one)')
     screen_points: int = spec(512, lo=0, hi=1_000_000, unit='points',
                               doc='query points of the first ICP stage, which only picks the '
                                   'start among the hypotheses; 0 = all')
@@ -351,6 +353,10 @@ class NodeConfig:
                                         doc='scans mode: travel per accumulated submap')
     verify_map: bool = spec(True, doc='check every array checksum of the map before using it '
                                       '(at start and on reload_map); false for maps you trust')
+    pipelined: bool = spec(False, doc='two worker threads: while one registers a submap, '
+                                      'the other encodes and re-ranks the next (2 busy cores: '
+                                      '+27 % submaps per second, 2x the latency); false = one '
+                                      'worker does all')
     skip_damaged_entries: bool = spec(False, doc='use a damaged map without its damaged entries '
                                                  '(named by the per-entry checksums; checks the '
                                                  'map even with verify_map false); a warning '

@@ -50,6 +50,22 @@ class EncodedQuery:
     polar_map: torch.Tensor | None = None
 
 
+@dataclass
+class RankedQuery:
+    """A query after retrieval and re-ranking (``Localiser.rank``), ready for ``verify``.
+
+    candidates: the retrieved map entries in re-ranked order (best first); cand_levels: their
+    LevelFeatures lists, same order; database: the map they came from (a map swapped in the
+    meantime does not change it); timings_ms: preprocess, encode, retrieve, rerank (ms).
+    """
+
+    query: EncodedQuery
+    candidates: list
+    cand_levels: list
+    database: object
+    timings_ms: dict[str, float]
+
+
 def covariance_to_map(cov_cand: np.ndarray, T_map_cand: np.ndarray) -> np.ndarray:
     """Rotate a 6x6 (x, y, z, rot x, rot y, rot z) covariance from the candidate to the map frame.
 
@@ -231,8 +247,15 @@ class Localiser:
         """Stages 3-7 for an already encoded query (``reranker`` None = the default).
 
         timings_ms holds preprocess and encode (copied from the query), retrieve, rerank,
-        register and total (sum of all stages for this query and re-ranker).
+        register and total (sum of all stages for this query and re-ranker). The same as
+        ``verify(rank(query, reranker, database))``.
         """
+        return self.verify(self.rank(query, reranker, database))
+
+    def rank(self, query: EncodedQuery, reranker: str | None = None,
+             database=None) -> RankedQuery:
+        """Stages 3-4: retrieve the top-k map entries and re-rank them (``reranker`` None = the
+        default). The node runs this for the next submap while ``verify`` registers the last."""
         name = reranker or self.default_reranker
         if name not in self.rerankers:
             raise InputError(f"reranker '{name}' is not one of {sorted(self.rerankers)}")
@@ -261,8 +284,16 @@ class Localiser:
                           rerank_score=None if rr_scores is None else float(rr_scores[j]),
                           stamp_ns=int(db.stamp(int(indices[j]))))
                 for j in order]
+        return RankedQuery(query, candidates, [cand_levels[j] for j in order], db, timings)
+
+    def verify(self, ranked: RankedQuery) -> LocalisationResult:
+        """Stages 5-7 of a ``rank`` output: register candidates in re-ranked order (the
+        configured policy), gate, pose and covariance in the map frame."""
+        timings = dict(ranked.timings_ms)
+        with torch.inference_mode():
             t = time.perf_counter()
-            result = self._register(query, candidates, [cand_levels[j] for j in order], db)
+            result = self._register(ranked.query, ranked.candidates, ranked.cand_levels,
+                                    ranked.database)
             timings['register'] = _ms(t)
         timings['total'] = sum(timings[s] for s in
                                ('preprocess', 'encode', 'retrieve', 'rerank', 'register'))

@@ -1,8 +1,13 @@
 """`ros2 run hotfloc_ros localiser`: the global localisation node (thin layer over the core).
 
-Threads: the executor runs the callbacks, which only hand messages over (never block); one
-worker thread takes the *latest* submap (older unprocessed ones are dropped and counted), runs
-``hotfloc_core.localiser.Localiser.localise`` and publishes. In ``scans`` mode a second thread
+Threads: the executor runs the callbacks, which only hand messages over (never block); a
+worker thread takes the *latest* submap (older unprocessed ones are dropped and counted) and
+runs ``hotfloc_core.localiser.Localiser``: with ``node.pipelined`` (off by default) it encodes and
+re-ranks (``rank``) and hands the result to a second worker that registers, gates and
+publishes (``verify``), so the next submap is encoded while the last one registers; the
+hand-over holds one ranked submap (the first worker waits for the second, so no work is thrown
+away and the latest input still wins). Without it (default: lower latency on 2 cores,
+docs/performance.md "Node") one worker does both. In ``scans`` mode a thread
 accumulates raw scans with odometry into submaps (hotfloc_ros/scan_accumulator.py). With
 odometry (``odom``, optional in ``submap`` mode) every accepted fix passes the odometry
 consistency gate (hotfloc_core/odometry_gate.py, ``accept.odometry``) before it is published.
@@ -26,6 +31,7 @@ os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
 
 import argparse
 import logging
+import queue
 import sys
 import threading
 import time
@@ -90,9 +96,12 @@ class LocaliserNode(Node):
         self._slot = LatestSlot()
         self._last_stamp_ns: int | None = None
         self._busy_since: float | None = None  # monotonic s when the current submap started
+        self._back_busy_since: float | None = None  # the same for the registering worker
+        self._ranked: queue.Queue = queue.Queue(maxsize=1)  # rank -> verify hand-over
+        self._verify_lock = threading.Lock()  # one verify sees one set of live settings
         self._hw = self.get_fully_qualified_name()
         self._odom_track = OdometryTrack()
-        self._gate = OdometryGate(self.cfg.accept.odometry, self._odom_track)  # worker only
+        self._gate = OdometryGate(self.cfg.accept.odometry, self._odom_track)  # verify side only
         self._gate_reset = threading.Event()
 
         self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/pose', POSE_QOS)
@@ -122,6 +131,11 @@ class LocaliserNode(Node):
         self.create_timer(HEARTBEAT_PERIOD_S, self._heartbeat, callback_group=self._timer_group,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._worker = threading.Thread(target=self._run, name='hotfloc-localiser', daemon=True)
+        self._back = None
+        if node_cfg.pipelined:
+            self._back = threading.Thread(target=self._run_back, name='hotfloc-register',
+                                          daemon=True)
+            self._back.start()
         self._worker.start()
 
     # ------------------------------------------------------------------ callbacks (never block)
@@ -205,8 +219,8 @@ class LocaliserNode(Node):
             if loaded and self._map_error:
                 level, message = diag.WARN, self._map_error
             counters = diag.NodeCounters(**vars(self.counters))
-        busy_since = self._busy_since
-        busy = 0.0 if busy_since is None else time.monotonic() - busy_since
+        since = [t for t in (self._busy_since, self._back_busy_since) if t is not None]
+        busy = 0.0 if not since else time.monotonic() - min(since)
         if busy > BUSY_WARN_S and level == diag.OK:
             level, message = diag.WARN, f'one submap has been in the pipeline for {busy:.0f} s'
         extra = self._info_pairs() + [('worker_busy_s', f'{busy:.1f}')]
@@ -284,8 +298,44 @@ class LocaliserNode(Node):
                 pending, self._pending = self._pending, set()
                 cfg = self.cfg
             if pending:
-                apply_live_config(loc, cfg, pending)
-            result = loc.localise(submap)
+                with self._verify_lock:
+                    apply_live_config(loc, cfg, pending)
+            ranked = loc.rank(loc.encode(submap))
+        except HotflocError as exc:
+            self._report_error(f'{type(exc).__name__}: {exc}', stamp_ns)
+            return
+        job = (loc, ranked, cfg, stamp_ns, decode_ms)
+        if self._back is None:
+            self._finish(*job)
+            return
+        while not self._stop.is_set():      # wait for the registering worker: nothing dropped
+            try:
+                self._ranked.put(job, timeout=0.25)
+                return
+            except queue.Full:
+                continue
+
+    def _run_back(self) -> None:
+        """The registering worker (``node.pipelined``): verify, gate and publish."""
+        while not self._stop.is_set():
+            try:
+                job = self._ranked.get(timeout=0.25)
+            except queue.Empty:
+                continue
+            self._back_busy_since = time.monotonic()
+            try:
+                self._finish(*job)
+            except Exception as exc:  # the worker must survive anything a message can cause
+                log.exception('unexpected error while registering a submap')
+                self._report_error(f'internal error: {type(exc).__name__}: {exc}', 0)
+            finally:
+                self._back_busy_since = None
+
+    def _finish(self, loc, ranked, cfg, stamp_ns: int, decode_ms: float) -> None:
+        """Register a ranked submap, pass the odometry gate, publish."""
+        try:
+            with self._verify_lock:
+                result = loc.verify(ranked)
             if self._gate_reset.is_set():
                 self._gate_reset.clear()
                 self._gate.reset()
@@ -348,6 +398,8 @@ class LocaliserNode(Node):
         if self._scans is not None:
             self._scans.stop()
         self._worker.join(timeout=5.0)
+        if self._back is not None:
+            self._back.join(timeout=5.0)
 
 
 def _dropped_note(loc) -> str:

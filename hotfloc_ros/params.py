@@ -28,7 +28,7 @@ NOT_NODE_PARAMETERS = ('train.', 'build.', 'eval.', 'sim.', 'simulate.', 'bench.
 # Dotted config paths (or prefixes ending in '.') that cannot change while the node runs.
 READ_ONLY = (
     'model.', 'runtime.', 'node.weights', 'node.cloud_topic',
-    'node.odom_topic', 'node.reliability', 'node.input_mode',
+    'node.odom_topic', 'node.reliability', 'node.input_mode', 'node.pipelined',
 )
 # Changing these requires the Localiser to be rebuilt (the worker does it before the next submap).
 LOCALISER_SECTIONS = ('reranker', 'preprocess.', 'sgv.', 'retrieval.', 'accept.',

@@ -81,3 +81,53 @@ def test_heartbeat_reports_missing_map_and_a_stuck_worker():
         node._busy_since = None
         node._localiser = None
         _close(ctx, node)
+
+
+def test_pipelined_and_single_worker_publish_the_same_poses(tmp_path):
+    """node.pipelined hands ranked submaps to a registering worker; every submap put while the
+    workers are free is published, with the same pose as the one-worker node and the core."""
+    import time
+
+    import numpy as np
+    from node_fixtures import make_test_map
+
+    from hotfloc_core.localiser import Localiser
+    from hotfloc_core.types import Submap
+
+    tm = make_test_map(tmp_path, num_submaps=3)
+    overrides = [Parameter('map_path', value=str(tm.map_path)),
+                 Parameter('weights', value=str(tm.weights)),
+                 Parameter('reranker', value='none'),
+                 Parameter('accept.max_registrations', value=1),
+                 Parameter('preprocess.max_points', value=1500)]
+    poses = {}
+    for pipelined in (True, False):
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, domain_id=unique_domain_id())
+        node = LocaliserNode(context=ctx, parameter_overrides=overrides + [
+            Parameter('pipelined', value=pipelined)])
+        published = []
+        node._publish = lambda result, frame, out=published: out.append(result)
+        try:
+            assert (node._back is not None) == pipelined
+            end = time.monotonic() + 60.0
+            while node._localiser is None and time.monotonic() < end:
+                time.sleep(0.05)
+            for i, pts in enumerate(tm.submaps):   # one at a time: nothing is dropped
+                node._slot.put(Submap(pts, int(tm.stamps_ns[i])))
+                while len(published) <= i and time.monotonic() < end:
+                    time.sleep(0.02)
+            assert [r.stamp_ns for r in published] == [int(s) for s in tm.stamps_ns]
+            assert node.counters.errors == 0
+            poses[pipelined] = [r.T_map_query for r in published]
+            loc = node._localiser
+        finally:
+            _close(ctx, node)
+    assert all(p is not None for p in poses[True])
+    for a, b in zip(poses[True], poses[False]):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    # the node's rank + verify is the core's localise_encoded
+    assert isinstance(loc, Localiser)
+    query = loc.encode(Submap(tm.submaps[0], int(tm.stamps_ns[0])))
+    whole = loc.localise_encoded(query)
+    np.testing.assert_allclose(whole.T_map_query, poses[True][0], atol=1e-9)
