@@ -51,9 +51,10 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     ~+40 % of a refinement with runner-up starts."""
     cs, cd = src.mean(0), dst.mean(0)
     U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.eye(3)
-    D[2, 2] = 1.0 if np.linalg.det(Vt.T @ U.T) >= 0 else -1.0
-    R = Vt.T @ D @ U.T
+    R = Vt.T @ U.T
+    if np.linalg.det(R) < 0:          # a reflection: flip the weakest axis
+        Vt[2] = -Vt[2]
+        R = Vt.T @ U.T
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = cd - R @ cs
@@ -87,11 +88,12 @@ def icp_point_to_point(src: np.ndarray, dst: np.ndarray, T_init: np.ndarray,
             pairs = int(ok.sum())
             if pairs < MIN_PAIRS:
                 break
-            step = _kabsch(moved[ok], dst[j[ok]])
+            a = moved[ok]
+            step = _kabsch(a, dst[j[ok]])
             T = step @ T
             steps += 1
-            shift = _apply(step, moved[ok]) - moved[ok]
-            if float(np.sqrt((shift ** 2).sum(1).max())) < tol_m:
+            shift = a @ (step[:3, :3] - np.eye(3)).T + step[:3, 3]   # = step(a) - a
+            if float(np.einsum('ij,ij->i', shift, shift).max()) < tol_m * tol_m:
                 break
     return IcpResult(T, steps, pairs)
 
