@@ -300,14 +300,14 @@ class LocaliserNode(Node):
             if pending:
                 with self._verify_lock:
                     apply_live_config(loc, cfg, pending)
+            if self._back is None:          # one worker: the whole pipeline here
+                self._finish(loc.localise(submap), cfg, stamp_ns, decode_ms)
+                return
             ranked = loc.rank(loc.encode(submap))
         except HotflocError as exc:
             self._report_error(f'{type(exc).__name__}: {exc}', stamp_ns)
             return
         job = (loc, ranked, cfg, stamp_ns, decode_ms)
-        if self._back is None:
-            self._finish(*job)
-            return
         while not self._stop.is_set():      # wait for the registering worker: nothing dropped
             try:
                 self._ranked.put(job, timeout=0.25)
@@ -323,19 +323,22 @@ class LocaliserNode(Node):
             except queue.Empty:
                 continue
             self._back_busy_since = time.monotonic()
+            loc, ranked, cfg, stamp_ns, decode_ms = job
             try:
-                self._finish(*job)
+                with self._verify_lock:
+                    result = loc.verify(ranked)
+                self._finish(result, cfg, stamp_ns, decode_ms)
+            except HotflocError as exc:
+                self._report_error(f'{type(exc).__name__}: {exc}', stamp_ns)
             except Exception as exc:  # the worker must survive anything a message can cause
                 log.exception('unexpected error while registering a submap')
                 self._report_error(f'internal error: {type(exc).__name__}: {exc}', 0)
             finally:
                 self._back_busy_since = None
 
-    def _finish(self, loc, ranked, cfg, stamp_ns: int, decode_ms: float) -> None:
-        """Register a ranked submap, pass the odometry gate, publish."""
+    def _finish(self, result: LocalisationResult, cfg, stamp_ns: int, decode_ms: float) -> None:
+        """Pass a localisation through the odometry gate and publish it."""
         try:
-            with self._verify_lock:
-                result = loc.verify(ranked)
             if self._gate_reset.is_set():
                 self._gate_reset.clear()
                 self._gate.reset()

@@ -43,3 +43,28 @@ def test_policy_bench_refuses_a_filter_that_names_no_policy(tmp_path):
         [sys.executable, str(REPO / 'bench' / 'policy.py'), str(WEIGHTS), str(tmp_path),
          '--policies', 'nosuch'], capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and 'names none of' in proc.stderr
+
+
+def test_bench_overrides_type_their_values_and_name_what_is_wrong():
+    """``--head`` / ``--set`` values take the setting's type; 'false' is False (bool('false')
+    is True); unknown names stop the bench with the name."""
+    sys.path.insert(0, str(REPO / 'bench'))
+    from _head_settings import apply_config_settings, apply_head_settings
+
+    from hotfloc_core.config import HotflocConfig
+    from hotfloc_core.model.registration import RegistrationHead
+
+    cfg = HotflocConfig()
+    apply_config_settings(cfg, ['refine.hypotheses=0', 'node.pipelined=true',
+                                'accept.min_inlier_ratio=0.5'])
+    assert cfg.refine.hypotheses == 0 and cfg.node.pipelined is True
+    assert cfg.accept.min_inlier_ratio == 0.5
+    head = RegistrationHead([8, 8, 8])
+    apply_head_settings(head, ['ground_levelling=false', 'sinkhorn_iterations=7'])
+    assert head.ground_levelling is False and head.optimal_transport.iterations == 7
+    with pytest.raises(SystemExit, match='nosuch'):
+        apply_config_settings(cfg, ['nosuch.key=1'])
+    with pytest.raises(SystemExit, match='true or false'):
+        apply_head_settings(head, ['ground_levelling=maybe'])
+    with pytest.raises(SystemExit, match='bogus'):
+        apply_head_settings(head, ['bogus=1'])
