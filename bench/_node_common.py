@@ -222,8 +222,8 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
     if args.max_points:
         params['preprocess.max_points'] = args.max_points
     for item in args.param:
-        name, _, value = item.partition('=')
-        params[name] = yaml.safe_load(value)
+        key, _, value = item.partition('=')
+        params[key] = yaml.safe_load(value)
     params_file = tmp / 'params.yaml'
     params_file.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
     domain = random.SystemRandom().randrange(102, 200)

@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hotfloc_core.geometry import axis_angle_to_matrix
+
 # Columns (lowest octant per square xy cell) a plane needs to be trusted.
 MIN_CELLS = 20
 # Robust spread (1.4826 x median absolute residual) of the columns about the plane, at most:
@@ -71,10 +73,8 @@ def ground_normal(xyz: torch.Tensor | np.ndarray, cell_m: float = 2.0, radius_m:
 def levelling_rotation(normal: np.ndarray) -> np.ndarray:
     """(3, 3) float64 rotation A with A @ normal = +z, the smallest such (no turn about z)."""
     n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
-    z = np.array([0.0, 0.0, 1.0])
-    v = np.cross(n, z)
-    s, c = float(np.linalg.norm(v)), float(n @ z)
-    if s < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + K + K @ K * ((1.0 - c) / s ** 2)
+    v = np.cross(n, [0.0, 0.0, 1.0])                     # axis * sin(angle)
+    s, c = float(np.linalg.norm(v)), float(n[2])
+    if s < 1e-12:                                        # already up, or upside down
+        return np.eye(3) if c > 0 else axis_angle_to_matrix(np.array([np.pi, 0.0, 0.0]))
+    return axis_angle_to_matrix(v / s * np.arctan2(s, c))

@@ -7,6 +7,7 @@ float64 on the device of the inputs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -107,13 +108,21 @@ def weighted_yaw_kabsch_dense(src: torch.Tensor, dst: torch.Tensor, w: torch.Ten
 def _dense_yaw(src, dst, w, cs, cd) -> torch.Tensor:
     """``weighted_yaw_kabsch_dense`` from the output of ``_dense_centroids``."""
     H = (src - cs[:, None])[..., :2].transpose(1, 2) @ w @ (dst - cd[:, None])[..., :2]
+    return _yaw_from_moments(cs, cd, H)
+
+
+def _yaw_from_moments(src_centroid: torch.Tensor, dst_centroid: torch.Tensor,
+                      cross_cov_xy: torch.Tensor) -> torch.Tensor:
+    """(B, 3) centroids and (B, 2, 2) xy H = sum w (s - cs)(d - cd)^T -> (B, 4, 4) float64
+    T_dst_src rotating about z only (the closed-form 2-D Procrustes yaw)."""
+    H = cross_cov_xy
     yaw = torch.atan2(H[:, 0, 1] - H[:, 1, 0], H[:, 0, 0] + H[:, 1, 1])
     c, s_ = torch.cos(yaw), torch.sin(yaw)
-    T = torch.zeros(src.shape[0], 4, 4, dtype=torch.float64, device=src.device)
+    T = torch.zeros(H.shape[0], 4, 4, dtype=torch.float64, device=H.device)
     T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s_, s_, c
     T[:, 2, 2] = 1.0
     T[:, 3, 3] = 1.0
-    T[:, :3, 3] = cd - (T[:, :3, :3] @ cs[..., None])[..., 0]
+    T[:, :3, 3] = dst_centroid - (T[:, :3, :3] @ src_centroid[..., None])[..., 0]
     return T
 
 
@@ -127,12 +136,7 @@ def weighted_yaw_kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -
     w = w / w.sum().clamp(min=1e-300)
     cs, cd = (w[:, None] * src).sum(0), (w[:, None] * dst).sum(0)
     H = ((src - cs)[:, :2] * w[:, None]).T @ (dst - cd)[:, :2]
-    yaw = torch.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-    T = torch.eye(4, dtype=torch.float64, device=src.device)
-    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = torch.cos(yaw), -torch.sin(yaw), torch.sin(yaw), \
-        torch.cos(yaw)
-    T[:3, 3] = cd - T[:3, :3] @ cs
-    return T
+    return _yaw_from_moments(cs[None], cd[None], H[None])[0]
 
 
 def levelled_yaw_kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor,
@@ -158,7 +162,7 @@ def tilt_disagreement_deg(T: torch.Tensor, levelling: tuple[torch.Tensor, torch.
     a_src, a_dst = levelling
     n_src, n_dst = a_src[2], a_dst[2]       # A^T z: row 2 of A is the normal it levels
     cos = float((T[:3, :3].to(torch.float64) @ n_src) @ n_dst)
-    return float(torch.rad2deg(torch.arccos(torch.tensor(min(1.0, max(-1.0, cos))))))
+    return math.degrees(math.acos(min(1.0, max(-1.0, cos))))
 
 
 def transform_points(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
@@ -323,19 +327,20 @@ def local_to_global(src_patches: torch.Tensor, dst_patches: torch.Tensor,
         T = weighted_kabsch(src, dst, weights)
         runners_up = torch.zeros(0, 4, 4, dtype=torch.float64, device=dev)
 
-    for _ in range(refinement_steps):
-        inl = residuals_from_terms(T, terms) < tau2
-        if int(inl.sum()) < 3:
-            break
-        T = weighted_kabsch(src, dst, weights * inl)
-    low, high = LEVELLING_WINDOW_DEG
-    levelled = levelling is not None and low <= tilt_disagreement_deg(T, levelling) <= high
-    if levelled:
+    def refine(T: torch.Tensor, solve) -> torch.Tensor:
+        """``refinement_steps`` re-solves on the inliers of the current T (>= 3 needed)."""
         for _ in range(refinement_steps):
             inl = residuals_from_terms(T, terms) < tau2
             if int(inl.sum()) < 3:
                 break
-            T = levelled_yaw_kabsch(src, dst, weights * inl, levelling)
+            T = solve(src, dst, weights * inl)
+        return T
+
+    T = refine(T, weighted_kabsch)
+    low, high = LEVELLING_WINDOW_DEG
+    levelled = levelling is not None and low <= tilt_disagreement_deg(T, levelling) <= high
+    if levelled:
+        T = refine(T, lambda s, d, w: levelled_yaw_kabsch(s, d, w, levelling))
     inliers = residuals_from_terms(T, terms) < tau2
     return LGRResult(T, src, dst, weights, inliers, int(proposing.numel()), runners_up,
                      levelled)

@@ -281,21 +281,15 @@ class RegistrationHead(nn.Module):
         with eval_mode(self):
             coarse_q, coarse_p, fine_q, fine_p = self.decode(query_levels, cand_levels, ideal,
                                                              cand_prepared)
+        ctx_q = None if ideal else self._query_context(query_levels)
         if ideal:
             pq, pp = self.patches(query_levels), self.patches(cand_levels)
         else:
-            pq = self._query_context(query_levels)['patches']
-            pp = cand_prepared['patches']
+            pq, pp = ctx_q['patches'], cand_prepared['patches']
         idx_q, idx_p, _ = coarse_matches(coarse_q, coarse_p, pq.valid, pp.valid,
                                          self.num_correspondences)
         fine_xyz_q = query_levels[self.fine_level].xyz
         fine_xyz_p = cand_levels[self.fine_level].xyz
-        levelling = None
-        if self.ground_levelling:
-            a_q = self._levelling(query_levels, None if ideal else self._query_context(
-                query_levels))
-            a_p = self._levelling(cand_levels, cand_prepared)
-            levelling = None if a_q is None or a_p is None else (a_q, a_p)
         if idx_q.numel() == 0:
             empty = torch.zeros(0, pq.index.shape[1], pp.index.shape[1], device=fine_q.device)
             lgr = local_to_global(torch.zeros(0, pq.index.shape[1], 3, device=fine_q.device),
@@ -304,6 +298,11 @@ class RegistrationHead(nn.Module):
             return Matching(idx_q, idx_p, pq, pp, lgr)
         weights = self.fine_weights(fine_q, fine_p, pq.index[idx_q], pq.mask[idx_q],
                                     pp.index[idx_p], pp.mask[idx_p])
+        levelling = None
+        if self.ground_levelling:
+            a_q = self._levelling(query_levels, ctx_q)
+            a_p = self._levelling(cand_levels, cand_prepared)
+            levelling = None if a_q is None or a_p is None else (a_q, a_p)
         lgr = local_to_global(gather_padded(fine_xyz_q, pq.index[idx_q]),
                               gather_padded(fine_xyz_p, pp.index[idx_p]), weights,
                               self.acceptance_radius_m, self.correspondence_threshold,
