@@ -97,7 +97,7 @@ accept:  # Gates a registration must pass for the pose to be published.
   odometry:  # Odometry consistency gate of successive fixes (no-op without odometry).
     enabled: true
     max_translation_m: 4.0  # m, range [0.0, 1000.0]
-    max_yaw_deg: 10.0  # deg, range [0.0, 180.0]
+    max_yaw_deg: 5.0  # deg, range [0.0, 180.0]
     translation_per_m: 0.05  # m per m travelled, range [0.0, 10.0]
     yaw_per_m_deg: 0.1  # deg per m travelled, range [0.0, 180.0]
     max_gap_s: 120.0  # s, range [0.0, 86400.0]

@@ -29,7 +29,7 @@
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
     accept.odometry.enabled: true  # hold a fix that the odometry since the last published fix contradicts until the next fix confirms it
     accept.odometry.max_translation_m: 4.0  # allowed distance between a fix and the last published fix carried forward by odometry, before drift; unit m; range [0.0, 1000.0]
-    accept.odometry.max_yaw_deg: 10.0  # allowed yaw difference to that prediction, before drift; unit deg; range [0.0, 180.0]
+    accept.odometry.max_yaw_deg: 5.0  # allowed yaw difference to that prediction, before drift; unit deg; range [0.0, 180.0]
     accept.odometry.translation_per_m: 0.05  # odometry drift: tolerance added per metre of odometry path since the reference fix; unit m per m travelled; range [0.0, 10.0]
     accept.odometry.yaw_per_m_deg: 0.1  # odometry yaw drift: tolerance added per metre travelled; unit deg per m travelled; range [0.0, 180.0]
     accept.odometry.max_gap_s: 120.0  # a reference (or held) fix older than this is not trusted: the next fix is published unchecked and becomes the reference; unit s; range [0.0, 86400.0]

@@ -208,7 +208,7 @@ class OdometryGateConfig:
     max_translation_m: float = spec(4.0, lo=0.0, hi=1000.0, unit='m',
                                     doc='allowed distance between a fix and the last published '
                                         'fix carried forward by odometry, before drift')
-    max_yaw_deg: float = spec(10.0, lo=0.0, hi=180.0, unit='deg',
+    max_yaw_deg: float = spec(5.0, lo=0.0, hi=180.0, unit='deg',
                               doc='allowed yaw difference to that prediction, before drift')
     translation_per_m: float = spec(0.05, lo=0.0, hi=10.0, unit='m per m travelled',
                                     doc='odometry drift: tolerance added per metre of odometry '

@@ -167,8 +167,8 @@ def test_tolerance_grows_with_the_distance_travelled():
     assert d_short.status == 'held' and d_long.status == 'consistent'
     assert d_long.tolerance_m > d_short.tolerance_m
     # yaw likewise: 12 deg off is held after 10 m (10.2 deg), fine after 200 m (14 deg)
-    y_short, y_long = _gate(stamps, odom, yaw_per_m_deg=0.02), \
-        _gate(stamps, odom, yaw_per_m_deg=0.02)
+    ycfg = dict(max_yaw_deg=10.0, yaw_per_m_deg=0.02)
+    y_short, y_long = _gate(stamps, odom, **ycfg), _gate(stamps, odom, **ycfg)
     y_short.check(int(stamps[0]), gt[0])
     y_long.check(int(stamps[0]), gt[0])
     assert y_short.check(int(stamps[50]), _offset(gt[50], 0.0, 12.0)).status == 'held'
