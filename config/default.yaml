@@ -109,6 +109,10 @@ refine:  # ICP refinement of the best registrations on the fine-level octant cen
   hypotheses: 2  # hypotheses, range [0, 8]
   screen_points: 512  # points, range [0, 1000000]
   fine_points: 1024  # points, range [0, 1000000]
+  search_yaw_deg: 24.0  # deg, range [0.0, 180.0]
+  search_yaw_step_deg: 3.0  # deg, range [0.1, 90.0]
+  search_xy_m: 4.0  # m, range [0.0, 50.0]
+  search_xy_step_m: 1.0  # m, range [0.05, 10.0]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)
   device: cpu
   num_threads: 1  # threads, range [1, 256]

@@ -40,6 +40,10 @@
     refine.hypotheses: 2  # runner-up LGR hypotheses also refined per registration (the most recounted inliers wins); 0 = only the head's pose (validation: 2 and 5 localise the same queries, 2 for 15 % less time; 0 loses one); unit hypotheses; range [0, 8]
     refine.screen_points: 512  # query points of the first ICP stage, which only picks the start among the hypotheses; 0 = all; unit points; range [0, 1000000]
     refine.fine_points: 1024  # query points of the finer ICP stages (evenly spread); 0 = all (validation split: same successes at 1024, 19 % less CPU); unit points; range [0, 1000000]
+    refine.search_yaw_deg: 24.0  # fine-fitness pose search before ICP (lattice aliases in plantations): yaw offsets up to this about the query origin; 0 with search_xy_m 0 = off; unit deg; range [0.0, 180.0]
+    refine.search_yaw_step_deg: 3.0  # its yaw step; unit deg; range [0.1, 90.0]
+    refine.search_xy_m: 4.0  # its horizontal offsets up to this in x and y; unit m; range [0.0, 50.0]
+    refine.search_xy_step_m: 1.0  # its offset step; unit m; range [0.05, 10.0]
     runtime.device: cpu  # runtime.device; read-only at run time
     runtime.num_threads: 1  # torch CPU threads; 1 is the robust choice (docs/performance.md: 2 threads only pay on an otherwise idle machine with OMP_WAIT_POLICY unset); unit threads; range [1, 256]; read-only at run time
     runtime.candidate_cache: 32  # LRU of map entries (features + registration preparation) reused by consecutive queries; 0 = off; ~6 MB per entry; unit map entries; range [0, 100000]; read-only at run time

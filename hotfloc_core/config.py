@@ -289,6 +289,14 @@ class RefineConfig:
     fine_points: int = spec(1024, lo=0, hi=1_000_000, unit='points',
                             doc='query points of the finer ICP stages (evenly spread); 0 = all '
                                 '(validation split: same successes at 1024, 19 % less CPU)')
+    search_yaw_deg: float = spec(24.0, lo=0.0, hi=180.0, unit='deg',
+                                 doc='fine-fitness pose search before ICP (lattice aliases in '
+                                     'plantations): yaw offsets up to this about the query '
+                                     'origin; 0 with search_xy_m 0 = off')
+    search_yaw_step_deg: float = spec(3.0, lo=0.1, hi=90.0, unit='deg', doc='its yaw step')
+    search_xy_m: float = spec(4.0, lo=0.0, hi=50.0, unit='m',
+                              doc='its horizontal offsets up to this in x and y')
+    search_xy_step_m: float = spec(1.0, lo=0.05, hi=10.0, unit='m', doc='its offset step')
 
     def validate(self, path: str) -> None:
         if not self.radii_m:

@@ -24,6 +24,7 @@ from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import rre_deg, rte_m
+from hotfloc_core.model.fitness_search import FitnessSearch
 from hotfloc_core.model.icp import refine_registration
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
@@ -93,12 +94,26 @@ class RefineSettings:
     hypotheses: int = _REFINE_DEFAULTS.hypotheses
     screen_points: int = _REFINE_DEFAULTS.screen_points
     fine_points: int = _REFINE_DEFAULTS.fine_points
+    search_yaw_deg: float = _REFINE_DEFAULTS.search_yaw_deg
+    search_yaw_step_deg: float = _REFINE_DEFAULTS.search_yaw_step_deg
+    search_xy_m: float = _REFINE_DEFAULTS.search_xy_m
+    search_xy_step_m: float = _REFINE_DEFAULTS.search_xy_step_m
 
     @classmethod
     def from_config(cls, cfg) -> RefineSettings:
         return cls(int(cfg.candidates), tuple(float(r) for r in cfg.radii_m),
                    int(cfg.iterations), float(cfg.tolerance_m), int(cfg.hypotheses),
-                   int(cfg.screen_points), int(cfg.fine_points))
+                   int(cfg.screen_points), int(cfg.fine_points), float(cfg.search_yaw_deg),
+                   float(cfg.search_yaw_step_deg), float(cfg.search_xy_m),
+                   float(cfg.search_xy_step_m))
+
+    @property
+    def search(self) -> FitnessSearch | None:
+        """The fine-fitness pose search, or None when both ranges are 0."""
+        if self.search_yaw_deg <= 0 and self.search_xy_m <= 0:
+            return None
+        return FitnessSearch(self.search_yaw_deg, self.search_yaw_step_deg, self.search_xy_m,
+                             self.search_xy_step_m, self.screen_points or 512)
 
 
 # One source of defaults: a hand-built Localiser behaves like the node with the default config.
@@ -486,7 +501,7 @@ class Localiser:
             reg, q_levels[lv].xyz.detach().cpu().numpy(), levels[lv].xyz.detach().cpu().numpy(),
             head.acceptance_radius_m, self.refine.radii_m, self.refine.iterations,
             self.refine.tolerance_m, self.refine.hypotheses, self.refine.screen_points,
-            self.refine.fine_points)
+            self.refine.fine_points, self.refine.search)
 
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""

@@ -20,6 +20,12 @@ from scipy.spatial import cKDTree
 
 from hotfloc_core.errors import InputError
 from hotfloc_core.model.covariance import registration_covariance
+from hotfloc_core.model.fitness_search import (
+    SWITCH_RATIO,
+    FitnessSearch,
+    search_grid,
+    search_pose,
+)
 from hotfloc_core.types import RegistrationResult
 
 # Covariance of a registration without usable inliers (as the head's, metres^2 / rad^2).
@@ -114,7 +120,8 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
                         acceptance_radius_m: float, radii_m: tuple[float, ...] = (3.0, 2.0, 1.0),
                         iterations: int = 10, tol_m: float = 0.02,
                         hypotheses: int = 0, screen_points: int = 0,
-                        fine_points: int = 0) -> RegistrationResult:
+                        fine_points: int = 0,
+                        search: FitnessSearch | None = None) -> RegistrationResult:
     """ICP-refined copy of a head registration, inliers and covariance recounted under it.
 
     query_xyz / cand_xyz: (N, 3) / (M, 3) fine-level octant centroids (body frames, metres).
@@ -125,7 +132,12 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
     first) runs the finer stages; the result is re-scored the same way. ``screen_points`` > 0:
     that first stage (which only picks the start) runs on at most that many query points,
     evenly spaced in their stored (Morton, i.e. spatially spread) order; ``fine_points`` > 0:
-    the finer stages likewise run on at most that many query points. Covariance
+    the finer stages likewise run on at most that many query points. ``search``: the head's
+    pose is first replaced by the best pose of a fine-fitness grid around it
+    (``fitness_search.search_pose``), and the start that runs the finer stages is the one whose
+    screened pose puts most query points on occupied candidate cells, a runner-up only with
+    ``fitness_search.SWITCH_RATIO`` times the current best's share (instead of most recounted
+    inliers: an alias has as many inliers as the true pose). Covariance
     from the winner's inliers (``registration_covariance``); fitness as the head defines it. A
     failed registration (< 3 inliers) or one without a correspondence set is returned unchanged.
     """
@@ -133,18 +145,27 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
         return reg
     tree = cKDTree(np.asarray(cand_xyz, dtype=np.float64))
     src, dst = reg.corr_query, reg.corr_cand
+    grid = search_grid(cand_xyz, search) if search is not None else None
     starts = [reg.T_cand_query]
+    if grid is not None:
+        starts = [search_pose(reg.T_cand_query, query_xyz, grid, search)[0]]
     if hypotheses > 0 and reg.alternatives is not None:
         starts += list(reg.alternatives[:hypotheses])
-    # Every start runs the first (widest) ICP stage; only the one with most recounted inliers
-    # runs the finer stages (with one start this is the plain ICP schedule).
-    best_T, best_n = None, -1
+    # Every start runs the first (widest) ICP stage; only the best one (most recounted inliers,
+    # or the fine fitness with ``search``) runs the finer stages (with one start this is the
+    # plain ICP schedule).
+    best_T, best_n = None, -1.0
     screen_xyz, fine_xyz = _spread(query_xyz, screen_points), _spread(query_xyz, fine_points)
     for start in starts:
         T_try = icp_point_to_point(screen_xyz, cand_xyz, start, tuple(radii_m[:1]), iterations,
                                    dst_tree=tree, tol_m=tol_m).T_dst_src
-        n_try = int(_inlier_mask(T_try, src, dst, acceptance_radius_m).sum())
-        if n_try > best_n:
+        if grid is None:
+            n_try = int(_inlier_mask(T_try, src, dst, acceptance_radius_m).sum())
+            better = n_try > best_n
+        else:     # a runner-up replaces the first start only on clear fitness evidence
+            n_try = float(grid.share(screen_xyz @ T_try[:3, :3].T + T_try[:3, 3]))
+            better = best_T is None or n_try >= SWITCH_RATIO * best_n
+        if better:
             best_T, best_n = T_try, n_try
     T = icp_point_to_point(fine_xyz, cand_xyz, best_T, tuple(radii_m[1:]), iterations,
                            dst_tree=tree, tol_m=tol_m).T_dst_src
