@@ -245,6 +245,7 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
     first is the peer's best (the row 'FPFH+RANSAC' the speed ratios use)."""
     from hotfloc_core.eval.peers.fpfh_ransac import fpfh_ransac
     from hotfloc_core.eval.peers.kiss_matcher import kiss_matcher
+    from hotfloc_core.localiser import RefineSettings
     from hotfloc_core.model.icp import refine_registration
 
     refine_cfg = refine or HotflocConfig().refine
@@ -292,7 +293,8 @@ def run_pairs(pairs: list[Pair], net, learned: bool, patch_modes: list[str], ora
                                     head.acceptance_radius_m, tuple(refine_cfg.radii_m),
                                     refine_cfg.iterations, refine_cfg.tolerance_m,
                                     refine_cfg.hypotheses, refine_cfg.screen_points,
-                                    refine_cfg.fine_points)
+                                    refine_cfg.fine_points,
+                                    RefineSettings.from_config(refine_cfg).search)
             icp_ms = _elapsed(t)
             row = results.setdefault(f'head learned ({default_mode}) + ICP refine', Outcome())
             row.add_elapsed(r.T_cand_query, p.T_cand_query,

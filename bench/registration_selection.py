@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     from hotfloc_core.config import HotflocConfig
     from hotfloc_core.errors import HotflocError
     from hotfloc_core.geometry import rre_deg, rte_m
+    from hotfloc_core.localiser import RefineSettings
     from hotfloc_core.model.icp import refine_registration
     from hotfloc_core.model.network import load_network
     from hotfloc_core.preprocess import Preprocessor
@@ -94,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                                       head.acceptance_radius_m, tuple(cfg.refine.radii_m),
                                       cfg.refine.iterations, cfg.refine.tolerance_m,
                                       cfg.refine.hypotheses, cfg.refine.screen_points,
-                                      cfg.refine.fine_points)
+                                      cfg.refine.fine_points,
+                                      RefineSettings.from_config(cfg.refine).search)
             row.update(inliers=int(res.inlier_count), ratio=float(res.inlier_ratio),
                        success=success(res.T_cand_query, T_gt),
                        inliers_refined=int(ref.inlier_count),

@@ -192,6 +192,7 @@ def main() -> None:
                 fine = getattr(r, 'fine_points', None) if args.fine_points is None \
                     else args.fine_points
                 extra_icp = {} if fine is None else {'fine_points': fine}
+                extra_icp['search'] = getattr(r, 'search', None)
                 ms, refined = cpu_ms(
                     args.repeats, refine_registration, reg, qx, cx, head.acceptance_radius_m,
                     r.radii_m, r.iterations, r.tolerance_m, r.hypotheses, r.screen_points,
