@@ -86,7 +86,8 @@ class OccupancyGrid:
         return self.flat[base[None, :] + flat_shift[:, None]].mean(1)
 
 
-def _spread(xyz: np.ndarray, n: int) -> np.ndarray:
+def spread(xyz: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` of the (N, 3) points, evenly spaced in stored order (all when n <= 0)."""
     if 0 < n < len(xyz):
         return xyz[np.linspace(0, len(xyz) - 1, n).astype(int)]
     return xyz
@@ -99,10 +100,15 @@ def _shift_cells(search: FitnessSearch, cell_m: float) -> tuple[int, int]:
     return step, count
 
 
+def _pad_xy(search: FitnessSearch, cell_m: float) -> int:
+    """Padding cells an OccupancyGrid needs for ``search``'s offsets (``shifted_shares``)."""
+    step, count = _shift_cells(search, cell_m)
+    return 2 * step * count + 2
+
+
 def search_grid(cand_xyz: np.ndarray, search: FitnessSearch) -> OccupancyGrid:
     """The candidate's OccupancyGrid, padded for ``search``'s offsets."""
-    step, count = _shift_cells(search, CELL_M)
-    return OccupancyGrid(cand_xyz, CELL_M, pad_xy=2 * step * count + 2)
+    return OccupancyGrid(cand_xyz, CELL_M, pad_xy=_pad_xy(search, CELL_M))
 
 
 def search_pose(T: np.ndarray, query_xyz: np.ndarray, grid: OccupancyGrid,
@@ -116,12 +122,12 @@ def search_pose(T: np.ndarray, query_xyz: np.ndarray, grid: OccupancyGrid,
     Returns (pose (4, 4) float64, its share in [0, 1]).
     """
     T = np.asarray(T, dtype=np.float64)
-    pts = _spread(np.asarray(query_xyz, dtype=np.float64), search.points)
+    pts = spread(np.asarray(query_xyz, dtype=np.float64), search.points)
     n_yaw = int(round(search.yaw_deg / search.yaw_step_deg)) if search.yaw_step_deg > 0 else 0
     yaws = [0.0] + [s * k * search.yaw_step_deg for k in range(1, n_yaw + 1) for s in (1, -1)]
-    step, count = _shift_cells(search, grid.cell_m)
-    if 2 * step * count + 2 > int(grid.pad[0]):
+    if _pad_xy(search, grid.cell_m) > int(grid.pad[0]):
         raise ValueError('search_pose: the grid is not padded for these offsets (search_grid)')
+    step, count = _shift_cells(search, grid.cell_m)
     cells = np.arange(-count, count + 1) * step
     gx, gy = np.meshgrid(cells, cells, indexing='ij')
     shifts = np.stack([gx.ravel(), gy.ravel()], 1)                            # (M, 2) cells

@@ -25,6 +25,7 @@ from hotfloc_core.model.fitness_search import (
     FitnessSearch,
     search_grid,
     search_pose,
+    spread,
 )
 from hotfloc_core.types import RegistrationResult
 
@@ -109,13 +110,6 @@ def _inlier_mask(T: np.ndarray, src: np.ndarray, dst: np.ndarray, radius_m: floa
     return ((_apply(T, src) - dst) ** 2).sum(1) < radius_m ** 2
 
 
-def _spread(xyz: np.ndarray, n: int) -> np.ndarray:
-    """At most ``n`` of the (N, 3) points, evenly spaced in stored order (all when n <= 0)."""
-    if 0 < n < len(xyz):
-        return xyz[np.linspace(0, len(xyz) - 1, n).astype(int)]
-    return xyz
-
-
 def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz: np.ndarray,
                         acceptance_radius_m: float, radii_m: tuple[float, ...] = (3.0, 2.0, 1.0),
                         iterations: int = 10, tol_m: float = 0.02,
@@ -155,7 +149,7 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
     # or the fine fitness with ``search``) runs the finer stages (with one start this is the
     # plain ICP schedule).
     best_T, best_n = None, -1.0
-    screen_xyz, fine_xyz = _spread(query_xyz, screen_points), _spread(query_xyz, fine_points)
+    screen_xyz, fine_xyz = spread(query_xyz, screen_points), spread(query_xyz, fine_points)
     for start in starts:
         T_try = icp_point_to_point(screen_xyz, cand_xyz, start, tuple(radii_m[:1]), iterations,
                                    dst_tree=tree, tol_m=tol_m).T_dst_src
