@@ -198,6 +198,7 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
   polar:  # Polar descriptor stage (train/polar_trainer.py), first when steps > 0: model.polar only.
     steps: 0  # steps, range [0, 10000000]
     init_from: ''
+    init_polar: false
     worlds_per_batch: 8  # worlds, range [1, 1024]
     anchors_per_world: 16  # anchors, range [1, 1024]
     lr: 0.002  # range [1e-07, 1.0]
@@ -214,6 +215,11 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
     train_val_worlds: 4  # worlds, range [0, 10000]
     fusion_data: []
     fusion_top_k: 20  # candidates, range [2, 1000]
+    cross_source_prob: 0.0  # range [0.0, 1.0]
+    cross_positive_radius_m: 30.0  # m, range [0.1, 500.0]
+    cross_negative_radius_m: 50.0  # m, range [0.1, 5000.0]
+    cross_weight: 1.0  # range [0.0, 100.0]
+    cross_val_data: []
   generate:  # Simulator worlds `hotfloc train` writes first where missing (train/worlds.py).
     train_seeds: ''
     fusion_seeds: ''

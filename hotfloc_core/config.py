@@ -408,6 +408,9 @@ class TrainPolarConfig:
     steps: int = spec(0, lo=0, hi=10_000_000, unit='steps', doc='0 = no polar stage')
     init_from: str = spec('', doc='weights file giving every other part of the network '
                                   '(backbone, heads); empty = their fresh initialisation')
+    init_polar: bool = spec(False, doc="start the polar branch from init_from's (a "
+                                       'fine-tune; needs the same model.polar) instead of '
+                                       'a fresh one')
     worlds_per_batch: int = spec(8, lo=1, hi=1024, unit='worlds')
     anchors_per_world: int = spec(16, lo=1, hi=1024, unit='anchors',
                                   doc='each anchor comes with one positive: batch = 2 x worlds '
@@ -428,6 +431,19 @@ class TrainPolarConfig:
     fusion_data: list[str] = spec([], doc="worlds (not in data) on which MSGV's polar fusion "
                                           'is fitted after the last step; empty = not fitted')
     fusion_top_k: int = spec(20, lo=2, hi=1000, unit='candidates')
+    cross_source_prob: float = spec(0.0, lo=0.0, hi=1.0,
+                                    doc='share of anchors whose positive is an aerial (ALS) '
+                                        "tile of their world; > 0 loads every training "
+                                        "world's aerial/ tiles (cross-source training)")
+    cross_positive_radius_m: float = spec(30.0, lo=0.1, hi=500.0, unit='m',
+                                          doc='ground-aerial pairs this close are positives')
+    cross_negative_radius_m: float = spec(50.0, lo=0.1, hi=5000.0, unit='m',
+                                          doc='ground-aerial pairs farther are negatives')
+    cross_weight: float = spec(1.0, lo=0.0, hi=100.0,
+                               doc='weight of the ground-aerial loss beside the ground one')
+    cross_val_data: list[str] = spec([], doc='worlds with aerial tiles scored at validation: '
+                                             'ground queries against their pooled tiles, hit '
+                                             '= within cross_positive_radius_m')
 
 
 @dataclass

@@ -56,44 +56,80 @@ def cached_session_bev(session: Path, preprocessor, polar_cfg, cache_dir: str | 
     return out
 
 
+def aerial_sessions(sessions: list[tuple[str, Path]]) -> list[tuple[str, Path]]:
+    """(world key, aerial dir) of every world among ``sessions`` that has ALS tiles
+    (``<world>/aerial/poses.csv``, as the simulator writes them)."""
+    worlds = dict.fromkeys(w for w, _ in sessions)
+    return [(w, Path(w) / 'aerial') for w in worlds
+            if (Path(w) / 'aerial' / 'poses.csv').is_file()]
+
+
 @dataclass
 class BevSet(WorldPoses):
     """BEV images of some worlds: bev (E, C, R, S) float16 torch; poses (E, 4, 4) float64
-    T_map_body; world, session (E,) int64 (global ids)."""
+    T_map_body; world, session (E,) int64 (global ids); aerial (E,) bool: the entry is an
+    aerial (ALS) tile, not a ground submap (None = all ground)."""
 
     bev: torch.Tensor
     poses: np.ndarray
     world: np.ndarray
     session: np.ndarray
+    aerial: np.ndarray | None = None
+
+    @property
+    def is_aerial(self) -> np.ndarray:
+        return np.zeros(len(self), bool) if self.aerial is None else self.aerial
 
     @classmethod
     def load(cls, paths: list[str], preprocessor, polar_cfg, cache_dir: str | Path,
-             progress: bool = True) -> BevSet:
+             progress: bool = True, aerial: bool = False) -> BevSet:
+        """``aerial``: also load the ALS tiles of every world that has them (an extra session
+        per world, ``is_aerial`` True); without any, an InputError."""
         sessions = [s for p in paths for s in find_sessions(p)]
         if not sessions:
             raise InputError(f'no folder-dataset sessions in {paths}')
-        bevs, poses, world, session = [], [], [], []
+        tiles = aerial_sessions(sessions) if aerial else []
+        if aerial and not tiles:
+            raise InputError(f'no aerial tiles (<world>/aerial/poses.csv) in {paths}')
+        bevs, poses, world, session, is_aerial = [], [], [], [], []
         world_ids: dict[str, int] = {}
-        for k, (wkey, sdir) in enumerate(tqdm(sessions, desc='BEV cache', unit='session',
-                                              disable=not progress)):
+        jobs = [(w, s, False) for w, s in sessions] + [(w, s, True) for w, s in tiles]
+        for k, (wkey, sdir, air) in enumerate(tqdm(jobs, desc='BEV cache', unit='session',
+                                                   disable=not progress)):
             data = cached_session_bev(sdir, preprocessor, polar_cfg, cache_dir)
             n = len(data['poses'])
             bevs.append(torch.from_numpy(data['bev']))
             poses.append(data['poses'])
             world += [world_ids.setdefault(wkey, len(world_ids))] * n
             session += [k] * n
+            is_aerial += [air] * n
         return cls(torch.cat(bevs), np.concatenate(poses), np.asarray(world, np.int64),
-                   np.asarray(session, np.int64))
+                   np.asarray(session, np.int64), np.asarray(is_aerial, bool))
 
 
 def cross_session_split(data: BevSet, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
     """(database, queries) entry indices: database = each world's first session; queries =
     every later-session entry with a database entry within ``radius_m`` (the trainer's and
     bench/train_validate.py's validation protocol, all queries)."""
-    first = {int(w): int(data.session[data.world == w].min()) for w in np.unique(data.world)}
-    is_db = np.array([data.session[i] == first[int(data.world[i])] for i in range(len(data))])
-    db, cand = np.flatnonzero(is_db), np.flatnonzero(~is_db)
+    ground = ~data.is_aerial
+    first = {int(w): int(data.session[(data.world == w) & ground].min())
+             for w in np.unique(data.world[ground])}
+    is_db = np.array([bool(ground[i]) and data.session[i] == first[int(data.world[i])]
+                      for i in range(len(data))], bool)
+    db, cand = np.flatnonzero(is_db), np.flatnonzero(~is_db & ground)
     if len(cand) == 0 or len(db) == 0:
         raise InputError('validation needs worlds with at least two sessions')
+    near = data.distance(cand[:, None], db[None, :]).min(1) <= radius_m
+    return db, cand[near]
+
+
+def cross_source_split(data: BevSet, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(database, queries): database = every aerial tile (all worlds pooled); queries = every
+    ground entry with a tile of its world within ``radius_m`` (the cross-source benchmarks'
+    protocol: ground submaps localised in an ALS map)."""
+    air = data.is_aerial
+    db, cand = np.flatnonzero(air), np.flatnonzero(~air)
+    if len(db) == 0 or len(cand) == 0:
+        raise InputError('cross-source validation needs worlds with aerial tiles')
     near = data.distance(cand[:, None], db[None, :]).min(1) <= radius_m
     return db, cand[near]

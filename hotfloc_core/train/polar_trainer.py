@@ -36,7 +36,7 @@ from hotfloc_core.train.checkpoint import (
     save_checkpoint,
 )
 from hotfloc_core.train.curves import CsvLog, plot_curves
-from hotfloc_core.train.polar_data import BevSet, cross_session_split
+from hotfloc_core.train.polar_data import BevSet, cross_session_split, cross_source_split
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +71,7 @@ class PolarTrainer:
     """Owns ``net`` (a HOTFLoc with a polar branch), its BEV data, Adam over ``net.polar``."""
 
     def __init__(self, cfg, out_dir: str | Path, net, train: BevSet, val: BevSet | None,
-                 fusion_data=None) -> None:
+                 fusion_data=None, cross_val: BevSet | None = None) -> None:
         if getattr(net, 'polar', None) is None:
             raise ConfigError('train.polar.steps > 0 needs model.polar.enabled: true')
         self.cfg, self.pc, self.tc = cfg, cfg.train.polar, cfg.train
@@ -87,7 +87,18 @@ class PolarTrainer:
         self.step = 0
         self.elapsed_s = 0.0
         self.best = -1.0
-        self.pos_lists = train.neighbours(self.pc.positive_radius_m)
+        air = train.is_aerial
+        # anchors and their ground positives are ground submaps; aerial tiles only enter as
+        # cross-source positives (``train.polar.cross_source_prob``)
+        self.pos_lists = [p[~air[p]] if not air[a] else p[:0] for a, p in
+                          enumerate(train.neighbours(self.pc.positive_radius_m))]
+        self.air_lists = None
+        if self.pc.cross_source_prob > 0:
+            if not air.any():
+                raise ConfigError('train.polar.cross_source_prob > 0 but the training worlds '
+                                  'have no aerial tiles (<world>/aerial/)')
+            self.air_lists = [p[air[p]] if not air[a] else p[:0] for a, p in
+                              enumerate(train.neighbours(self.pc.cross_positive_radius_m))]
         self.worlds = [np.flatnonzero((train.world == w) & (np.array(
             [len(p) > 0 for p in self.pos_lists]))) for w in np.unique(train.world)]
         self.worlds = [w for w in self.worlds if len(w)]
@@ -108,6 +119,9 @@ class PolarTrainer:
                 self.splits['train'] = (sub, *cross_session_split(sub, self.tc.val_radius_m))
             except Exception as exc:  # single-session worlds: no memorisation check
                 log.info('no training-world recall: %s', exc)
+        if cross_val is not None:
+            self.splits['cross'] = (cross_val, *cross_source_split(
+                cross_val, self.pc.cross_positive_radius_m))
 
     @property
     def checkpoint_path(self) -> Path:
@@ -122,6 +136,10 @@ class PolarTrainer:
             pool = self.worlds[w]
             for a in self.rng.choice(pool, self.pc.anchors_per_world,
                                      replace=len(pool) < self.pc.anchors_per_world):
+                if self.air_lists is not None and len(self.air_lists[a]) and \
+                        self.rng.random() < self.pc.cross_source_prob:
+                    idx += [int(a), int(self.rng.choice(self.air_lists[a]))]
+                    continue
                 cands = self.pos_lists[a]
                 other = cands[self.train.session[cands] != self.train.session[a]]
                 idx += [int(a), int(self.rng.choice(other if len(other) else cands))]
@@ -152,20 +170,39 @@ class PolarTrainer:
             g['lr'] = lr
         idx, shifts = self.sample()
         bev = self.augment(self.train.bev[idx].float(), shifts).to(self.device)
-        dist = self.train.distance(idx[:, None], idx[None, :])
-        eye = np.eye(len(idx), dtype=bool)
-        pos = torch.from_numpy((dist <= self.pc.positive_radius_m) & ~eye).to(self.device)
-        neg = torch.from_numpy(dist > self.pc.negative_radius_m).to(self.device)
+        pos, neg, pos_x, neg_x = self.pair_masks(idx)
         self.polar.train()
         desc = self.polar.forward_bev(bev)
         loss = contrastive_loss(desc, pos, neg, self.pc.temperature)
+        extra = {}
+        if self.air_lists is not None:
+            # each ground-aerial positive is scored against the anchor's aerial negatives only
+            # (a cross-source map holds tiles alone), and vice versa
+            loss_x = contrastive_loss(desc, pos_x, neg_x, self.pc.temperature)
+            extra = {'loss_ground': float(loss.detach()), 'loss_cross': float(loss_x.detach())}
+            loss = loss + self.pc.cross_weight * loss_x
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.step += 1
         dt = time.perf_counter() - t0
         return {'global_step': self.step, 'loss': float(loss.detach()), 'lr': lr, 'step_s': dt,
-                'samples_per_s': len(idx) / dt}
+                'samples_per_s': len(idx) / dt, **extra}
+
+    def pair_masks(self, idx: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """(B, B) bool masks of a batch: ground-ground positives / negatives (positive_radius_m
+        / negative_radius_m; other worlds are negatives) and ground-aerial positives /
+        negatives (cross_*_radius_m). Aerial-aerial pairs are in none."""
+        dist = self.train.distance(idx[:, None], idx[None, :])
+        air = self.train.is_aerial[idx]
+        ground = ~air[:, None] & ~air[None, :]
+        cross = air[:, None] != air[None, :]
+        eye = np.eye(len(idx), dtype=bool)
+        masks = ((dist <= self.pc.positive_radius_m) & ~eye & ground,
+                 (dist > self.pc.negative_radius_m) & ground,
+                 (dist <= self.pc.cross_positive_radius_m) & cross,
+                 (dist > self.pc.cross_negative_radius_m) & cross)
+        return tuple(torch.from_numpy(m).to(self.device) for m in masks)
 
     @torch.no_grad()
     def descriptors(self, data: BevSet, indices: np.ndarray, chunk: int = 256) -> torch.Tensor:
@@ -177,8 +214,10 @@ class PolarTrainer:
     def validate(self) -> dict[str, float]:
         row: dict[str, float] = {'global_step': self.step}
         for name, (data, db, q) in self.splits.items():
+            radius = self.pc.cross_positive_radius_m if name == 'cross' else \
+                self.tc.val_radius_m
             r = recall(self.descriptors(data, db), self.descriptors(data, q),
-                       data.distance(q[:, None], db[None, :]), self.tc.val_radius_m)
+                       data.distance(q[:, None], db[None, :]), radius)
             row.update({f'{name}_{k}': v for k, v in r.items()})
             row[f'{name}_queries'] = float(len(q))
         return row
@@ -277,4 +316,5 @@ class PolarTrainer:
 
 
 def _subset(data: BevSet, idx: np.ndarray) -> BevSet:
-    return BevSet(data.bev[idx], data.poses[idx], data.world[idx], data.session[idx])
+    return BevSet(data.bev[idx], data.poses[idx], data.world[idx], data.session[idx],
+                  data.is_aerial[idx])

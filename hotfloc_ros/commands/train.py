@@ -142,14 +142,18 @@ def _run_polar(cfg, out: Path, args: argparse.Namespace):
     net = polar_start_network(cfg)
     pre = Preprocessor.from_config(cfg.preprocess)
     torch.set_num_threads(cfg.train.num_threads)
-    train = BevSet.load(cfg.train.data, pre, cfg.model.polar, cfg.train.cache_dir)
+    pc = cfg.train.polar
+    train = BevSet.load(cfg.train.data, pre, cfg.model.polar, cfg.train.cache_dir,
+                        aerial=pc.cross_source_prob > 0)
     val = BevSet.load(cfg.train.val_data, pre, cfg.model.polar, cfg.train.cache_dir) \
         if cfg.train.val_data else None
+    cross_val = BevSet.load(pc.cross_val_data, pre, cfg.model.polar, cfg.train.cache_dir,
+                            aerial=True) if pc.cross_val_data else None
     fusion = None
     if cfg.train.polar.fusion_data:
         from hotfloc_core.train.datasets import SubmapSet
         fusion = SubmapSet.load(cfg.train.polar.fusion_data, pre, cfg.train.cache_dir)
-    trainer = PolarTrainer(cfg, out, net, train, val, fusion)
+    trainer = PolarTrainer(cfg, out, net, train, val, fusion, cross_val)
     if args.resume:
         trainer.resume()
     if trainer.step >= cfg.train.polar.steps:
@@ -165,7 +169,8 @@ def _run_polar(cfg, out: Path, args: argparse.Namespace):
 def polar_start_network(cfg):
     """The network the polar stage starts from: ``train.polar.init_from``'s model (config and
     tensors) with ``model.polar`` from ``cfg`` and the polar branch freshly initialised from
-    ``train.seed``, or a fresh ``cfg.model`` network when init_from is empty."""
+    ``train.seed`` (or init_from's with ``train.polar.init_polar``), or a fresh ``cfg.model``
+    network when init_from is empty."""
     import dataclasses
 
     import torch
@@ -181,6 +186,11 @@ def polar_start_network(cfg):
     model_cfg = dataclasses.replace(source.model_cfg, polar=cfg.model.polar)
     torch.manual_seed(cfg.train.seed)   # the same draw whatever the init file's own model
     net = HOTFLoc.from_config(model_cfg)
-    state = {k: v for k, v in source.state_dict().items() if not k.startswith('polar.')}
+    keep_polar = cfg.train.polar.init_polar
+    if keep_polar and source.polar is None:
+        from hotfloc_core.errors import ConfigError
+        raise ConfigError(f'train.polar.init_polar: {init} has no polar branch to start from')
+    state = {k: v for k, v in source.state_dict().items()
+             if keep_polar or not k.startswith('polar.')}
     load_matching_state(net, state, init)
     return net
