@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
             maps_t = None if enc_t[0].polar_maps is None else \
                 torch.cat([e.polar_maps for e in enc_t])
             sc_index = ScanContextIndex(np.stack([scan_context(p) for p in tiles.points]))
-            counts = {k: 0 for k in hits}
+            first = len(hits['descriptor'])
             for q in tqdm(queries, desc=Path(world).name, leave=False):
                 enc = net.encode([torch.from_numpy(ground.points[q])])
                 sim = desc_t @ enc.global_desc[0].numpy()
@@ -81,11 +81,10 @@ def main(argv: list[str] | None = None) -> int:
                 ranked['scan_context exhaustive'] = sc_index.search(
                     scan_context(ground.points[q]), 1)[0][0]
                 for name, best in ranked.items():
-                    hit = bool(dist[q, best] <= args.radius)
-                    hits[name].append(hit)
-                    counts[name] += hit
+                    hits[name].append(bool(dist[q, best] <= args.radius))
         per_world.append({'world': world, 'tiles': len(tiles), 'queries': len(queries),
-                          **{k: v / max(1, len(queries)) for k, v in counts.items()}})
+                          **{k: float(np.mean(v[first:])) if len(queries) else 0.0
+                             for k, v in hits.items()}})
     rows = {k: float(np.mean(v)) if v else 0.0 for k, v in hits.items()}
     n = len(hits['descriptor'])
     print(f"{n} ground queries against their world's ALS tiles "

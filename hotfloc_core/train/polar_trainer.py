@@ -87,18 +87,16 @@ class PolarTrainer:
         self.step = 0
         self.elapsed_s = 0.0
         self.best = -1.0
-        air = train.is_aerial
         # anchors and their ground positives are ground submaps; aerial tiles only enter as
         # cross-source positives (``train.polar.cross_source_prob``)
-        self.pos_lists = [p[~air[p]] if not air[a] else p[:0] for a, p in
-                          enumerate(train.neighbours(self.pc.positive_radius_m))]
+        self.pos_lists = _ground_anchor_neighbours(train, self.pc.positive_radius_m, False)
         self.air_lists = None
         if self.pc.cross_source_prob > 0:
-            if not air.any():
+            if not train.is_aerial.any():
                 raise ConfigError('train.polar.cross_source_prob > 0 but the training worlds '
                                   'have no aerial tiles (<world>/aerial/)')
-            self.air_lists = [p[air[p]] if not air[a] else p[:0] for a, p in
-                              enumerate(train.neighbours(self.pc.cross_positive_radius_m))]
+            self.air_lists = _ground_anchor_neighbours(train, self.pc.cross_positive_radius_m,
+                                                       True)
         self.worlds = [np.flatnonzero((train.world == w) & (np.array(
             [len(p) > 0 for p in self.pos_lists]))) for w in np.unique(train.world)]
         self.worlds = [w for w in self.worlds if len(w)]
@@ -109,19 +107,20 @@ class PolarTrainer:
                                            weight_decay=self.pc.weight_decay)
         self.log = CsvLog(self.out / 'polar_log.csv')
         self.val_log = CsvLog(self.out / 'polar_val_log.csv')
-        self.splits = {}
+        self.splits = {}    # name -> (data, database, queries, hit radius m)
+        r_val = self.tc.val_radius_m
         if val is not None:
-            self.splits['val'] = (val, *cross_session_split(val, self.tc.val_radius_m))
+            self.splits['val'] = (val, *cross_session_split(val, r_val), r_val)
         if self.pc.train_val_worlds:
             keep = np.isin(train.world, np.unique(train.world)[:self.pc.train_val_worlds])
             sub = _subset(train, np.flatnonzero(keep))
             try:
-                self.splits['train'] = (sub, *cross_session_split(sub, self.tc.val_radius_m))
+                self.splits['train'] = (sub, *cross_session_split(sub, r_val), r_val)
             except Exception as exc:  # single-session worlds: no memorisation check
                 log.info('no training-world recall: %s', exc)
         if cross_val is not None:
-            self.splits['cross'] = (cross_val, *cross_source_split(
-                cross_val, self.pc.cross_positive_radius_m))
+            r_cross = self.pc.cross_positive_radius_m
+            self.splits['cross'] = (cross_val, *cross_source_split(cross_val, r_cross), r_cross)
 
     @property
     def checkpoint_path(self) -> Path:
@@ -213,9 +212,7 @@ class PolarTrainer:
 
     def validate(self) -> dict[str, float]:
         row: dict[str, float] = {'global_step': self.step}
-        for name, (data, db, q) in self.splits.items():
-            radius = self.pc.cross_positive_radius_m if name == 'cross' else \
-                self.tc.val_radius_m
+        for name, (data, db, q, radius) in self.splits.items():
             r = recall(self.descriptors(data, db), self.descriptors(data, q),
                        data.distance(q[:, None], db[None, :]), radius)
             row.update({f'{name}_{k}': v for k, v in r.items()})
@@ -313,6 +310,14 @@ class PolarTrainer:
             'polar_train': json.dumps(to_dict(self.pc)),
             'polar_fusion': json.dumps(self.fusion_result or {})})
         save_network(self.net, path, meta)
+
+
+def _ground_anchor_neighbours(data: BevSet, radius_m: float, aerial: bool) -> list[np.ndarray]:
+    """Per entry, its world's entries within ``radius_m`` that are aerial tiles (``aerial``)
+    or ground submaps (not); empty for the tiles themselves (they are never anchors)."""
+    air = data.is_aerial
+    return [p[air[p] == aerial] if not air[a] else p[:0]
+            for a, p in enumerate(data.neighbours(radius_m))]
 
 
 def _subset(data: BevSet, idx: np.ndarray) -> BevSet:
