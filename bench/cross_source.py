@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('worlds', nargs='+', help='simulator runs with aerial/ tiles')
     ap.add_argument('--session', default='session_01')
     ap.add_argument('--radius', type=float, default=30.0)
-    ap.add_argument('--rerankers', default='polar,msgv')
+    ap.add_argument('--rerankers', default='polar,msgv,terrain')
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--cache', default='cache/train')
     ap.add_argument('--json', default=None)
@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.rerank import make_reranker
     from hotfloc_core.rerank.polar import PolarMaps
+    from hotfloc_core.rerank.terrain import up_from_trunks
     from hotfloc_core.train.datasets import SubmapSet
 
     torch.set_num_threads(args.threads)
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     net = load_network(args.weights)
     pre = Preprocessor.from_config(cfg.preprocess)
     rerankers = {n: make_reranker(n, net, cfg) for n in args.rerankers.split(',') if n}
+    needs_up = any(getattr(r, 'needs_up', False) for r in rerankers.values())
     hits: dict[str, list[bool]] = {'descriptor': [], **{n: [] for n in rerankers},
                                    'scan_context exhaustive': []}
     per_world = []
@@ -72,9 +74,12 @@ def main(argv: list[str] | None = None) -> int:
                 sim = desc_t @ enc.global_desc[0].numpy()
                 top = np.argsort(-sim, kind='stable')
                 ranked = {'descriptor': top[0]}
+                up = up_from_trunks(ground.points[q]) if needs_up else None
                 for name, rr in rerankers.items():
                     extra = {} if not getattr(rr, 'needs_polar', False) else \
                         {'polar': PolarMaps(enc.polar_maps[0], maps_t[top])}
+                    if getattr(rr, 'needs_up', False):
+                        extra['up'] = up      # as the localiser's encode gives it
                     order, _ = rr.rerank(enc.cloud(0), [enc_t[c].cloud(0) for c in top],
                                          sim[top], **extra)
                     ranked[name] = top[order[0]]

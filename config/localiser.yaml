@@ -5,7 +5,7 @@
 /**:
   ros__parameters:
     use_sim_time: false
-    reranker: msgv  # reranker; one of msgv|sgv|polar|none
+    reranker: msgv  # reranker; one of msgv|sgv|polar|terrain|none
     preprocess.min_range_m: 0.0  # preprocess.min_range_m; unit m; range [0.0, 100.0]
     preprocess.crop_radius_m: 30.0  # preprocess.crop_radius_m; unit m; range [1.0, 500.0]
     preprocess.voxel_size_m: 0.4  # preprocess.voxel_size_m; unit m; range [0.01, 10.0]

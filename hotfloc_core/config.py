@@ -507,7 +507,11 @@ class TrainConfig:
 class HotflocConfig:
     """Root of the config tree (config/default.yaml)."""
 
-    reranker: str = spec('msgv', choices=('msgv', 'sgv', 'polar', 'none'))
+    reranker: str = spec('msgv', choices=('msgv', 'sgv', 'polar', 'terrain', 'none'))
+    aerial_reranker: str = spec(
+        'terrain', choices=('terrain', 'msgv', 'sgv', 'polar', 'none', 'same'),
+        doc='runs instead of the default reranker on a map of aerial tiles (every entry '
+            "axis-aligned with the map); 'same' keeps the default")
     preprocess: PreprocessConfig = section(PreprocessConfig)
     model: ModelConfig = section(ModelConfig)
     sgv: SGVConfig = section(SGVConfig)

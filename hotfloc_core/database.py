@@ -36,10 +36,34 @@ from hotfloc_core.database_format import (
 from hotfloc_core.errors import InputError, MapDatabaseError
 from hotfloc_core.types import LevelFeatures
 
-__all__ = ['MapDamage', 'MapDatabase']
+__all__ = ['MapDamage', 'MapDatabase', 'is_aerial_map']
 log = logging.getLogger(__name__)
 # faiss logs every SIMD variant it fails to load at INFO, which reads like an error.
 logging.getLogger('faiss.loader').setLevel(logging.WARNING)
+
+
+# An entry whose rotation is this close to the identity is axis-aligned with the map (radians).
+AXIS_ALIGNED_RAD = 1e-3
+
+
+def is_aerial_map(db) -> bool:
+    """True when ``db`` (anything with ``poses`` (M, 4, 4)) holds at least two entries and every
+    entry's frame is axis-aligned with the map: aerial (ALS) tiles, whose T_map_tile are pure
+    translations (docs/database.md). A ground robot's session never turns so little. The
+    answer is kept on the object (entries never change after a map is opened)."""
+    cached = getattr(db, '_is_aerial', None)
+    if cached is not None:
+        return cached
+    poses = getattr(db, 'poses', None)
+    answer = False
+    if poses is not None and len(poses) >= 2:
+        rot = np.asarray(poses, dtype=np.float64)[:, :3, :3]
+        answer = bool(np.abs(rot - np.eye(3)).max() < AXIS_ALIGNED_RAD)
+    try:
+        db._is_aerial = answer
+    except AttributeError:
+        pass
+    return answer
 
 
 def _entry_list(entries: tuple[int, ...], limit: int = 8) -> str:

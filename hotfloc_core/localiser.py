@@ -22,6 +22,7 @@ import torch
 
 from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
+from hotfloc_core.database import is_aerial_map
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import rre_deg, rte_m
 from hotfloc_core.model.fitness_search import FitnessSearch
@@ -40,6 +41,8 @@ class EncodedQuery:
     timings_ms: {'preprocess': ms, 'encode': ms}.
     points: (M, 3) float32 preprocessed body-frame points when asked for (``keep_points``).
     polar_map: (C, R, S) float32 polar feature map (networks with the polar branch), else None.
+    up: (3,) float64 unit up direction in the body frame from the cloud's trunks, when the map is
+        aerial and its re-ranker needs it (``rerank.terrain.up_from_trunks``), else None.
     """
 
     stamp_ns: int
@@ -49,6 +52,7 @@ class EncodedQuery:
     timings_ms: dict[str, float]
     points: np.ndarray | None = None
     polar_map: torch.Tensor | None = None
+    up: np.ndarray | None = None
 
 
 @dataclass
@@ -150,6 +154,7 @@ class Localiser:
                  agree_m: float = _DEFAULTS.accept.agree_m,
                  agree_deg: float = _DEFAULTS.accept.agree_deg,
                  refine: RefineSettings | None = None,
+                 aerial_reranker: str | None = None,
                  device: str | torch.device = 'cpu') -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
@@ -169,6 +174,10 @@ class Localiser:
         self.preprocessor = preprocessor
         self.top_k = int(top_k)
         self.default_reranker = default_reranker
+        if aerial_reranker is not None and aerial_reranker not in self.rerankers:
+            raise InputError(f"aerial reranker '{aerial_reranker}' is not one of "
+                             f'{sorted(self.rerankers)}')
+        self.aerial_reranker = aerial_reranker
         self.max_registrations = int(max_registrations)
         self.min_inliers = int(min_inliers)
         self.min_inlier_ratio = float(min_inlier_ratio)
@@ -203,7 +212,16 @@ class Localiser:
         names = rerankers or RERANKER_NAMES
         if network.polar is None:   # 'polar' only where asked for alone (then a clear error)
             names = tuple(n for n in names if n != 'polar') or names
-        built = {n: make_reranker(n, network, cfg) for n in dict.fromkeys((*names, cfg.reranker))}
+        aerial = is_aerial_map(database)
+        if not aerial:              # 'terrain' compares ground with aerial tiles
+            names = tuple(n for n in names if n != 'terrain') or names
+        # Built for every map: a ground map swapped for an aerial one at run time needs it.
+        swap = cfg.aerial_reranker if cfg.aerial_reranker != 'same' else None
+        wanted = (*names, cfg.reranker) + ((swap,) if swap else ())
+        built = {n: make_reranker(n, network, cfg) for n in dict.fromkeys(wanted)}
+        if swap and aerial:
+            log.info('%s: a map of aerial tiles; the default re-ranker %s runs as %s',
+                     map_path, cfg.reranker, swap)
         a = cfg.accept
         return cls(network, database, built, Preprocessor.from_config(cfg.preprocess),
                    top_k=cfg.retrieval.top_k, default_reranker=cfg.reranker,
@@ -213,6 +231,7 @@ class Localiser:
                    confident_inliers=a.confident_inliers,
                    free_registrations=a.free_registrations,
                    promising_inliers=a.promising_inliers, agree_inliers=a.agree_inliers,
+                   aerial_reranker=swap,
                    agree_m=a.agree_m, agree_deg=a.agree_deg,
                    refine=RefineSettings.from_config(cfg.refine), device=dev)
 
@@ -244,10 +263,22 @@ class Localiser:
             levels = enc.cloud(0)
             desc = enc.global_desc[0].detach().float().cpu().numpy()
             polar_map = None if enc.polar_maps is None else enc.polar_maps[0].float().cpu()
+        up = self._up(points)
         t_enc = _ms(t1)
         return EncodedQuery(int(submap.stamp_ns), levels, desc, int(len(points)),
                             {'preprocess': t_pre, 'encode': t_enc},
-                            points if keep_points else None, polar_map)
+                            points if keep_points else None, polar_map, up)
+
+    def _up(self, points: np.ndarray) -> np.ndarray | None:
+        """The query's up direction from its trunks, only where an aerial map's re-ranker
+        levels the query with it (part of the encode time)."""
+        rr = self.rerankers.get(self.aerial_reranker) if self.aerial_reranker else None
+        if rr is None or not getattr(rr, 'needs_up', False) or \
+                not is_aerial_map(self.database):
+            return None
+        from hotfloc_core.rerank.terrain import up_from_trunks
+
+        return up_from_trunks(points)
 
     def localise(self, submap: Submap, reranker: str | None = None) -> LocalisationResult:
         """Run the whole pipeline on one submap (body frame). Never publishes an ungated pose."""
@@ -275,6 +306,8 @@ class Localiser:
         if name not in self.rerankers:
             raise InputError(f"reranker '{name}' is not one of {sorted(self.rerankers)}")
         db = database if database is not None else self.database
+        if name == self.default_reranker and self.aerial_reranker and is_aerial_map(db):
+            name = self.aerial_reranker    # a map of aerial tiles: the cross-source score
         timings = dict(query.timings_ms)
         with torch.inference_mode():
             t = time.perf_counter()
@@ -329,6 +362,8 @@ class Localiser:
             maps = db.polar_maps(indices) if hasattr(db, 'polar_maps') else None
             extra['polar'] = None if maps is None or query.polar_map is None else \
                 PolarMaps(query.polar_map, torch.from_numpy(maps))
+        if getattr(reranker, 'needs_up', False):
+            extra['up'] = query.up
         order, rr_scores = reranker.rerank(query.levels, cand_levels, scores, **extra)
         order = np.asarray(order, dtype=np.int64).reshape(-1)
         if name == 'none':

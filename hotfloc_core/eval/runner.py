@@ -22,7 +22,8 @@ from hotfloc_core.types import Submap
 
 log = logging.getLogger(__name__)
 
-RERANKERS = ('none', 'sgv', 'polar', 'msgv')   # 'all'; polar where the network has it
+# 'all'; polar where the network has it, terrain on maps of aerial tiles
+RERANKERS = ('none', 'sgv', 'polar', 'terrain', 'msgv')
 
 
 @dataclass

@@ -20,7 +20,7 @@ from hotfloc_core.errors import ConfigError, ModelError
 from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_score
 from hotfloc_core.types import LevelFeatures
 
-RERANKER_NAMES = ('msgv', 'sgv', 'polar', 'none')
+RERANKER_NAMES = ('msgv', 'sgv', 'polar', 'terrain', 'none')
 
 
 class Reranker(Protocol):
@@ -105,6 +105,10 @@ def make_reranker(name: str, network: Any, cfg: HotflocConfig) -> Reranker:
             raise ModelError("reranker 'polar' needs a network with the polar branch "
                              '(model.polar.enabled)')
         return PolarReranker()
+    if name == 'terrain':
+        from hotfloc_core.rerank.terrain import TerrainReranker
+
+        return TerrainReranker()
     if name == 'sgv':
         return SGVReranker.from_config(cfg.sgv, device=cfg.runtime.device)
     if name == 'msgv':

@@ -9,7 +9,7 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-RERANKER_CHOICES = ('msgv', 'sgv', 'polar', 'none', 'all')
+RERANKER_CHOICES = ('msgv', 'sgv', 'polar', 'terrain', 'none', 'all')
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,8 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='ground-truth pose topic (PoseStamped/Odometry or /tf:CHILD_FRAME, '
                         'TF chains composed; bags; auto if one)')
     p.add_argument('--reranker', choices=RERANKER_CHOICES, default=None,
-                   help='re-ranker to evaluate; all = none, sgv and msgv sharing one encoding '
-                        '(default: config reranker)')
+                   help='re-ranker to evaluate; all = none, sgv, polar, msgv (and terrain on a '
+                        'map of aerial tiles) sharing one encoding (default: config reranker)')
     p.add_argument('--radii', default=None,
                    help='comma-separated recall radii in metres (default: eval.recall_radii_m)')
     p.add_argument('--json', default=None, help='write the metrics JSON here')
@@ -120,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from hotfloc_core import __version__
     from hotfloc_core.config import load_config
     from hotfloc_core.config_base import to_dict
+    from hotfloc_core.database import is_aerial_map
     from hotfloc_core.errors import InputError
     from hotfloc_core.eval.ground_truth import load_map_clouds
     from hotfloc_core.eval.report import (
@@ -168,7 +169,9 @@ def run(args: argparse.Namespace) -> int:
                                           rerankers=tuple(rerankers),
                                           verify_map=not args.no_verify,
                                           skip_damaged=args.skip_damaged)
-        rerankers = [r for r in rerankers if r in localiser.rerankers]   # 'all': what it has
+        aerial = is_aerial_map(localiser.database)
+        rerankers = [r for r in rerankers if r in localiser.rerankers and   # 'all': what it has
+                     (aerial or r != 'terrain' or choice == 'terrain')]
         localiser, odom_topic = _with_odometry_gate(localiser, args, cfg, queries)
         map_clouds = None
         if peers:
