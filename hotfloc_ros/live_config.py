@@ -26,10 +26,13 @@ def apply_live_config(localiser, cfg, changed: set[str]) -> None:
         from hotfloc_core.preprocess import Preprocessor
         localiser.preprocessor = Preprocessor.from_config(cfg.preprocess)
     rebuild_sgv = any(d.startswith('sgv.') for d in changed)
-    if cfg.reranker not in localiser.rerankers or (rebuild_sgv and 'sgv' in localiser.rerankers):
+    aerial = cfg.aerial_reranker if cfg.aerial_reranker != 'same' else None
+    missing = {n for n in (cfg.reranker, aerial) if n and n not in localiser.rerankers}
+    if missing or (rebuild_sgv and 'sgv' in localiser.rerankers):
         from hotfloc_core.rerank import make_reranker
-        names = {cfg.reranker} | ({'sgv'} if rebuild_sgv else set())
+        names = missing | ({'sgv'} if rebuild_sgv else set())
         for name in names:
             localiser.rerankers[name] = make_reranker(name, localiser.network, cfg)
     localiser.default_reranker = cfg.reranker
+    localiser.aerial_reranker = aerial
     log.info('applied parameter changes: %s', ', '.join(sorted(changed)))

@@ -49,6 +49,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from hotfloc_core.database import is_aerial_map
 from hotfloc_core.errors import ConfigError, HotflocError
 from hotfloc_core.odometry_gate import OdometryGate, OdometryTrack
 from hotfloc_core.types import LocalisationResult, Submap
@@ -381,14 +382,16 @@ class LocaliserNode(Node):
 
     def _info_pairs(self) -> list[tuple[str, str]]:
         cfg, loc = self.cfg, self._localiser
-        entries = ''
+        entries, reranker = '', cfg.reranker
         if loc is not None:
             try:
                 entries = str(len(loc.database))
+                if getattr(loc, 'aerial_reranker', None) and is_aerial_map(loc.database):
+                    reranker = f'{loc.aerial_reranker} (map of aerial tiles)'
             except Exception:  # a deleted or broken map must not break diagnostics
                 entries = '?'
         return [('map_path', cfg.node.map_path), ('map_entries', entries),
-                ('reranker', cfg.reranker), ('input_mode', cfg.node.input_mode)]
+                ('reranker', reranker), ('input_mode', cfg.node.input_mode)]
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds

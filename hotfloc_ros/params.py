@@ -31,8 +31,8 @@ READ_ONLY = (
     'node.odom_topic', 'node.reliability', 'node.input_mode', 'node.pipelined',
 )
 # Changing these requires the Localiser to be rebuilt (the worker does it before the next submap).
-LOCALISER_SECTIONS = ('reranker', 'preprocess.', 'sgv.', 'retrieval.', 'accept.',
-                      'refine.')
+LOCALISER_SECTIONS = ('reranker', 'aerial_reranker', 'preprocess.', 'sgv.', 'retrieval.',
+                      'accept.', 'refine.')
 
 
 @dataclass(frozen=True)
@@ -175,8 +175,8 @@ __all__ = [
 
 # Sections written to config/localiser.yaml (the rest keep their defaults; model.* comes with
 # the weights).
-LOCALISER_YAML_SECTIONS = ('node.', 'reranker', 'retrieval.', 'accept.', 'refine.',
-                           'preprocess.', 'runtime.')
+LOCALISER_YAML_SECTIONS = ('node.', 'reranker', 'aerial_reranker', 'retrieval.', 'accept.',
+                           'refine.', 'preprocess.', 'runtime.')
 
 
 def localiser_yaml_text(cfg: HotflocConfig | None = None) -> str:

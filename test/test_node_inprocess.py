@@ -58,6 +58,7 @@ def test_heartbeat_reports_missing_map_and_a_stuck_worker():
     import time
     from types import SimpleNamespace
 
+    import numpy as np
     from diagnostic_msgs.msg import DiagnosticStatus
 
     from hotfloc_ros.diagnostics import status_values
@@ -73,6 +74,15 @@ def test_heartbeat_reports_missing_map_and_a_stuck_worker():
             node._localiser, node._map_error = SimpleNamespace(database=[0, 1, 2]), ''
         assert node.heartbeat_status().level == DiagnosticStatus.OK
         assert status_values(node.heartbeat_status())['map_entries'] == '3'
+        assert status_values(node.heartbeat_status())['reranker'] == node.cfg.reranker
+
+        class Tiles(list):          # two entries axis-aligned with the map: aerial tiles
+            poses = np.stack([np.eye(4), np.eye(4)])
+
+        with node._lock:
+            node._localiser = SimpleNamespace(database=Tiles([0, 1]), aerial_reranker='terrain')
+        assert status_values(node.heartbeat_status())['reranker'] == \
+            'terrain (map of aerial tiles)'
         node._busy_since = time.monotonic() - 45.0
         beat = node.heartbeat_status()
         assert beat.level == DiagnosticStatus.WARN and 'pipeline for 45 s' in beat.message

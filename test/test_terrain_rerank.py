@@ -21,7 +21,6 @@ from hotfloc_core.rerank.terrain import (
 )
 from hotfloc_core.types import LevelFeatures
 
-
 _BUMPS = np.random.default_rng(42).uniform([-90, -90, -2.0, 4.0], [90, 90, 2.0, 12.0], (60, 4))
 
 

@@ -160,42 +160,61 @@ def terrain_grids(xyz: torch.Tensor, yaws_rad: torch.Tensor,
     return TerrainGrid(z[:, 0], gm[:, 0], (gx * both)[:, 0], (gy * both)[:, 0], both[:, 0])
 
 
-def _xcorr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """sum_p a[p + t] b[p] for every shift t: a (T, 1, G, G), b (1, Y, G, G) -> (T, Y, 2G, 2G)."""
-    n = 2 * a.shape[-1]
-    fa = torch.fft.rfft2(a, s=(n, n))
-    fb = torch.fft.rfft2(b, s=(n, n))
-    return torch.fft.irfft2(fa * fb.conj(), s=(n, n))
-
-
-def _moments(ta, tm, qb, qm):
-    """Masked overlap count, covariance and variances of tile values a and query values b."""
-    n = _xcorr(tm, qm).round()
-    nn = n.clamp_min(1.0)
-    sa, sb = _xcorr(ta * tm, qm), _xcorr(tm, qb * qm)
-    cov = _xcorr(ta * tm, qb * qm) - sa * sb / nn
-    va = (_xcorr(ta * ta * tm, qm) - sa * sa / nn).clamp_min(0.0)
-    vb = (_xcorr(tm, qb * qb * qm) - sb * sb / nn).clamp_min(0.0)
-    return n, cov, va, vb
+def _centred(grid: TerrainGrid) -> torch.Tensor:
+    """(Y, G, G) DEM heights minus their mean over the valid cells, 0 elsewhere (the vertical
+    offset is free in both cues; centring keeps float32 sums of squares exact enough)."""
+    m = grid.z_mask
+    mean = (grid.z * m).sum((-2, -1), keepdim=True) / m.sum((-2, -1), keepdim=True).clamp_min(1)
+    return (grid.z - mean) * m
 
 
 def compare_grids(cands: TerrainGrid, query: TerrainGrid) -> tuple[np.ndarray, np.ndarray]:
     """cands: T grids at yaw 0 ((T, G, G)); query: Y yaws ((Y, G, G)).
 
+    Every statistic over the overlap of a tile cell p + t and a query cell p is a sum over p,
+    so one FFT cross-correlation (zero-padded to 2G, float32) gives it at every shift t: the
+    count n, the sums of a, b, ab, a^2, b^2 over the cells valid in both.
+
     -> (rmse (T,) float64 metres at the best yaw and shift, inf where no pose overlaps enough;
     grad (T,) float64 gradient correlation in [-1, 1] at its best pose, -1 where none)."""
     need = MIN_OVERLAP_M2 / CELL_M ** 2
-    c = {k: getattr(cands, k)[:, None] for k in ('z', 'z_mask', 'gx', 'gy', 'g_mask')}
-    q = {k: getattr(query, k)[None] for k in ('z', 'z_mask', 'gx', 'gy', 'g_mask')}
-    n, cov, va, vb = _moments(c['z'], c['z_mask'], q['z'], q['z_mask'])
-    mse = ((va + vb - 2 * cov) / n.clamp_min(1.0)).clamp_min(0.0)
+    size = 2 * cands.z.shape[-1]
+
+    def tile(x):                       # (T, G, G) -> (T, 1, F) spectrum
+        return torch.fft.rfft2(x[:, None].float(), s=(size, size))
+
+    def query_(x):                     # (Y, G, G) -> (1, Y, F) conjugate spectrum
+        return torch.fft.rfft2(x[None].float(), s=(size, size)).conj()
+
+    def back(spec):                    # -> (T, Y, 2G, 2G) sums at every shift
+        return torch.fft.irfft2(spec, s=(size, size))
+
+    ta, qb = _centred(cands), _centred(query)
+    ftm, fqm = tile(cands.z_mask), query_(query.z_mask)
+    fta, fqb = tile(ta), query_(qb)
+    n = back(ftm * fqm).round()
+    nn = n.clamp_min(1.0)
+    sa, sb = back(fta * fqm), back(ftm * fqb)
+    cov = back(fta * fqb) - sa * sb / nn
+    va = back(tile(ta * ta) * fqm) - sa * sa / nn
+    vb = back(ftm * query_(qb * qb)) - sb * sb / nn
+    mse = ((va + vb - 2 * cov) / nn).clamp_min(0.0)
     mse = torch.where(n >= need, mse, torch.full_like(mse, math.inf))
-    rmse = mse.flatten(1).min(1).values.sqrt()
-    n1, c1, a1, b1 = _moments(c['gx'], c['g_mask'], q['gx'], q['g_mask'])
-    _, c2, a2, b2 = _moments(c['gy'], c['g_mask'], q['gy'], q['g_mask'])
-    ncc = (c1 + c2) / torch.sqrt(((a1 + a2) * (b1 + b2)).clamp_min(1e-12))
+    rmse = mse.flatten(1).min(1).values.double().sqrt()
+
+    fgm, fqgm = tile(cands.g_mask), query_(query.g_mask)
+    fgx, fgy = tile(cands.gx), tile(cands.gy)
+    fqx, fqy = query_(query.gx), query_(query.gy)
+    n1 = back(fgm * fqgm).round()
+    nn1 = n1.clamp_min(1.0)
+    sax, say = back(fgx * fqgm), back(fgy * fqgm)
+    sbx, sby = back(fgm * fqx), back(fgm * fqy)
+    cov = back(fgx * fqx + fgy * fqy) - (sax * sbx + say * sby) / nn1
+    va = back(tile(cands.gx ** 2 + cands.gy ** 2) * fqgm) - (sax ** 2 + say ** 2) / nn1
+    vb = back(fgm * query_(query.gx ** 2 + query.gy ** 2)) - (sbx ** 2 + sby ** 2) / nn1
+    ncc = cov / torch.sqrt((va.clamp_min(0.0) * vb.clamp_min(0.0)).clamp_min(1e-12))
     ncc = torch.where(n1 >= need, ncc, torch.full_like(ncc, -1.0))
-    grad = ncc.flatten(1).max(1).values
+    grad = ncc.flatten(1).max(1).values.double()
     return rmse.numpy(), grad.numpy()
 
 
