@@ -54,7 +54,10 @@ def is_aerial_map(db) -> bool:
     cached = getattr(db, '_is_aerial', None)
     if cached is not None:
         return cached
-    poses = getattr(db, 'poses', None)
+    try:
+        poses = getattr(db, 'poses', None)
+    except (KeyError, OSError, ValueError):     # a damaged map without readable poses
+        poses = None
     answer = False
     if poses is not None and len(poses) >= 2:
         rot = np.asarray(poses, dtype=np.float64)[:, :3, :3]
@@ -321,7 +324,8 @@ class MapDatabase:
                 'level_points': m['level_points'], 'size_bytes': size, 'source': m['source'],
                 'created': m['created'], 'schema_version': m['schema_version'],
                 'index': self.index_kind, 'entry_checksums': 'entry_sums' in m,
-                'dropped_entries': sorted(self.dropped_entries)}
+                'dropped_entries': sorted(self.dropped_entries),
+                'aerial_tiles': is_aerial_map(self)}
 
     def close(self) -> None:
         self._arrays = {}

@@ -5,7 +5,7 @@ import pytest
 import torch
 from map_fakes import FINGERPRINT, LEVEL_DIMS, fake_encode, random_cloud, random_pose
 
-from hotfloc_core.database import MapDatabase
+from hotfloc_core.database import MapDatabase, is_aerial_map
 from hotfloc_core.database_writer import MapDatabaseWriter
 from hotfloc_core.errors import InputError, MapDatabaseError
 from hotfloc_core.types import LevelFeatures
@@ -197,3 +197,16 @@ def test_append_recomputes_sums_also_for_maps_without_them(tmp_path):
     assert sums.shape[0] == 5
     np.testing.assert_array_equal(sums[:3], ref)
     np.testing.assert_array_equal(sums, _recomputed_sums(db))
+
+
+def test_a_map_of_axis_aligned_entries_reads_as_aerial_tiles(tmp_path):
+    """ALS tiles (T_map_tile pure translations) are told from a robot's session by the stored
+    poses alone; `hotfloc info` reports it."""
+    enc, poses = _entries(3, 5)
+    tiles = [np.eye(4) for _ in poses]
+    for i, T in enumerate(tiles):
+        T[:3, 3] = [50.0 * i, 0.0, 2.0]
+    aerial = MapDatabase.open(_write(tmp_path / 'tiles', enc, tiles), FINGERPRINT)
+    ground = MapDatabase.open(_write(tmp_path / 'session', enc, poses), FINGERPRINT)
+    assert is_aerial_map(aerial) and aerial.summary()['aerial_tiles'] is True
+    assert not is_aerial_map(ground) and ground.summary()['aerial_tiles'] is False

@@ -66,6 +66,9 @@ def run(args: argparse.Namespace) -> int:
              f'descriptor   {s["descriptor_dim"]}-d', f'levels dims  {s["level_dims"]}',
              f'level points {s["level_points"]}', 'source       ' + '\n             '.join(
                  str(x) for x in s['source']),
+             'entries are  ' + ('aerial tiles (axis-aligned with the map): ground queries are '
+                                're-ranked by terrain' if s['aerial_tiles'] else
+                                'ground submaps'),
              f'checksums    {_checksums_line(damage)}']
     if not s['entry_checksums']:
         lines.append('             whole-file only (built before per-entry checksums; '
