@@ -280,3 +280,34 @@ def test_overlap_is_configurable(overlap):
     db, q = (s.T_map_body[:, :3, 3] for s in res.sessions)
     frac = np.mean([len(x) > 0 for x in positive_pairs(q, db, 3.0)])
     assert abs(frac - overlap) <= 0.15, (frac, overlap)
+
+
+def test_a_map_built_from_aerial_tiles_is_re_ranked_by_terrain(run_dir: Path, tmp_path: Path):
+    """`hotfloc build-map RUN/aerial` gives a map the localiser recognises as aerial tiles: the
+    default re-ranker runs as `terrain` (query levelled by its trunks); a ground map keeps it."""
+    from hotfloc_core.config import HotflocConfig
+    from hotfloc_core.database import is_aerial_map
+    from hotfloc_core.io import open_source
+    from hotfloc_core.localiser import Localiser
+
+    cfg = HotflocConfig()
+    maps = {}
+    for name, source in (('aerial', run_dir / 'aerial'),
+                         ('ground', run_dir / 'folders/session_00')):
+        maps[name] = tmp_path / name
+        assert main(['build-map', str(source), '-o', str(maps[name]), '--no-progress']) == 0
+    submap = next(iter(open_source(str(run_dir / 'folders/session_01'), None, None,
+                                   cfg.build.max_pose_gap_s)))[0]
+    aerial = Localiser.from_config(cfg, maps['aerial'], rerankers=('msgv',))
+    assert is_aerial_map(aerial.database) and aerial.aerial_reranker == 'terrain'
+    query = aerial.encode(submap)
+    assert query.up is not None and query.up[2] > 0.9
+    ranked = aerial.rank(query)                       # the default: msgv -> terrain
+    cands = [aerial.candidate_cache.levels(aerial.database, c.index, aerial.device)
+             for c in ranked.candidates]
+    _, direct = aerial.rerankers['terrain'].rerank(
+        query.levels, cands, np.array([c.retrieval_score for c in ranked.candidates]), up=query.up)
+    assert [c.rerank_score for c in ranked.candidates] == pytest.approx(direct.tolist())
+    ground = Localiser.from_config(cfg, maps['ground'], rerankers=('msgv',))
+    assert not is_aerial_map(ground.database) and 'terrain' in ground.rerankers
+    assert ground.encode(submap).up is None           # no trunk levelling for a ground map
