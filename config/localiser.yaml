@@ -6,7 +6,7 @@
   ros__parameters:
     use_sim_time: false
     reranker: msgv  # reranker; one of msgv|sgv|polar|terrain|none
-    aerial_reranker: terrain  # runs instead of the default reranker on a map of aerial tiles (every entry axis-aligned with the map); 'same' keeps the default; one of terrain|msgv|sgv|polar|none|same
+    aerial_reranker: terrain  # runs instead of the default reranker on a map of aerial tiles (every entry axis-aligned with the map); 'same' keeps the default; one of msgv|sgv|polar|terrain|none|same
     preprocess.min_range_m: 0.0  # preprocess.min_range_m; unit m; range [0.0, 100.0]
     preprocess.crop_radius_m: 30.0  # preprocess.crop_radius_m; unit m; range [1.0, 500.0]
     preprocess.voxel_size_m: 0.4  # preprocess.voxel_size_m; unit m; range [0.01, 10.0]

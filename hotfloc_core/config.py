@@ -15,6 +15,9 @@ import yaml
 from hotfloc_core.config_base import from_dict, section, spec, to_dict
 from hotfloc_core.errors import ConfigError
 
+# Every re-ranker `make_reranker` builds (rerank/base.py); the CLIs add 'all'.
+RERANKER_NAMES = ('msgv', 'sgv', 'polar', 'terrain', 'none')
+
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / 'config' / 'default.yaml'
 
 
@@ -507,9 +510,9 @@ class TrainConfig:
 class HotflocConfig:
     """Root of the config tree (config/default.yaml)."""
 
-    reranker: str = spec('msgv', choices=('msgv', 'sgv', 'polar', 'terrain', 'none'))
+    reranker: str = spec('msgv', choices=RERANKER_NAMES)
     aerial_reranker: str = spec(
-        'terrain', choices=('terrain', 'msgv', 'sgv', 'polar', 'none', 'same'),
+        'terrain', choices=(*RERANKER_NAMES, 'same'),
         doc='runs instead of the default reranker on a map of aerial tiles (every entry '
             "axis-aligned with the map); 'same' keeps the default")
     preprocess: PreprocessConfig = section(PreprocessConfig)

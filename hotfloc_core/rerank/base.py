@@ -15,12 +15,10 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from hotfloc_core.config import HotflocConfig
+from hotfloc_core.config import RERANKER_NAMES, HotflocConfig
 from hotfloc_core.errors import ConfigError, ModelError
 from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_score
 from hotfloc_core.types import LevelFeatures
-
-RERANKER_NAMES = ('msgv', 'sgv', 'polar', 'terrain', 'none')
 
 
 class Reranker(Protocol):

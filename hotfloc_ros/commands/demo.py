@@ -11,6 +11,8 @@ import logging
 import time
 from pathlib import Path
 
+from hotfloc_core.config import RERANKER_NAMES
+
 log = logging.getLogger(__name__)
 
 
@@ -21,8 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--submaps', type=int, default=30, help='submaps per session')
     p.add_argument('--weights', default=None, help='weights file (default: shipped weights)')
     p.add_argument('--config', default=None, help='YAML config (default: config/default.yaml)')
-    p.add_argument('--reranker', default='all',
-                   choices=('msgv', 'sgv', 'polar', 'terrain', 'none', 'all'))
+    p.add_argument('--reranker', default='all', choices=(*RERANKER_NAMES, 'all'))
     p.add_argument('--peers', nargs='?', const='all', default=None,
                    help='also evaluate the peers (all or a comma list)')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')

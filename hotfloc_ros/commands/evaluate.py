@@ -7,9 +7,11 @@ import logging
 from itertools import islice
 from pathlib import Path
 
+from hotfloc_core.config import RERANKER_NAMES
+
 log = logging.getLogger(__name__)
 
-RERANKER_CHOICES = ('msgv', 'sgv', 'polar', 'terrain', 'none', 'all')
+RERANKER_CHOICES = (*RERANKER_NAMES, 'all')
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
