@@ -212,14 +212,13 @@ class Localiser:
         names = rerankers or RERANKER_NAMES
         if network.polar is None:   # 'polar' only where asked for alone (then a clear error)
             names = tuple(n for n in names if n != 'polar') or names
-        aerial = is_aerial_map(database)
-        if not aerial:              # 'terrain' compares ground with aerial tiles
-            names = tuple(n for n in names if n != 'terrain') or names
-        # Built for every map: a ground map swapped for an aerial one at run time needs it.
+        # The aerial re-ranker is built for every map: a ground map swapped for an aerial one
+        # at run time needs it ('terrain' is cheap to build; evaluate reports it only on maps
+        # of aerial tiles).
         swap = cfg.aerial_reranker if cfg.aerial_reranker != 'same' else None
         wanted = (*names, cfg.reranker) + ((swap,) if swap else ())
         built = {n: make_reranker(n, network, cfg) for n in dict.fromkeys(wanted)}
-        if swap and aerial:
+        if swap and is_aerial_map(database):
             log.info('%s: a map of aerial tiles; the default re-ranker %s runs as %s',
                      map_path, cfg.reranker, swap)
         a = cfg.accept
