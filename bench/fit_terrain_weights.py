@@ -27,16 +27,10 @@ sys.path.insert(0, str(REPO))
 CUES = ('rmse', 'grad', 'scan_context')
 
 
-def standardised_cues(row: dict) -> np.ndarray:
-    """(k, 3) standardised cues of one list (the re-ranker's own standardisation)."""
-    from hotfloc_core.rerank.terrain import _standardised
-
-    return np.stack([_standardised(-np.asarray(row['rmse'])), _standardised(row['grad']),
-                     _standardised(row['scan_context'])], 1)
-
-
 def fit_weights(rows: list[dict]) -> np.ndarray:
     from scipy.optimize import minimize
+
+    from hotfloc_core.rerank.terrain import standardised_cues
 
     data = [(standardised_cues(r), np.asarray(r['hit'], float)) for r in rows if any(r['hit'])]
 
@@ -56,6 +50,8 @@ def fit_weights(rows: list[dict]) -> np.ndarray:
 
 
 def recall(rows: list[dict], w: np.ndarray) -> float:
+    from hotfloc_core.rerank.terrain import standardised_cues
+
     return float(np.mean([r['hit'][int(np.argmax(standardised_cues(r) @ w))] for r in rows]))
 
 

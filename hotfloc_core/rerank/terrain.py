@@ -227,6 +227,14 @@ def _standardised(x: np.ndarray) -> np.ndarray:
     return np.where(finite, (x - mu) / max(sd, 1e-9), -3.0)
 
 
+def standardised_cues(cue: dict) -> np.ndarray:
+    """(k, 3) float64: the cues of ``TerrainReranker.cues`` (or lists of them), each oriented so
+    that higher is better (-rmse, grad, scan_context) and standardised over the k candidates;
+    the re-rank score is this times ``CUE_WEIGHTS``."""
+    return np.stack([_standardised(-np.asarray(cue['rmse'], dtype=np.float64)),
+                     _standardised(cue['grad']), _standardised(cue['scan_context'])], 1)
+
+
 class TerrainReranker:
     """Cross-source re-ranking (ground query, aerial map entries) by terrain and Scan Context."""
 
@@ -276,8 +284,6 @@ class TerrainReranker:
         if len(retrieval) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
         cue = self.cues(query_levels, candidate_levels_list, up)
-        z = (self.weights[0] * _standardised(-cue['rmse']) +
-             self.weights[1] * _standardised(cue['grad']) +
-             self.weights[2] * _standardised(cue['scan_context']))
+        z = standardised_cues(cue) @ self.weights
         z = finite_scores(z, self.name)
         return order_by_score(z, retrieval), 0.5 * (1.0 + np.tanh(0.5 * z))
