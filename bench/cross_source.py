@@ -21,17 +21,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from _aerial_worlds import add_world_arguments, load_world  # noqa: E402
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('weights')
-    ap.add_argument('worlds', nargs='+', help='simulator runs with aerial/ tiles')
-    ap.add_argument('--session', default='session_01')
-    ap.add_argument('--radius', type=float, default=30.0)
+    add_world_arguments(ap)
     ap.add_argument('--rerankers', default='polar,msgv,terrain')
-    ap.add_argument('--threads', type=int, default=2)
-    ap.add_argument('--cache', default='cache/train')
-    ap.add_argument('--json', default=None)
     args = ap.parse_args(argv)
 
     import torch
@@ -45,7 +41,6 @@ def main(argv: list[str] | None = None) -> int:
     from hotfloc_core.rerank import make_reranker
     from hotfloc_core.rerank.polar import PolarMaps
     from hotfloc_core.rerank.terrain import up_from_trunks
-    from hotfloc_core.train.datasets import SubmapSet
 
     torch.set_num_threads(args.threads)
     cfg = HotflocConfig()
@@ -57,30 +52,23 @@ def main(argv: list[str] | None = None) -> int:
                                    'scan_context exhaustive': []}
     per_world = []
     for world in args.worlds:
-        tiles = SubmapSet.load([str(Path(world) / 'aerial')], pre, args.cache)
-        ground = SubmapSet.load([str(Path(world) / 'folders' / args.session)], pre, args.cache)
-        xy_t, xy_g = tiles.poses[:, :2, 3], ground.poses[:, :2, 3]
-        dist = np.linalg.norm(xy_g[:, None] - xy_t[None], axis=-1)        # (G, T) metres
-        queries = np.flatnonzero(dist.min(1) <= args.radius)
+        w = load_world(world, net, pre, args)
+        tiles, ground, dist, queries = w.tiles, w.ground, w.dist, w.queries
         with torch.no_grad():
-            enc_t = [net.encode([torch.from_numpy(p)]) for p in tiles.points]
-            desc_t = torch.cat([e.global_desc for e in enc_t]).numpy()
-            maps_t = None if enc_t[0].polar_maps is None else \
-                torch.cat([e.polar_maps for e in enc_t])
             sc_index = ScanContextIndex(np.stack([scan_context(p) for p in tiles.points]))
             first = len(hits['descriptor'])
             for q in tqdm(queries, desc=Path(world).name, leave=False):
                 enc = net.encode([torch.from_numpy(ground.points[q])])
-                sim = desc_t @ enc.global_desc[0].numpy()
+                sim = w.tile_desc @ enc.global_desc[0].numpy()
                 top = np.argsort(-sim, kind='stable')
                 ranked = {'descriptor': top[0]}
                 up = up_from_trunks(ground.points[q]) if needs_up else None
                 for name, rr in rerankers.items():
                     extra = {} if not getattr(rr, 'needs_polar', False) else \
-                        {'polar': PolarMaps(enc.polar_maps[0], maps_t[top])}
+                        {'polar': PolarMaps(enc.polar_maps[0], w.tile_polar_maps[top])}
                     if getattr(rr, 'needs_up', False):
                         extra['up'] = up      # as the localiser's encode gives it
-                    order, _ = rr.rerank(enc.cloud(0), [enc_t[c].cloud(0) for c in top],
+                    order, _ = rr.rerank(enc.cloud(0), [w.tile_levels[c] for c in top],
                                          sim[top], **extra)
                     ranked[name] = top[order[0]]
                 ranked['scan_context exhaustive'] = sc_index.search(

@@ -24,6 +24,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from _aerial_worlds import add_world_arguments, load_world  # noqa: E402
+
 CUES = ('rmse', 'grad', 'scan_context')
 
 
@@ -57,15 +59,9 @@ def recall(rows: list[dict], w: np.ndarray) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('weights')
-    ap.add_argument('worlds', nargs='+', help='simulator runs with aerial/ tiles')
-    ap.add_argument('--session', default='session_01')
-    ap.add_argument('--radius', type=float, default=30.0)
+    add_world_arguments(ap)
     ap.add_argument('--every', type=int, default=3)
     ap.add_argument('--top-k', type=int, default=20)
-    ap.add_argument('--threads', type=int, default=2)
-    ap.add_argument('--cache', default='cache/train')
-    ap.add_argument('--json', default=None)
     args = ap.parse_args(argv)
 
     import torch
@@ -76,7 +72,6 @@ def main(argv: list[str] | None = None) -> int:
     from hotfloc_core.model.network import load_network
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.rerank.terrain import TerrainReranker, up_from_trunks
-    from hotfloc_core.train.datasets import SubmapSet
 
     torch.set_num_threads(args.threads)
     net = load_network(args.weights)
@@ -84,19 +79,14 @@ def main(argv: list[str] | None = None) -> int:
     terrain = TerrainReranker()
     rows, t0, n_lists = [], time.perf_counter(), 0
     for world in tqdm(args.worlds, desc='worlds', unit='world'):
-        tiles = SubmapSet.load([str(Path(world) / 'aerial')], pre, args.cache)
-        ground = SubmapSet.load([str(Path(world) / 'folders' / args.session)], pre, args.cache)
-        dist = np.linalg.norm(ground.poses[:, None, :2, 3] - tiles.poses[None, :, :2, 3], axis=-1)
-        queries = np.flatnonzero(dist.min(1) <= args.radius)[::args.every]
+        w = load_world(world, net, pre, args)
+        ground, dist = w.ground, w.dist
         with torch.no_grad():
-            enc_t = [net.encode([torch.from_numpy(p)]) for p in tiles.points]
-            levels_t = [e.cloud(0) for e in enc_t]
-            desc_t = torch.cat([e.global_desc for e in enc_t]).numpy()
-            for q in queries:
+            for q in w.queries[::args.every]:
                 enc = net.encode([torch.from_numpy(ground.points[q])])
-                top = np.argsort(-(desc_t @ enc.global_desc[0].numpy()), kind='stable')
+                top = np.argsort(-(w.tile_desc @ enc.global_desc[0].numpy()), kind='stable')
                 top = top[:args.top_k]
-                cues = terrain.cues(enc.cloud(0), [levels_t[c] for c in top],
+                cues = terrain.cues(enc.cloud(0), [w.tile_levels[c] for c in top],
                                      up_from_trunks(ground.points[q]))
                 rows.append({'world': str(world), 'query': int(q),
                              'hit': (dist[q, top] <= args.radius).tolist(),
