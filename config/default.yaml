@@ -36,6 +36,14 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     harmonics: 2  # range [0, 64]
     global_dim: 256  # range [16, 4096]
     align_stages: 2  # range [1, 16]
+  local_context:  # Learned yaw-invariant keypoint features that SpectralGV matches (model/local_context.py).
+    enabled: true
+    radius_m: 12.0  # m, range [1.0, 100.0]
+    rings: 8  # range [1, 64]
+    band_edges_m: [-4.0, -2.0, -0.5, 0.5, 2.0, 4.0, 8.0]  # m, range [-100.0, 100.0]
+    harmonics: 3  # range [0, 16]
+    hidden: 128  # range [8, 4096]
+    dim: 32  # range [4, 1024]
   msgv:  # Learnable multi-scale geometric verification (levels ordered fine -> coarse).
     num_correspondences: [256, 128, 64]  # range [4, 4096]
     sigma_d_m: [5.0, 5.0, 5.0]  # m, range [0.01, 100.0]
@@ -74,8 +82,10 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     positive_overlap: 0.1  # range [0.0, 1.0]
     num_gt_patches: 128  # patch pairs, range [1, 4096]
 sgv:  # SpectralGV handcrafted re-ranker.
+  features: auto  # one of auto|local_context|octree
   level: 1  # range [0, 8]
   d_thresh_m: 1.6  # m, range [0.01, 100.0]
+  local_context_d_thresh_m: 3.0  # m, range [0.01, 100.0]
   max_points: 512  # points, range [16, 100000]
   power_iterations: 5  # range [1, 100]
 retrieval:  # Global-descriptor search over the map database (faiss inner product).
@@ -221,6 +231,19 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
     cross_negative_radius_m: 50.0  # m, range [0.1, 5000.0]
     cross_weight: 1.0  # range [0.0, 100.0]
     cross_val_data: []
+  local_context:  # Local context stage of `hotfloc train` (train/local_context_trainer.py): the head only.
+    steps: 0  # steps, range [0, 10000000]
+    init_from: ''
+    data: []
+    pairs: 8  # submap pairs per step, range [1, 1024]
+    pair_radius_m: 8.0  # m, range [0.1, 500.0]
+    positive_radius_m: 1.5  # m, range [0.01, 50.0]
+    negative_radius_m: 4.0  # m, range [0.01, 500.0]
+    temperature: 0.07  # range [0.001, 10.0]
+    anchor_keypoints: 256  # keypoints, range [8, 100000]
+    lr: 0.002  # range [1e-07, 1.0]
+    val_every: 200  # steps, range [1, 1000000]
+    val_top_k: 20  # candidates, range [2, 1000]
   generate:  # Simulator worlds `hotfloc train` writes first where missing (train/worlds.py).
     train_seeds: ''
     fusion_seeds: ''

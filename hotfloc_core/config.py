@@ -99,6 +99,25 @@ class PolarConfig:
 
 
 @dataclass
+class LocalContextConfig:
+    """Learned yaw-invariant keypoint features that SpectralGV matches (model/local_context.py).
+
+    Used by the ``sgv`` re-ranker when the weights have them."""
+
+    enabled: bool = spec(True, doc='false = weights without the head (sgv matches the octree '
+                                   'features)')
+    radius_m: float = spec(12.0, lo=1.0, hi=100.0, unit='m', doc='horizontal context radius')
+    rings: int = spec(8, lo=1, hi=64)
+    band_edges_m: list[float] = spec([-4.0, -2.0, -0.5, 0.5, 2.0, 4.0, 8.0], lo=-100.0,
+                                     hi=100.0, unit='m',
+                                     doc='inner edges of the height bands, relative to the '
+                                         'keypoint')
+    harmonics: int = spec(3, lo=0, hi=16, doc='azimuthal Fourier magnitudes per cell')
+    hidden: int = spec(128, lo=8, hi=4096)
+    dim: int = spec(32, lo=4, hi=1024)
+
+
+@dataclass
 class MSGVConfig:
     """Learnable multi-scale geometric verification (levels ordered fine -> coarse).
 
@@ -134,8 +153,13 @@ class SGVConfig:
     its octants and loses most true partners (docs/performance.md, re-ranking proxy test).
     """
 
+    features: str = spec('auto', choices=('auto', 'local_context', 'octree'),
+                         doc='what is matched: the local context head (auto = when the weights '
+                             'have it) or the backbone features of the level')
     level: int = spec(1, lo=0, hi=8)
-    d_thresh_m: float = spec(1.6, lo=0.01, hi=100.0, unit='m')
+    d_thresh_m: float = spec(1.6, lo=0.01, hi=100.0, unit='m', doc='with octree features')
+    local_context_d_thresh_m: float = spec(3.0, lo=0.01, hi=100.0, unit='m',
+                                           doc='with local context features')
     max_points: int = spec(512, lo=16, hi=100_000, unit='points')
     power_iterations: int = spec(5, lo=1, hi=100)
 
@@ -186,6 +210,7 @@ class ModelConfig:
     backbone: BackboneConfig = section(BackboneConfig)
     pooling: PoolingConfig = section(PoolingConfig)
     polar: PolarConfig = section(PolarConfig)
+    local_context: LocalContextConfig = section(LocalContextConfig)
     msgv: MSGVConfig = section(MSGVConfig)
     registration: RegistrationConfig = section(RegistrationConfig)
 
@@ -450,6 +475,33 @@ class TrainPolarConfig:
 
 
 @dataclass
+class TrainLocalContextConfig:
+    """Local context stage of `hotfloc train` (train/local_context_trainer.py): the head only.
+
+    Runs after the polar stage when steps > 0 and trains model.local_context (SpectralGV's
+    keypoint features) on octree centroids (no backbone forward). Keypoints, their cap and
+    the validation's threshold are sgv's (sgv.level, sgv.max_points,
+    sgv.local_context_d_thresh_m)."""
+
+    steps: int = spec(0, lo=0, hi=10_000_000, unit='steps', doc='0 = no local context stage')
+    init_from: str = spec('', doc='weights file giving every other part of the network, when '
+                                  'no polar stage ran before this one')
+    data: list[str] = spec([], doc='training worlds of this stage; empty = train.data')
+    pairs: int = spec(8, lo=1, hi=1024, unit='submap pairs per step')
+    pair_radius_m: float = spec(8.0, lo=0.1, hi=500.0, unit='m',
+                                doc='submaps this close (world frame) form a pair')
+    positive_radius_m: float = spec(1.5, lo=0.01, hi=50.0, unit='m',
+                                    doc='keypoints this close in the world frame match')
+    negative_radius_m: float = spec(4.0, lo=0.01, hi=500.0, unit='m')
+    temperature: float = spec(0.07, lo=1e-3, hi=10.0)
+    anchor_keypoints: int = spec(256, lo=8, hi=100_000, unit='keypoints')
+    lr: float = spec(2e-3, lo=1e-7, hi=1.0, doc='cosine schedule, 50 warm-up steps')
+    val_every: int = spec(200, lo=1, hi=1_000_000, unit='steps')
+    val_top_k: int = spec(20, lo=2, hi=1000, unit='candidates',
+                          doc="validation lists: the descriptor's top-k on train.val_data")
+
+
+@dataclass
 class TrainGenerateConfig:
     """Simulator worlds `hotfloc train` writes first where missing (train/worlds.py)."""
 
@@ -503,6 +555,7 @@ class TrainConfig:
     stage2: TrainStageConfig = section(TrainStageConfig)
     augment: TrainAugmentConfig = section(TrainAugmentConfig)
     polar: TrainPolarConfig = section(TrainPolarConfig)
+    local_context: TrainLocalContextConfig = section(TrainLocalContextConfig)
     generate: TrainGenerateConfig = section(TrainGenerateConfig)
 
 

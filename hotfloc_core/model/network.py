@@ -26,6 +26,7 @@ from hotfloc_core.config import REGISTRATION_INFERENCE_KEYS, ModelConfig, model_
 from hotfloc_core.errors import ConfigError, HotflocError, ModelError
 from hotfloc_core.model.backbone import HOTFormerBackbone
 from hotfloc_core.model.layers import eval_mode
+from hotfloc_core.model.local_context import LocalContext
 from hotfloc_core.model.polar import PolarDescriptor
 from hotfloc_core.model.pooling import PyramidAttnPool
 from hotfloc_core.types import Encoding, LevelFeatures
@@ -43,13 +44,15 @@ class HOTFLoc(nn.Module):
     def __init__(self, backbone: HOTFormerBackbone, pooling: PyramidAttnPool | None,
                  msgv: nn.Module | None = None, registration: nn.Module | None = None,
                  model_cfg: ModelConfig | None = None,
-                 polar: PolarDescriptor | None = None) -> None:
+                 polar: PolarDescriptor | None = None,
+                 local_context: LocalContext | None = None) -> None:
         super().__init__()
         if (pooling is None) == (polar is None):
             raise ConfigError('model: exactly one of pooling and polar makes the descriptor')
         self.backbone = backbone
         self.pooling = pooling
         self.polar = polar
+        self.local_context = local_context     # SpectralGV's keypoint features, or None
         self.msgv = msgv
         self.registration = registration
         self.model_cfg = model_cfg if model_cfg is not None else ModelConfig()
@@ -65,14 +68,16 @@ class HOTFLoc(nn.Module):
             polar = PolarDescriptor.from_config(model_cfg.polar)
         else:
             pooling = PyramidAttnPool.from_config(model_cfg.pooling, level_dims)
-        msgv = registration = None
+        msgv = registration = local_context = None
+        if heads and model_cfg.local_context.enabled:
+            local_context = LocalContext.from_config(model_cfg.local_context)
         if heads:
             from hotfloc_core.model.msgv import MSGV
             from hotfloc_core.model.registration import RegistrationHead
 
             msgv = MSGV.from_config(model_cfg.msgv, level_dims, polar=polar is not None)
             registration = RegistrationHead.from_config(model_cfg.registration, level_dims)
-        return cls(backbone, pooling, msgv, registration, model_cfg, polar)
+        return cls(backbone, pooling, msgv, registration, model_cfg, polar, local_context)
 
     @property
     def device(self) -> torch.device:
@@ -114,6 +119,8 @@ class HOTFLoc(nn.Module):
         if not cfg['polar']['enabled']:     # no tensor depends on them: pooling models keep
             cfg.pop('polar')                # the fingerprint they had before the branch
             cfg['msgv'].pop('polar_fusion', None)
+        if not cfg['local_context']['enabled']:     # weights from before the head keep theirs
+            cfg.pop('local_context')
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for name, t in sorted(self.state_dict().items()):
             h.update(name.encode())
@@ -181,6 +188,7 @@ def load_network(path: str | Path | None = None, device: str | torch.device = 'c
         stored = json.loads(meta['model_config'])
         # Weights saved before the polar branch existed make their descriptor by pooling.
         stored.setdefault('polar', {'enabled': False})
+        stored.setdefault('local_context', {'enabled': False})     # saved before the head
         cfg = model_config_from_dict(stored)
     except (json.JSONDecodeError, ConfigError) as exc:
         raise ModelError(f'{path}: invalid model_config in the metadata: {exc}') from exc

@@ -108,7 +108,13 @@ def make_reranker(name: str, network: Any, cfg: HotflocConfig) -> Reranker:
 
         return TerrainReranker()
     if name == 'sgv':
-        return SGVReranker.from_config(cfg.sgv, device=cfg.runtime.device)
+        head = getattr(network, 'local_context', None)
+        if cfg.sgv.features == 'local_context' and head is None:
+            raise ModelError("sgv.features: 'local_context' but the weights have no local "
+                             'context head (model.local_context)')
+        if cfg.sgv.features == 'octree':
+            head = None
+        return SGVReranker.from_config(cfg.sgv, device=cfg.runtime.device, local_context=head)
     if name == 'msgv':
         msgv = getattr(network, 'msgv', None)
         if msgv is None:

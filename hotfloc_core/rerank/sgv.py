@@ -1,4 +1,11 @@
-"""SpectralGV: handcrafted spectral geometric verification on one feature level (no learning).
+"""SpectralGV: spectral geometric verification of correspondences on one keypoint level.
+
+The verification is the paper's handcrafted SpectralGV (no learning in it). What it matches:
+with weights that have the local context head (``model.local_context``, the shipped file) the
+keypoints are the octant centroids of level ``sgv.level`` and their features the head's
+yaw-invariant description of the level-0 centroids around them (model/local_context.py,
+computed from what a map entry stores, memoised per entry); otherwise (``sgv.features:
+octree``, or older weights) the backbone's own features of that level.
 
 Every query octant is matched to its nearest candidate octant in (per-point L2-normalised)
 feature space; the length-consistency matrix M of these n correspondences (threshold d) gives the
@@ -11,10 +18,12 @@ coordinate-hashed, order-independent subset instead of the first n octants in Mo
 from __future__ import annotations
 
 import logging
+import threading
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.utils.weak import WeakIdKeyDictionary
 
 from hotfloc_core.config import SGVConfig
 from hotfloc_core.errors import ConfigError
@@ -22,6 +31,7 @@ from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_sc
 from hotfloc_core.rerank.spectral import (
     capped_concat,
     consistency_matrix,
+    coordinate_subset,
     leading_eigenvector,
     spectral_score,
 )
@@ -70,24 +80,72 @@ def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
     return spectral_score(m, v, valid, transposed=True)
 
 
+def capped_keypoints(kp_xyz: torch.Tensor, max_points: int) -> torch.Tensor:
+    """The keypoints SpectralGV keeps of one cloud: (min(K, max_points), 3) float32 metres,
+    the order-independent ``coordinate_subset``."""
+    kp = kp_xyz.float()
+    return kp[coordinate_subset(kp, max_points)]
+
+
+def keypoint_features(head: torch.nn.Module, kp_xyz: torch.Tensor, ctx_xyz: torch.Tensor,
+                      max_points: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The capped keypoints (n, 3) of one cloud and the local context head's features (n, D)
+    of them, given that cloud's level-0 centroids ctx_xyz (N, 3) float32 metres."""
+    kp = capped_keypoints(kp_xyz, max_points)
+    return kp, head(kp, ctx_xyz.float())
+
+
 class SGVReranker:
-    """SpectralGV re-ranker on level ``level`` (0 = finest) of the backbone's local features."""
+    """SpectralGV re-ranker on level ``level`` (0 = finest): keypoint features from the local
+    context head ``local_context`` when given, else the backbone's features of that level."""
 
     name = 'sgv'
 
     def __init__(self, level: int = 1, d_thresh_m: float = 1.6, max_points: int = 512,
                  power_iterations: int = 5, device: str | torch.device = 'cpu',
-                 candidate_chunk: int = 4):
+                 candidate_chunk: int = 4, local_context: torch.nn.Module | None = None):
         self.level = int(level)
         self.d_thresh_m = float(d_thresh_m)
         self.max_points = int(max_points)
         self.power_iterations = int(power_iterations)
         self.device = torch.device(device)
         self.candidate_chunk = max(1, int(candidate_chunk))
+        self.local_context = local_context
+        self._memo = WeakIdKeyDictionary()     # candidate level-0 object -> (key, xyz, feats)
+        self._memo_lock = threading.Lock()
 
     @classmethod
-    def from_config(cls, cfg: SGVConfig, device: str | torch.device = 'cpu') -> SGVReranker:
-        return cls(cfg.level, cfg.d_thresh_m, cfg.max_points, cfg.power_iterations, device)
+    def from_config(cls, cfg: SGVConfig, device: str | torch.device = 'cpu',
+                    local_context: torch.nn.Module | None = None) -> SGVReranker:
+        d = cfg.d_thresh_m if local_context is None else cfg.local_context_d_thresh_m
+        return cls(cfg.level, d, cfg.max_points, cfg.power_iterations, device,
+                   local_context=local_context)
+
+    def _local(self, levels: list[LevelFeatures], memoise: bool
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        head = self.local_context
+        key = (self.level, self.max_points, tuple(p._version for p in head.parameters()))
+        if memoise:
+            with self._memo_lock:
+                hit = self._memo.get(levels[0])
+            if hit is not None and hit[0] == key:
+                return hit[1], hit[2]
+        kp, ctx = self._level(levels).xyz, levels[0].xyz.to(self.device)
+        xyz, feats = keypoint_features(head, kp, ctx, self.max_points)
+        if memoise:
+            with self._memo_lock:
+                self._memo[levels[0]] = (key, xyz, feats)
+        return xyz, feats
+
+    def _local_scores(self, query_levels: list[LevelFeatures],
+                      candidate_levels_list: list[list[LevelFeatures]]) -> torch.Tensor:
+        with torch.no_grad():
+            q_xyz, q_feat = self._local(query_levels, memoise=False)
+            capped = [self._local(c, memoise=True) for c in candidate_levels_list]
+            out = [sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
+                               self.d_thresh_m, self.power_iterations)
+                   for i in range(0, len(capped), self.candidate_chunk)]
+        return torch.cat(out)
 
     def _level(self, levels: list[LevelFeatures]) -> LevelFeatures:
         if self.level >= len(levels):
@@ -100,6 +158,8 @@ class SGVReranker:
         """Fitness (k,) float32 in [0, 1] of every candidate, in input order."""
         if not candidate_levels_list:
             return torch.zeros(0)
+        if self.local_context is not None:
+            return self._local_scores(query_levels, candidate_levels_list)
         with torch.no_grad():
             q_xyz, q_feat, _ = capped_concat([self._level(query_levels)], self.max_points)
             p_xyz, p_feat, counts = capped_concat(

@@ -2,8 +2,9 @@
 
 Missing simulator worlds named by ``train.generate`` are written first (train/worlds.py), so one
 command makes the data and trains. With ``train.polar.steps`` > 0 the polar descriptor stage
-runs first (train/polar_trainer.py); then the two joint stages (stage 1 PR, stage 2 joint) run
-when they have epochs."""
+runs first (train/polar_trainer.py), then with ``train.local_context.steps`` > 0 the local
+context stage (SpectralGV's keypoint features; commands/train_local_context.py); then the two
+joint stages (stage 1 PR, stage 2 joint) run when they have epochs."""
 
 from __future__ import annotations
 
@@ -46,18 +47,18 @@ def run(args: argparse.Namespace) -> int:
     _generate_worlds(cfg)
     out = Path(args.out or cfg.train.out_dir)
     net = None
+    joint = cfg.train.stage1.epochs + cfg.train.stage2.epochs
+    local = cfg.train.local_context.steps > 0
     if cfg.train.polar.steps > 0:
         net, done = _run_polar(cfg, out, args)
-        joint = cfg.train.stage1.epochs + cfg.train.stage2.epochs
+        if not done or (joint == 0 and not local):
+            return _stage_end(args, out, 'polar', 'polar_final.safetensors', done)
+    if local:
+        from hotfloc_ros.commands.train_local_context import FINAL_NAME, run_local_context
+
+        net, done = run_local_context(cfg, out, args, net)
         if not done or joint == 0:
-            if args.export and done:
-                dest = Path(args.export)
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(out / 'polar_final.safetensors', dest)
-                log.info('exported %s -> %s', out / 'polar_final.safetensors', dest)
-            print(f'hotfloc train: run folder {out} (polar stage '
-                  f'{"finished" if done else "stopped, resume with --resume"})')
-            return 0
+            return _stage_end(args, out, 'local context', FINAL_NAME, done)
     trainer = Trainer(cfg, out, net=net)
     if args.resume and trainer.checkpoint_path.is_file():
         trainer.resume()
@@ -78,6 +79,18 @@ def run(args: argparse.Namespace) -> int:
         log.info('exported %s -> %s', best or 'current network', dest)
     print(f'hotfloc train: run folder {out} (stage {trainer.progress.stage}, '
           f'global step {trainer.progress.global_step})')
+    return 0
+
+
+def _stage_end(args: argparse.Namespace, out: Path, stage: str, final: str, done: bool) -> int:
+    """Export ``OUT/final`` when the stage finished (and --export asks); report the run."""
+    if args.export and done:
+        dest = Path(args.export)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / final, dest)
+        log.info('exported %s -> %s', out / final, dest)
+    print(f'hotfloc train: run folder {out} ({stage} stage '
+          f'{"finished" if done else "stopped, resume with --resume"})')
     return 0
 
 
