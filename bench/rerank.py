@@ -169,7 +169,8 @@ def proxy(seeds: int, noise: float) -> None:
         for level in (0, 1):
             for cap in (512, 4096):
                 for d in (1.6, 3.0):
-                    sgv = SGVReranker(level=level, d_thresh_m=d, max_points=cap)
+                    sgv = SGVReranker(level=level, d_thresh_m=d, max_points=cap,
+                                      offset_sigma_m=0.0)
                     results.setdefault(f'sgv level={level} cap={cap} d={d}', []).append(
                         sgv.scores(query, cands).numpy())
         for cap in (512, 4096):

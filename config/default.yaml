@@ -88,6 +88,7 @@ sgv:  # SpectralGV handcrafted re-ranker.
   local_context_d_thresh_m: 3.0  # m, range [0.01, 100.0]
   max_points: 512  # points, range [16, 100000]
   power_iterations: 5  # range [1, 100]
+  offset_sigma_m: 3.0  # m, range [0.0, 1000.0]
 retrieval:  # Global-descriptor search over the map database (faiss inner product).
   top_k: 20  # candidates, range [1, 1000]
   index: flat  # one of flat|ivf

@@ -20,7 +20,7 @@ train:
   stage2: {epochs: 0}
   generate: {train_seeds: 1020-1067, val_worlds: true, preset: mixed, sessions: 2, submaps: 50}
   local_context:
-    steps: 3000
+    steps: 800
     init_from: weights/cpu-small.safetensors
     pairs: 16
-    val_every: 250
+    val_every: 200

@@ -162,6 +162,10 @@ class SGVConfig:
                                            doc='with local context features')
     max_points: int = spec(512, lo=16, hi=100_000, unit='points')
     power_iterations: int = spec(5, lo=1, hi=100)
+    offset_sigma_m: float = spec(3.0, lo=0.0, hi=1000.0, unit='m',
+                                 doc="score x exp(-o^2 / 2 sigma^2), o = the distance between "
+                                     "the two places implied by the consistent cluster; 0 = "
+                                     "the paper's score")
 
 
 @dataclass

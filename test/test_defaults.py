@@ -12,6 +12,7 @@ from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.database import MapDatabase
 from hotfloc_core.localiser import RefineSettings
 from hotfloc_core.model.backbone import HOTFormerBackbone
+from hotfloc_core.model.local_context import LocalContext
 from hotfloc_core.model.msgv import MSGV
 from hotfloc_core.model.polar import PolarDescriptor
 from hotfloc_core.model.pooling import PyramidAttnPool
@@ -33,6 +34,7 @@ CONSTRUCTORS = [
     (PyramidAttnPool, C.PoolingConfig, {}, set()),
     (Preprocessor, C.PreprocessConfig, {}, set()),
     (SGVReranker, C.SGVConfig, {}, set()),
+    (LocalContext, C.LocalContextConfig, {}, set()),
     (Augmenter, C.TrainAugmentConfig, {}, set()),
     (MapDatabase.open, C.RetrievalConfig, {'nprobe': 'ivf_nprobe'}, set()),
     (CandidateCache, C.RuntimeConfig, {'size': 'candidate_cache'}, set()),
@@ -88,5 +90,6 @@ def test_every_config_fed_constructor_is_checked():
     """A new ``from_config`` on a class of these modules needs an entry in CONSTRUCTORS."""
     checked = {fn.__qualname__.split('.')[0] for fn, *_ in CONSTRUCTORS}
     for cls in (RegistrationHead, RefineSettings, MSGV, PolarDescriptor, HOTFormerBackbone,
-                PyramidAttnPool, Preprocessor, SGVReranker, Augmenter, MapDatabase):
+                PyramidAttnPool, Preprocessor, SGVReranker, LocalContext, Augmenter,
+                MapDatabase):
         assert hasattr(cls, 'from_config') and cls.__name__ in checked

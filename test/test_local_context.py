@@ -3,6 +3,7 @@ the stage learning to match keypoints, SGV on them putting the true place first.
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -12,7 +13,13 @@ import torch
 from hotfloc_core.config import HotflocConfig, ModelConfig, TrainLocalContextConfig
 from hotfloc_core.errors import ModelError
 from hotfloc_core.model.local_context import LocalContext, context_inputs, input_dim
-from hotfloc_core.model.network import HOTFLoc, load_network, save_network
+from hotfloc_core.model.network import (
+    HOTFLoc,
+    default_weights_path,
+    load_network,
+    read_metadata,
+    save_network,
+)
 from hotfloc_core.rerank import make_reranker
 from hotfloc_core.rerank.sgv import SGVReranker
 from hotfloc_core.train.local_context_trainer import (
@@ -185,16 +192,36 @@ def test_make_reranker_picks_the_features():
         make_reranker('sgv', net, cfg)
 
 
-def test_weights_without_the_head_keep_their_fingerprint(tmp_path):
+def test_the_head_is_outside_the_fingerprint_and_old_weights_load_without_it(tmp_path):
+    """Maps do not depend on the head (SGV computes it from stored centroids), so neither its
+    presence nor its values change the fingerprint; weights saved before it load without it."""
+    torch.manual_seed(0)
+    net = HOTFLoc.from_config(ModelConfig())
+    fp = net.fingerprint()
+    with torch.no_grad():
+        net.local_context.mlp[0].weight.add_(1.0)
+    assert net.fingerprint() == fp
+    state = {k: v for k, v in net.state_dict().items() if not k.startswith('local_context.')}
     mc = ModelConfig()
     mc.local_context.enabled = False
-    net = HOTFLoc.from_config(mc)
-    assert net.local_context is None
-    assert not any(k.startswith('local_context.') for k in net.state_dict())
-    fp = net.fingerprint()
-    mc.local_context.radius_m = 20.0        # no tensor depends on it while disabled
-    assert net.fingerprint() == fp
-    save_network(net, tmp_path / 'w.safetensors')
+    old = HOTFLoc.from_config(mc)
+    old.load_state_dict(state)
+    assert old.local_context is None and old.fingerprint() == fp
+    with torch.no_grad():       # a tensor a map depends on does change it
+        old.polar.head.weight.add_(1e-3)
+    assert old.fingerprint() != fp
+    save_network(old, tmp_path / 'w.safetensors')
     loaded = load_network(tmp_path / 'w.safetensors')
-    assert loaded.local_context is None and loaded.fingerprint() == fp
+    assert loaded.local_context is None and loaded.fingerprint() == old.fingerprint()
 
+
+def test_shipped_weights_have_a_trained_head():
+    net = load_network()
+    assert net.local_context is not None
+    record = json.loads(read_metadata(default_weights_path())['local_context_train'])
+    assert record['steps'] == record['val']['step'] > 0
+    # on the validation split SGV with these features (offset prior on) re-ranks within a few
+    # points of retrieval (0.09 on the octree features), better than the paper's score
+    val = record['val']
+    assert val['sgv_recall_at_1'] > val['list_recall_at_1'] - 0.05
+    assert val['sgv_recall_at_1'] > val['sgv_paper_recall_at_1'] + 0.05

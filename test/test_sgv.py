@@ -1,4 +1,6 @@
-"""SpectralGV: a rigidly consistent candidate wins, invariances, batching, config errors."""
+"""SpectralGV: a rigidly consistent candidate wins, invariances, batching, config errors
+(the paper's score: offset_sigma_m=0, the scenes' positives are metres away; the offset prior
+has its own test at the end)."""
 
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ def scene(seed: int, n_neg: int = 4):
 @pytest.mark.parametrize('seed', [0, 1, 2])
 def test_consistent_candidate_ranked_first(seed):
     _, query, pos, negs = scene(seed)
-    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024)
+    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024, offset_sigma_m=0.0)
     cands = negs[:2] + [pos] + negs[2:]
     retrieval = np.linspace(0.9, 0.5, len(cands))     # retrieval prefers the negatives
     order, scores = sgv.rerank(query, cands, retrieval)
@@ -36,13 +38,14 @@ def test_consistent_candidate_ranked_first(seed):
 
 def test_coarser_level_also_separates():
     _, query, pos, negs = scene(3)
-    scores = SGVReranker(level=2, d_thresh_m=1.0).scores(query, [pos] + negs)
+    scores = SGVReranker(level=2, d_thresh_m=1.0, offset_sigma_m=0.0).scores(query, [pos] + negs)
     assert int(scores.argmax()) == 0
 
 
 def test_permutation_and_cap_invariance():
     gen, query, pos, negs = scene(4)
-    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=150)   # below the 300 octants
+    # a cap below the 300 octants
+    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=150, offset_sigma_m=0.0)
     cands = [pos] + negs
     ref = sgv.scores(query, cands)
     shuffled = sgv.scores(permuted(query, gen), [permuted(c, gen) for c in cands])
@@ -53,7 +56,7 @@ def test_batched_equals_one_by_one_and_empty_candidate():
     _, query, pos, negs = scene(5)
     empty = [make_level(torch.zeros(0, 3), torch.zeros(0, lv.feats.shape[1])) for lv in pos]
     cands = [pos, empty] + negs
-    sgv = SGVReranker(d_thresh_m=1.0)
+    sgv = SGVReranker(d_thresh_m=1.0, offset_sigma_m=0.0)
     sgv.candidate_chunk = 3
     batched = sgv.scores(query, cands)
     single = torch.cat([sgv.scores(query, [c]) for c in cands])
@@ -73,8 +76,8 @@ def test_nan_point_gives_finite_scores_and_ranks_last():
     _, query, pos, negs = scene(7, n_neg=2)
     broken = [make_level(lv.xyz.clone(), lv.feats) for lv in negs[0]]
     broken[0].xyz[0, 0] = float('nan')
-    order, scores = SGVReranker(level=0, d_thresh_m=1.0).rerank(query, [broken, pos, negs[1]],
-                                                       np.ones(3))
+    sgv = SGVReranker(level=0, d_thresh_m=1.0, offset_sigma_m=0.0)
+    order, scores = sgv.rerank(query, [broken, pos, negs[1]], np.ones(3))
     assert np.all(np.isfinite(scores)) and order[0] == 1 and scores[0] == 0.0
 
 
@@ -107,3 +110,28 @@ def test_transposed_consistency_matches_the_plain_layout(grad):
                                    spectral_score(m, v, valid), rtol=1e-5, atol=1e-6)
         assert not torch.allclose(v_t, valid.float() / valid.float().norm(dim=1, keepdim=True),
                                   atol=1e-3)   # the iteration moved: a real comparison
+
+
+def test_cluster_offset_recovers_a_known_translation_and_the_prior_prefers_the_same_place():
+    from hotfloc_core.rerank.sgv import sgv_fitness
+    from hotfloc_core.rerank.spectral import cluster_offset
+
+    gen = torch.Generator().manual_seed(5)
+    q = torch.rand(1, 200, 3, generator=gen) * 40 - 20
+    c, s = np.cos(0.7), np.sin(0.7)
+    R = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float32)
+    p = q @ R.T + torch.tensor([3.0, 4.0, 0.5])
+    p[:, 150:] = torch.rand(50, 3, generator=gen) * 40 - 20          # 25 % outliers
+    v = torch.ones(1, 200)
+    v[:, 150:] = 0.01                                               # the cluster: the inliers
+    valid = torch.ones(1, 200, dtype=torch.bool)
+    assert float(cluster_offset(q, p, v, valid)) == pytest.approx(5.0, abs=1e-3)
+    # the same scene seen from the same place and from 6 m away: equally consistent, but the
+    # offset prior ranks the same place first
+    feats = torch.nn.functional.normalize(torch.randn(200, 16, generator=gen), dim=1)
+    near = (q[0] @ R.T + torch.tensor([0.5, 0.0, 0.0]), feats)
+    far = (q[0] @ R.T + torch.tensor([6.0, 0.0, 0.0]), feats)
+    plain = sgv_fitness(q[0], feats, [near, far], 1.0, 5)
+    assert float(plain[0]) == pytest.approx(float(plain[1]), rel=1e-4)
+    prior = sgv_fitness(q[0], feats, [near, far], 1.0, 5, offset_sigma_m=3.0)
+    assert prior[0] > 0.9 * plain[0] and prior[1] < 0.2 * plain[1]

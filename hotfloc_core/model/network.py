@@ -35,6 +35,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_WEIGHTS_NAME = 'cpu-small.safetensors'
 PACKAGE = 'hotfloc_ros'
+# Tensors of the local context head: outside the fingerprint (see HOTFLoc.fingerprint).
+LOCAL_CONTEXT_PREFIX = 'local_context.'
 
 
 class HOTFLoc(nn.Module):
@@ -111,18 +113,21 @@ class HOTFLoc(nn.Module):
     def fingerprint(self) -> str:
         """sha256 over the model config JSON and every tensor of the state dict (name + bytes).
 
-        The registration head's inference settings (``REGISTRATION_INFERENCE_KEYS``) are left
-        out: no tensor and no map entry depends on them, so changing one keeps maps valid."""
+        Left out because no map entry depends on them, so changing them keeps maps valid: the
+        registration head's inference settings (``REGISTRATION_INFERENCE_KEYS``) and the local
+        context head (``local_context.*`` and ``model.local_context``: SpectralGV computes a
+        candidate's features from the centroids the entry stores, at re-ranking time)."""
         cfg = dataclasses.asdict(self.model_cfg)
         for key in REGISTRATION_INFERENCE_KEYS:
             cfg['registration'].pop(key, None)
         if not cfg['polar']['enabled']:     # no tensor depends on them: pooling models keep
             cfg.pop('polar')                # the fingerprint they had before the branch
             cfg['msgv'].pop('polar_fusion', None)
-        if not cfg['local_context']['enabled']:     # weights from before the head keep theirs
-            cfg.pop('local_context')
+        cfg.pop('local_context')
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for name, t in sorted(self.state_dict().items()):
+            if name.startswith(LOCAL_CONTEXT_PREFIX):
+                continue
             h.update(name.encode())
             h.update(str(tuple(t.shape)).encode())
             h.update(t.detach().to('cpu', torch.float32).contiguous().numpy().tobytes())

@@ -30,6 +30,7 @@ from hotfloc_core.errors import ConfigError
 from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_score
 from hotfloc_core.rerank.spectral import (
     capped_concat,
+    cluster_offset,
     consistency_matrix,
     coordinate_subset,
     leading_eigenvector,
@@ -56,11 +57,15 @@ def nearest_feature_matches(fq: torch.Tensor, fp: torch.Tensor,
 
 def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
                 candidates: list[tuple[torch.Tensor, torch.Tensor]], d_thresh_m: float,
-                power_iterations: int) -> torch.Tensor:
+                power_iterations: int, offset_sigma_m: float = 0.0) -> torch.Tensor:
     """Spectral fitness (B,) in [0, 1] of B candidates against one query.
 
     q_xyz (n, 3) metres query frame, q_feat (n, C); candidates: B pairs (xyz (N_b, 3) metres
     candidate frame, feats (N_b, C)). An empty query or candidate scores 0.
+    ``offset_sigma_m`` > 0: the score is multiplied by exp(-o^2 / (2 sigma^2)), o the
+    horizontal offset between the two places implied by the main cluster (``cluster_offset``):
+    a consistent match to a neighbouring place a few metres away counts less than one to the
+    same place. 0 = the paper's score.
     """
     n = int(q_xyz.shape[0])
     if n == 0 or not candidates:
@@ -77,7 +82,11 @@ def sgv_fitness(q_xyz: torch.Tensor, q_feat: torch.Tensor,
     # CPU; equal to the plain layout up to float rounding, which is CPU-dependent)
     m = consistency_matrix(q_xyz[None], corr_p, d_thresh_m, valid, transposed=True)
     v = leading_eigenvector(m, valid, power_iterations, transposed=True)
-    return spectral_score(m, v, valid, transposed=True)
+    score = spectral_score(m, v, valid, transposed=True)
+    if offset_sigma_m > 0:
+        offset = cluster_offset(q_xyz[None], corr_p, v, valid)
+        score = score * torch.exp(-offset.square() / (2.0 * offset_sigma_m ** 2))
+    return score
 
 
 def capped_keypoints(kp_xyz: torch.Tensor, max_points: int) -> torch.Tensor:
@@ -103,8 +112,10 @@ class SGVReranker:
 
     def __init__(self, level: int = 1, d_thresh_m: float = 1.6, max_points: int = 512,
                  power_iterations: int = 5, device: str | torch.device = 'cpu',
-                 candidate_chunk: int = 4, local_context: torch.nn.Module | None = None):
+                 candidate_chunk: int = 4, local_context: torch.nn.Module | None = None,
+                 offset_sigma_m: float = 3.0):
         self.level = int(level)
+        self.offset_sigma_m = float(offset_sigma_m)
         self.d_thresh_m = float(d_thresh_m)
         self.max_points = int(max_points)
         self.power_iterations = int(power_iterations)
@@ -119,7 +130,7 @@ class SGVReranker:
                     local_context: torch.nn.Module | None = None) -> SGVReranker:
         d = cfg.d_thresh_m if local_context is None else cfg.local_context_d_thresh_m
         return cls(cfg.level, d, cfg.max_points, cfg.power_iterations, device,
-                   local_context=local_context)
+                   local_context=local_context, offset_sigma_m=cfg.offset_sigma_m)
 
     def _local(self, levels: list[LevelFeatures], memoise: bool
                ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -143,7 +154,7 @@ class SGVReranker:
             q_xyz, q_feat = self._local(query_levels, memoise=False)
             capped = [self._local(c, memoise=True) for c in candidate_levels_list]
             out = [sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
-                               self.d_thresh_m, self.power_iterations)
+                               self.d_thresh_m, self.power_iterations, self.offset_sigma_m)
                    for i in range(0, len(capped), self.candidate_chunk)]
         return torch.cat(out)
 
@@ -166,7 +177,7 @@ class SGVReranker:
                 [self._level(c) for c in candidate_levels_list], self.max_points)
             capped = list(zip(torch.split(p_xyz, counts), torch.split(p_feat, counts)))
             out = [sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
-                               self.d_thresh_m, self.power_iterations)
+                               self.d_thresh_m, self.power_iterations, self.offset_sigma_m)
                    for i in range(0, len(capped), self.candidate_chunk)]
         return torch.cat(out)
 

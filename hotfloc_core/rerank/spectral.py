@@ -147,6 +147,35 @@ def spectral_score(m: torch.Tensor, v: torch.Tensor, valid: torch.Tensor,
     return vmv / valid.sum(1).clamp(min=1).to(m.dtype)
 
 
+def cluster_offset(q_xyz: torch.Tensor, p_xyz: torch.Tensor, v: torch.Tensor,
+                   valid: torch.Tensor, top: int = 64) -> torch.Tensor:
+    """Horizontal offset (B,) metres between the two clouds' origins implied by the main
+    spectral cluster: the weighted Kabsch fit p = R q + t of the ``top`` correspondences with the
+    largest eigenvector entries (weights = those entries), |t_xy|. For sensor-centred submaps
+    this is the distance between the two places.
+
+    q_xyz (B or 1, n, 3), p_xyz (B, n, 3) metres; v (B, n) leading eigenvectors; valid (B, n).
+    A candidate without valid correspondences gets 0 (its score is 0 anyway).
+    """
+    b, n = int(p_xyz.shape[0]), int(p_xyz.shape[1])
+    if n == 0:
+        return p_xyz.new_zeros(b)
+    w, idx = torch.where(valid, v, torch.zeros_like(v)).topk(min(top, n), dim=1)
+    gather = idx[..., None].expand(-1, -1, 3)
+    a = q_xyz.expand(b, n, 3).gather(1, gather).double()
+    c = p_xyz.gather(1, gather).double()
+    w = w.double() / w.double().sum(1, keepdim=True).clamp(min=1e-12)
+    ca, cc = (w[..., None] * a).sum(1), (w[..., None] * c).sum(1)
+    h = ((a - ca[:, None]) * w[..., None]).transpose(1, 2) @ (c - cc[:, None])      # (B, 3, 3)
+    u, _, vh = torch.linalg.svd(h)
+    d = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
+    fix = torch.ones((b, 3), dtype=h.dtype, device=h.device)
+    fix[:, 2] = torch.where(d == 0, torch.ones_like(d), d)
+    rot = vh.transpose(1, 2) @ (fix[..., None] * u.transpose(1, 2))
+    t = cc - (rot @ ca[..., None])[..., 0]
+    return torch.nan_to_num(t[:, :2].norm(dim=1), nan=0.0).to(p_xyz.dtype)
+
+
 def sorted_minmax(v: torch.Tensor, valid: torch.Tensor, min_spread: float = 0.05) -> torch.Tensor:
     """v (B, n) sorted descending over valid entries and min-max normalised to [0, 1].
 

@@ -11,7 +11,8 @@ keypoint of the second by a multi-positive InfoNCE in which keypoints within
 negatives (both directions). No yaw augmentation: the inputs do not change under a yaw.
 
 Validation (every ``val_every`` steps and at the end): SpectralGV with these features re-ranking
-fixed top-k lists (the descriptor's, computed once), R@1 / R@5 against the lists' own order.
+fixed top-k lists (the descriptor's, computed once), R@1 / R@5 with sgv's offset prior and
+without it (``sgv_paper_*``), and the lists' own R@1.
 Resumable: ``OUT/local_context_checkpoint.safetensors`` every ``train.checkpoint_every_s``;
 ``OUT/local_context_log.csv`` (every step, with samples/s), ``OUT/local_context_val_log.csv``.
 """
@@ -152,7 +153,7 @@ class LocalContextTrainer:
 
     def __init__(self, lc_cfg, out_dir: str | Path, net, train: KeypointSet, seed: int,
                  checkpoint_every_s: float, val: tuple | None = None,
-                 d_thresh_m: float = 3.0) -> None:
+                 d_thresh_m: float = 3.0, offset_sigma_m: float = 0.0) -> None:
         self.cfg = lc_cfg
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -160,6 +161,7 @@ class LocalContextTrainer:
         self.train = train
         self.val = val          # (KeypointSet, lists (Q, k) entry ids, query ids, hit (Q, k))
         self.d_thresh_m = float(d_thresh_m)     # SpectralGV's, at validation
+        self.offset_sigma_m = float(offset_sigma_m)
         self.rng = np.random.default_rng(seed)
         self.checkpoint_every_s = float(checkpoint_every_s)
         self.step = 0
@@ -243,16 +245,20 @@ class LocalContextTrainer:
                 feats[i] = (torch.from_numpy(data.keypoints[i]), self.head.embed(data.inputs[i]))
             return feats[i]
 
-        ranked = []
+        ranked: dict[str, list] = {'sgv': [], 'sgv_paper': []}
         with torch.no_grad():
             for row, (q, cands) in enumerate(zip(queries, lists)):
-                s = sgv_fitness(*side(int(q)), [side(int(c)) for c in cands],
-                                self.d_thresh_m, 5).numpy()
-                ranked.append(hit[row][np.argsort(-s, kind='stable')])
-        h = np.stack(ranked)
-        return {'sgv_recall_at_1': float(h[:, 0].mean()),
-                'sgv_recall_at_5': float(h[:, :5].any(1).mean()),
-                'list_recall_at_1': float(hit[:, 0].mean())}
+                for name, sigma in (('sgv', self.offset_sigma_m), ('sgv_paper', 0.0)):
+                    s = sgv_fitness(*side(int(q)), [side(int(c)) for c in cands],
+                                    self.d_thresh_m, 5, sigma).numpy()
+                    ranked[name].append(hit[row][np.argsort(-s, kind='stable')])
+        out = {}
+        for name, rows in ranked.items():
+            h = np.stack(rows)
+            out[f'{name}_recall_at_1'] = float(h[:, 0].mean())
+            out[f'{name}_recall_at_5'] = float(h[:, :5].any(1).mean())
+        out['list_recall_at_1'] = float(hit[:, 0].mean())
+        return out
 
     def request_stop(self) -> None:
         self._stop = True
@@ -287,6 +293,8 @@ class LocalContextTrainer:
                 self._save()
                 last_ckpt = time.monotonic()
         bar.close()
+        if self.val is not None and (self.last_val is None or self.last_val['step'] != self.step):
+            self.last_val = {'step': self.step, **self.validate()}     # e.g. a finished resume
         self._save()
 
     def _save(self) -> None:

@@ -41,7 +41,7 @@ from hotfloc_core.train.polar_data import BevSet, cross_session_split, cross_sou
 log = logging.getLogger(__name__)
 
 # Metadata of the init file describing the tensors the polar stage keeps unchanged.
-INHERITED_METADATA = ('registration_finetune', 'inference_settings')
+INHERITED_METADATA = ('registration_finetune', 'inference_settings', 'local_context_train')
 
 
 def contrastive_loss(desc: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor,

@@ -92,7 +92,7 @@ def run_local_context(cfg, out: Path, args: argparse.Namespace, net=None):
     val = validation_set(cfg, net, pre)
     trainer = LocalContextTrainer(lc, out, net, train, cfg.train.seed,
                                   cfg.train.checkpoint_every_s, val,
-                                  cfg.sgv.local_context_d_thresh_m)
+                                  cfg.sgv.local_context_d_thresh_m, cfg.sgv.offset_sigma_m)
     if args.max_minutes is None or args.max_minutes > 0:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: trainer.request_stop())
