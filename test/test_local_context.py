@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from hotfloc_core.config import HotflocConfig, ModelConfig, TrainLocalContextConfig
+from hotfloc_core.config import (
+    HotflocConfig,
+    ModelConfig,
+    TrainLocalContextConfig,
+    model_config_from_dict,
+)
 from hotfloc_core.errors import ModelError
 from hotfloc_core.model.local_context import LocalContext, context_inputs, input_dim
 from hotfloc_core.model.network import (
@@ -225,3 +230,51 @@ def test_shipped_weights_have_a_trained_head():
     val = record['val']
     assert val['sgv_recall_at_1'] > val['list_recall_at_1'] - 0.05
     assert val['sgv_recall_at_1'] > val['sgv_paper_recall_at_1'] + 0.05
+
+
+def test_hotfloc_train_local_context_stage_end_to_end(tmp_path):
+    """`hotfloc train` with only train.local_context: --max-minutes 0 stops before a step,
+    --resume finishes and --export writes a loadable model whose head was trained, whose other
+    tensors and fingerprint are init_from's, and whose metadata records the stage."""
+    import yaml
+    from train_helpers import make_run
+
+    from hotfloc_ros.cli import main as cli_main
+
+    runs = [make_run(tmp_path / f'run{s}', seed=40 + s, n_per_session=8) for s in range(2)]
+    model = {'backbone': {'channels': [8, 16, 8], 'num_heads': [2, 2, 2], 'num_blocks': [1, 1],
+                          'patch_size': 8},
+             'polar': {'rings': 16, 'sectors': 32, 'max_radius_m': 15.0,
+                       'channels': [8, 16, 16], 'global_dim': 32, 'harmonics': 1},
+             'local_context': {'hidden': 16, 'dim': 8}}
+    cfg = HotflocConfig()
+    torch.manual_seed(0)
+    mc = model_config_from_dict(model)
+    mc.local_context.enabled = False
+    init = HOTFLoc.from_config(mc)
+    init_path = tmp_path / 'init.safetensors'
+    save_network(init, init_path, {'polar_train': '{"steps": 1}'})
+    config = {
+        'preprocess': {'crop_radius_m': 15.0, 'max_points': 2000},
+        'model': model,
+        'train': {'data': [str(runs[0])], 'val_data': [str(runs[1])],
+                  'cache_dir': str(tmp_path / 'cache'), 'out_dir': str(tmp_path / 'out'),
+                  'num_threads': 1, 'seed': 3, 'stage1': {'epochs': 0}, 'stage2': {'epochs': 0},
+                  'local_context': {'steps': 6, 'init_from': str(init_path), 'pairs': 2,
+                                    'val_every': 3, 'val_top_k': 4}}}
+    path = tmp_path / 'cfg.yaml'
+    path.write_text(yaml.safe_dump(config))
+    weights = tmp_path / 'w.safetensors'
+    assert cli_main(['train', str(path), '--max-minutes', '0', '--export', str(weights)]) == 0
+    assert not weights.exists()
+    assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
+    net = load_network(weights)
+    assert net.local_context is not None and net.fingerprint() == init.fingerprint()
+    meta = read_metadata(weights)
+    assert meta['polar_train'] == '{"steps": 1}'
+    record = json.loads(meta['local_context_train'])
+    assert record['seed'] == 3 and record['val']['step'] == 6
+    assert 0 <= record['val']['sgv_recall_at_1'] <= 1
+    log = (tmp_path / 'out' / 'local_context_log.csv').read_text().splitlines()
+    assert len(log) == 7 and 'pairs_per_s' in log[0]
+    assert cfg.train.local_context.steps == 0      # the default tree runs no such stage
