@@ -89,6 +89,7 @@ sgv:  # SpectralGV handcrafted re-ranker.
   max_points: 512  # points, range [16, 100000]
   power_iterations: 5  # range [1, 100]
   offset_sigma_m: 3.0  # m, range [0.0, 1000.0]
+  retrieval_exponent: 3.0  # range [0.0, 100.0]
 retrieval:  # Global-descriptor search over the map database (faiss inner product).
   top_k: 20  # candidates, range [1, 1000]
   index: flat  # one of flat|ivf

@@ -166,6 +166,11 @@ class SGVConfig:
                                  doc="score x exp(-o^2 / 2 sigma^2), o = the distance between "
                                      "the two places implied by the consistent cluster; 0 = "
                                      "the paper's score")
+    retrieval_exponent: float = spec(3.0, lo=0.0, hi=100.0,
+                                     doc="ranking score = fitness x max(retrieval cosine, 0) ^ "
+                                         "this (the descriptor's similarity as a prior; 3 = "
+                                         "the best on the fusion worlds, docs/training.md); "
+                                         "0 = the fitness alone, as in the paper")
 
 
 @dataclass

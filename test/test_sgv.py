@@ -24,7 +24,8 @@ def scene(seed: int, n_neg: int = 4):
 @pytest.mark.parametrize('seed', [0, 1, 2])
 def test_consistent_candidate_ranked_first(seed):
     _, query, pos, negs = scene(seed)
-    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024, offset_sigma_m=0.0)
+    sgv = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024, offset_sigma_m=0.0,
+                      retrieval_exponent=0.0)
     cands = negs[:2] + [pos] + negs[2:]
     retrieval = np.linspace(0.9, 0.5, len(cands))     # retrieval prefers the negatives
     order, scores = sgv.rerank(query, cands, retrieval)
@@ -34,6 +35,27 @@ def test_consistent_candidate_ranked_first(seed):
     # 30 % clutter: about 70 % of the correspondences are inliers
     assert scores[2] > 0.4 and np.delete(scores, 2).max() < 0.2, scores
     assert np.all(np.diff(scores[order]) <= 0)
+
+
+def test_retrieval_prior_multiplies_the_fitness():
+    _, query, pos, negs = scene(5)
+    cands = negs[:2] + [pos] + negs[2:]
+    retrieval = np.linspace(0.9, 0.5, len(cands))
+    plain = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024, offset_sigma_m=0.0,
+                        retrieval_exponent=0.0)
+    prior = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024, offset_sigma_m=0.0,
+                        retrieval_exponent=3.0)
+    _, fitness = plain.rerank(query, cands, retrieval)
+    order, scores = prior.rerank(query, cands, retrieval)
+    np.testing.assert_allclose(scores, fitness * retrieval ** 3, rtol=1e-6)
+    assert order[0] == 2           # a clear geometric winner survives a weaker retrieval score
+    # a strong enough prior overrides the geometry; a negative cosine counts as 0, not sign-flips
+    _, scores = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024, offset_sigma_m=0.0,
+                            retrieval_exponent=3.0).rerank(query, cands, -retrieval)
+    assert np.all(scores == 0.0)
+    order, _ = SGVReranker(level=0, d_thresh_m=1.0, max_points=1024, offset_sigma_m=0.0,
+                           retrieval_exponent=60.0).rerank(query, cands, retrieval)
+    assert order[0] == 0
 
 
 def test_coarser_level_also_separates():

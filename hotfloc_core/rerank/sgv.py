@@ -106,15 +106,20 @@ def keypoint_features(head: torch.nn.Module, kp_xyz: torch.Tensor, ctx_xyz: torc
 
 class SGVReranker:
     """SpectralGV re-ranker on level ``level`` (0 = finest): keypoint features from the local
-    context head ``local_context`` when given, else the backbone's features of that level."""
+    context head ``local_context`` when given, else the backbone's features of that level.
+
+    ``rerank`` orders by fitness x max(retrieval cosine, 0) ^ ``retrieval_exponent`` (0 = the
+    fitness alone): the descriptor's similarity as a prior against a consistent cluster found
+    by chance at a far place (forests repeat)."""
 
     name = 'sgv'
 
     def __init__(self, level: int = 1, d_thresh_m: float = 1.6, max_points: int = 512,
                  power_iterations: int = 5, device: str | torch.device = 'cpu',
                  candidate_chunk: int = 4, local_context: torch.nn.Module | None = None,
-                 offset_sigma_m: float = 3.0):
+                 offset_sigma_m: float = 3.0, retrieval_exponent: float = 3.0):
         self.level = int(level)
+        self.retrieval_exponent = float(retrieval_exponent)
         self.offset_sigma_m = float(offset_sigma_m)
         self.d_thresh_m = float(d_thresh_m)
         self.max_points = int(max_points)
@@ -130,7 +135,8 @@ class SGVReranker:
                     local_context: torch.nn.Module | None = None) -> SGVReranker:
         d = cfg.d_thresh_m if local_context is None else cfg.local_context_d_thresh_m
         return cls(cfg.level, d, cfg.max_points, cfg.power_iterations, device,
-                   local_context=local_context, offset_sigma_m=cfg.offset_sigma_m)
+                   local_context=local_context, offset_sigma_m=cfg.offset_sigma_m,
+                   retrieval_exponent=cfg.retrieval_exponent)
 
     def _local(self, levels: list[LevelFeatures], memoise: bool
                ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -189,4 +195,7 @@ class SGVReranker:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
         scores = finite_scores(
             self.scores(query_levels, candidate_levels_list).double().cpu().numpy(), self.name)
+        if self.retrieval_exponent > 0:
+            prior = np.clip(np.nan_to_num(np.asarray(retrieval, np.float64), nan=0.0), 0.0, 1.0)
+            scores = scores * prior ** self.retrieval_exponent
         return order_by_score(scores, retrieval), scores
