@@ -81,3 +81,22 @@ def test_set_dotted_validates_and_copies():
     with pytest.raises(ConfigError, match='unknown key'):
         set_dotted(cfg, 'accept.nope', 1)
     assert 'model.backbone.channels' in flatten(cfg)
+
+
+def test_every_shipped_recipe_loads():
+    from pathlib import Path
+    configs = sorted((Path(__file__).resolve().parent.parent / 'config').glob('*.yaml'))
+    assert len(configs) >= 8
+    for path in configs:
+        if path.name == 'localiser.yaml':       # ROS parameter file, not a config tree
+            continue
+        load_config(path)
+    release = load_config(configs[0].parent / 'train_release.yaml').train
+    # the release recipe runs both stages of the separate recipes, on the same worlds
+    polar = load_config(configs[0].parent / 'train_polar.yaml').train
+    local = load_config(configs[0].parent / 'train_local_context.yaml').train
+    assert release.polar == polar.polar and release.generate == polar.generate
+    assert release.local_context.steps == local.local_context.steps
+    assert release.local_context.pairs == local.local_context.pairs
+    assert [p.rsplit('/', 1)[1] for p in release.local_context.data] == \
+        [f'mixed_{s}' for s in range(1020, 1068)]
