@@ -6,12 +6,16 @@ and the descriptor's top-k to an npz, then scores SGV variants of the local cont
 (keypoint level, cap, distance threshold, offset prior, pose verification) in seconds each.
 
     .venv/bin/python bench/sgv_sweep.py weights/cpu-small.safetensors \
-        data/train/val/mixed_200{0,1,2,3} --cache-npz bench_out/split_levels.npz
+        data/train/val/mixed_200{0,1,2,3} --cache-npz bench_out/split_levels.npz \
+        --variants a0,a1,a2,a3,a4,a6,a8,a16 --json bench_out/sgv_prior_val.json
+    .venv/bin/python bench/sgv_sweep.py plot docs/img/sgv_retrieval_prior.png \
+        bench_out/sgv_prior_fusion.json:fusion bench_out/sgv_prior_val.json:validation
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -156,7 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--cache', default='cache/train')
     ap.add_argument('--cache-npz', default=str(REPO / 'bench_out' / 'split_levels.npz'))
     ap.add_argument('--threads', type=int, default=2)
-    ap.add_argument('--variants', default='base', help='comma list of names in VARIANTS')
+    ap.add_argument('--variants', default='base',
+                    help='comma list: base, nosigma, cap1024, d2, ..., a<exponent> (the '
+                         'retrieval prior, e.g. a3), a<e>s0 (without the offset prior)')
+    ap.add_argument('--json', default=None, help='write {variant: R@1} here')
     args = ap.parse_args(argv)
 
     import torch
@@ -199,14 +206,13 @@ def main(argv: list[str] | None = None) -> int:
         'ratio9': dict(level=1, cap=512, d=3.0, sigma=3.0, ratio=0.9),
         'ratio8': dict(level=1, cap=512, d=3.0, sigma=3.0, ratio=0.8),
         'mutual1024': dict(level=1, cap=1024, d=3.0, sigma=3.0, mutual=True),
-        'alpha1': dict(level=1, cap=512, d=3.0, sigma=3.0, alpha=1.0),
-        'alpha4': dict(level=1, cap=512, d=3.0, sigma=3.0, alpha=4.0),
     }
-    for a in (2, 3, 4, 6, 8, 12, 16, 24):
+    for a in (0, 1, 2, 3, 4, 6, 8, 12, 16, 24):
         variants[f'a{a}'] = dict(level=1, cap=512, d=3.0, sigma=3.0, alpha=float(a))
         variants[f'a{a}s0'] = dict(level=1, cap=512, d=3.0, sigma=0.0, alpha=float(a))
         variants[f'a{a}c1024'] = dict(level=1, cap=1024, d=3.0, sigma=3.0, alpha=float(a))
     feats: dict = {}
+    results = {'queries': len(top), 'descriptor': float(hit0.mean()), 'variants': {}}
     for name in args.variants.split(','):
         v = variants[name]
         key = (v['level'], v['cap'])
@@ -235,11 +241,44 @@ def main(argv: list[str] | None = None) -> int:
                 hits.append(dist[qi, best] <= args.radius)
         ms = (time.perf_counter() - t0) * 1e3 / len(top)
         hits, picked = np.array(hits), np.array(picked)
+        results['variants'][name] = {'recall_at_1': float(hits.mean()), 'ms_per_query': ms,
+                                     **v}
         print(f'{name:<12} R@1 {hits.mean():.3f}  gained {int((hits & ~hit0).sum()):3d} '
               f'lost {int((~hits & hit0).sum()):3d}  misses at 3-6 m '
               f'{int(((picked > 3) & (picked <= 6)).sum())}  {ms:.0f} ms/query  {v}')
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=1))
     return 0
 
 
+def plot_exponents(jsons: list[str], labels: list[str], out: str) -> None:
+    """R@1 against the retrieval prior's exponent (the a<e> variants) of each sweep JSON."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for path, label in zip(jsons, labels):
+        res = json.loads(Path(path).read_text())
+        pts = sorted((v['alpha'], v['recall_at_1']) for n, v in res['variants'].items()
+                     if n.startswith('a') and 'alpha' in v and v['cap'] == 512
+                     and v['sigma'] > 0)
+        line, = ax.plot(*zip(*pts), 'o-', label=f"{label}: SGV ({res['queries']} queries)")
+        ax.axhline(res['descriptor'], ls='--', color=line.get_color(), lw=1,
+                   label=f'{label}: descriptor')
+    ax.axvline(3.0, color='grey', lw=0.8)
+    ax.set_xlabel('sgv.retrieval_exponent (score = fitness x cosine^e)')
+    ax.set_ylabel('R@1 (3 m)')
+    ax.legend(fontsize=7, loc='lower right')
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+
+
 if __name__ == '__main__':
+    if len(sys.argv) > 1 and sys.argv[1] == 'plot':
+        # plot OUT.png A.json:LABEL [B.json:LABEL ...]
+        pairs = [a.rsplit(':', 1) for a in sys.argv[3:]]
+        plot_exponents([p for p, _ in pairs], [lb for _, lb in pairs], sys.argv[2])
+        sys.exit(0)
     sys.exit(main())
