@@ -287,14 +287,10 @@ def test_fusion_fit_learns_which_score_to_trust():
             pytest.approx(out['recall_at_1_fused'])
 
 
-def test_hotfloc_train_polar_stage_end_to_end(tmp_path):
-    """`hotfloc train` with train.polar: stops on --max-minutes with a checkpoint, --resume
-    finishes, the fusion is fitted on its own worlds and the export is a loadable model whose
-    backbone is init_from's and whose polar branch and fusion were trained."""
-    import yaml
+def _polar_stage_setup(tmp_path):
+    """(init network saved to tmp_path/init.safetensors, `hotfloc train` config dict of a tiny
+    polar stage that starts from it)."""
     from train_helpers import make_run
-
-    from hotfloc_ros.cli import main as cli_main
 
     runs = [make_run(tmp_path / f'run{s}', seed=30 + s, n_per_session=10) for s in range(3)]
     cfg = _polar_cfg(tmp_path, 0)
@@ -315,6 +311,18 @@ def test_hotfloc_train_polar_stage_end_to_end(tmp_path):
                   'polar': {'steps': 6, 'init_from': str(init_path), 'worlds_per_batch': 2,
                             'anchors_per_world': 4, 'val_every': 3, 'train_val_worlds': 1,
                             'fusion_data': [str(runs[2])], 'fusion_top_k': 5}}}
+    return init, config
+
+
+def test_hotfloc_train_polar_stage_end_to_end(tmp_path):
+    """`hotfloc train` with train.polar: stops on --max-minutes with a checkpoint, --resume
+    finishes, the fusion is fitted on its own worlds and the export is a loadable model whose
+    backbone is init_from's and whose polar branch and fusion were trained."""
+    import yaml
+
+    from hotfloc_ros.cli import main as cli_main
+
+    init, config = _polar_stage_setup(tmp_path)
     path = tmp_path / 'cfg.yaml'
     path.write_text(yaml.safe_dump(config))
     weights = tmp_path / 'w.safetensors'
@@ -332,3 +340,31 @@ def test_hotfloc_train_polar_stage_end_to_end(tmp_path):
     assert not torch.equal(init_state['polar.head.weight'], state['polar.head.weight'])
     log = (tmp_path / 'out' / 'polar_log.csv').read_text().splitlines()
     assert len(log) == 7 and 'samples_per_s' in log[0]
+
+
+def test_hotfloc_train_polar_then_local_context_keeps_both_records(tmp_path):
+    """The release recipe's shape: the polar stage, then the local context stage on its
+    network; the export has both trained parts and keeps the polar stage's records."""
+    import json
+
+    import yaml
+
+    from hotfloc_ros.cli import main as cli_main
+
+    init, config = _polar_stage_setup(tmp_path)
+    config['model']['local_context'] = {'hidden': 16, 'dim': 8}
+    config['train']['local_context'] = {'steps': 3, 'pairs': 2, 'val_every': 3,
+                                        'val_top_k': 4}
+    path = tmp_path / 'cfg.yaml'
+    path.write_text(yaml.safe_dump(config))
+    weights = tmp_path / 'w.safetensors'
+    assert cli_main(['train', str(path), '--export', str(weights)]) == 0
+    net = load_network(weights)
+    assert net.local_context is not None and net.msgv.fusion is not None
+    meta = read_metadata(weights)
+    polar = read_metadata(tmp_path / 'out' / 'polar_final.safetensors')
+    for key in ('polar_train', 'polar_fusion', 'stage', 'global_step'):
+        assert meta[key] == polar[key], key
+    assert json.loads(meta['local_context_train'])['val']['step'] == 3
+    assert net.fingerprint() == load_network(tmp_path / 'out' /
+                                             'polar_final.safetensors').fingerprint()

@@ -56,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     if local:
         from hotfloc_ros.commands.train_local_context import FINAL_NAME, run_local_context
 
-        net, done = run_local_context(cfg, out, args, net)
+        net, done = run_local_context(cfg, out, args, net,
+                                      records_from=out / 'polar_final.safetensors')
         if not done or joint == 0:
             return _stage_end(args, out, 'local context', FINAL_NAME, done)
     trainer = Trainer(cfg, out, net=net)

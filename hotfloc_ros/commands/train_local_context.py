@@ -69,8 +69,11 @@ def validation_set(cfg, net, pre):
     return keys, lists, split.queries, hit
 
 
-def run_local_context(cfg, out: Path, args: argparse.Namespace, net=None):
-    """Train the head; returns (network, finished)."""
+def run_local_context(cfg, out: Path, args: argparse.Namespace, net=None,
+                      records_from: Path | None = None):
+    """Train the head; returns (network, finished). ``net``: the previous stage's network,
+    whose file ``records_from`` holds the training records the export keeps (without ``net``
+    they come from ``train.local_context.init_from``)."""
     import torch
 
     from hotfloc_core.config_base import to_dict
@@ -80,7 +83,8 @@ def run_local_context(cfg, out: Path, args: argparse.Namespace, net=None):
     from hotfloc_core.train.local_context_trainer import KeypointSet, LocalContextTrainer
 
     lc = cfg.train.local_context
-    source_meta = {} if net is not None or not lc.init_from else read_metadata(lc.init_from)
+    records = records_from if net is not None else (lc.init_from or None)
+    source_meta = read_metadata(records) if records else {}
     net = start_network(cfg, net)
     torch.set_num_threads(cfg.train.num_threads)
     pre = Preprocessor.from_config(cfg.preprocess)
