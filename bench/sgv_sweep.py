@@ -68,20 +68,6 @@ def split_levels(cache: dict) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return l0, l1
 
 
-def kabsch(a, c, w):
-    """Weighted rigid fit c = R a + t; a, c (B, n, 3) float64, w (B, n) -> R (B,3,3), t (B,3)."""
-    import torch
-    w = w / w.sum(1, keepdim=True).clamp(min=1e-12)
-    ca, cc = (w[..., None] * a).sum(1), (w[..., None] * c).sum(1)
-    h = ((a - ca[:, None]) * w[..., None]).transpose(1, 2) @ (c - cc[:, None])
-    u, _, vh = torch.linalg.svd(h)
-    d = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
-    fix = torch.ones((a.shape[0], 3), dtype=h.dtype)
-    fix[:, 2] = torch.where(d == 0, torch.ones_like(d), d)
-    rot = vh.transpose(1, 2) @ (fix[..., None] * u.transpose(1, 2))
-    return rot, cc - (rot @ ca[..., None])[..., 0]
-
-
 def variant_scores(q, cands, v, retrieval=None):
     """Scores (k,) of one query against its candidates for variant v (a dict)."""
     import torch
@@ -91,6 +77,7 @@ def variant_scores(q, cands, v, retrieval=None):
         consistency_matrix,
         leading_eigenvector,
         spectral_score,
+        weighted_kabsch,
     )
     q_xyz, q_feat, q_ref = q
     fq = F.normalize(q_feat, dim=-1)
@@ -117,7 +104,7 @@ def variant_scores(q, cands, v, retrieval=None):
     g = idx[..., None].expand(-1, -1, 3)
     a = q_xyz.expand(len(cands), n, 3).gather(1, g).double()
     c = corr.gather(1, g).double()
-    rot, t = kabsch(a, c, w.double())
+    rot, t = weighted_kabsch(a, c, w.double())
     if v.get('refine'):
         # point-to-point ICP of the query's reference centroids onto the candidate's
         for _ in range(v['refine']):
@@ -130,8 +117,9 @@ def variant_scores(q, cands, v, retrieval=None):
                     new_r.append(rot[b])
                     new_t.append(t[b])
                     continue
-                r2, t2 = kabsch(q_ref.double()[keep][None], cand[2].double()[nn[keep]][None],
-                                torch.ones((1, int(keep.sum())), dtype=torch.float64))
+                r2, t2 = weighted_kabsch(
+                    q_ref.double()[keep][None], cand[2].double()[nn[keep]][None],
+                    torch.ones((1, int(keep.sum())), dtype=torch.float64))
                 new_r.append(r2[0])
                 new_t.append(t2[0])
             rot, t = torch.stack(new_r), torch.stack(new_t)

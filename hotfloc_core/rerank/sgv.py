@@ -154,15 +154,13 @@ class SGVReranker:
                 self._memo[levels[0]] = (key, xyz, feats)
         return xyz, feats
 
-    def _local_scores(self, query_levels: list[LevelFeatures],
-                      candidate_levels_list: list[list[LevelFeatures]]) -> torch.Tensor:
-        with torch.no_grad():
-            q_xyz, q_feat = self._local(query_levels, memoise=False)
-            capped = [self._local(c, memoise=True) for c in candidate_levels_list]
-            out = [sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
-                               self.d_thresh_m, self.power_iterations, self.offset_sigma_m)
-                   for i in range(0, len(capped), self.candidate_chunk)]
-        return torch.cat(out)
+    def _fitness(self, q_xyz: torch.Tensor, q_feat: torch.Tensor,
+                 capped: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """sgv_fitness of every candidate, ``candidate_chunk`` at a time."""
+        return torch.cat([sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
+                                      self.d_thresh_m, self.power_iterations,
+                                      self.offset_sigma_m)
+                          for i in range(0, len(capped), self.candidate_chunk)])
 
     def _level(self, levels: list[LevelFeatures]) -> LevelFeatures:
         if self.level >= len(levels):
@@ -175,17 +173,16 @@ class SGVReranker:
         """Fitness (k,) float32 in [0, 1] of every candidate, in input order."""
         if not candidate_levels_list:
             return torch.zeros(0)
-        if self.local_context is not None:
-            return self._local_scores(query_levels, candidate_levels_list)
         with torch.no_grad():
-            q_xyz, q_feat, _ = capped_concat([self._level(query_levels)], self.max_points)
-            p_xyz, p_feat, counts = capped_concat(
-                [self._level(c) for c in candidate_levels_list], self.max_points)
-            capped = list(zip(torch.split(p_xyz, counts), torch.split(p_feat, counts)))
-            out = [sgv_fitness(q_xyz, q_feat, capped[i:i + self.candidate_chunk],
-                               self.d_thresh_m, self.power_iterations, self.offset_sigma_m)
-                   for i in range(0, len(capped), self.candidate_chunk)]
-        return torch.cat(out)
+            if self.local_context is not None:
+                q_xyz, q_feat = self._local(query_levels, memoise=False)
+                capped = [self._local(c, memoise=True) for c in candidate_levels_list]
+            else:
+                q_xyz, q_feat, _ = capped_concat([self._level(query_levels)], self.max_points)
+                p_xyz, p_feat, counts = capped_concat(
+                    [self._level(c) for c in candidate_levels_list], self.max_points)
+                capped = list(zip(torch.split(p_xyz, counts), torch.split(p_feat, counts)))
+            return self._fitness(q_xyz, q_feat, capped)
 
     def rerank(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]],
@@ -196,6 +193,6 @@ class SGVReranker:
         scores = finite_scores(
             self.scores(query_levels, candidate_levels_list).double().cpu().numpy(), self.name)
         if self.retrieval_exponent > 0:
-            prior = np.clip(np.nan_to_num(np.asarray(retrieval, np.float64), nan=0.0), 0.0, 1.0)
+            prior = np.clip(np.nan_to_num(retrieval, nan=0.0), 0.0, 1.0)
             scores = scores * prior ** self.retrieval_exponent
         return order_by_score(scores, retrieval), scores

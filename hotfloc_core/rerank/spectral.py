@@ -164,16 +164,23 @@ def cluster_offset(q_xyz: torch.Tensor, p_xyz: torch.Tensor, v: torch.Tensor,
     gather = idx[..., None].expand(-1, -1, 3)
     a = q_xyz.expand(b, n, 3).gather(1, gather).double()
     c = p_xyz.gather(1, gather).double()
-    w = w.double() / w.double().sum(1, keepdim=True).clamp(min=1e-12)
+    _, t = weighted_kabsch(a, c, w.double())
+    return torch.nan_to_num(t[:, :2].norm(dim=1), nan=0.0).to(p_xyz.dtype)
+
+
+def weighted_kabsch(a: torch.Tensor, c: torch.Tensor, w: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted rigid fit c = R a + t of B point sets: a, c (B, n, 3), w (B, n) >= 0 (any
+    scale) -> R (B, 3, 3), t (B, 3); a proper rotation (det +1)."""
+    w = w / w.sum(1, keepdim=True).clamp(min=1e-12)
     ca, cc = (w[..., None] * a).sum(1), (w[..., None] * c).sum(1)
     h = ((a - ca[:, None]) * w[..., None]).transpose(1, 2) @ (c - cc[:, None])      # (B, 3, 3)
     u, _, vh = torch.linalg.svd(h)
     d = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
-    fix = torch.ones((b, 3), dtype=h.dtype, device=h.device)
+    fix = torch.ones((a.shape[0], 3), dtype=h.dtype, device=h.device)
     fix[:, 2] = torch.where(d == 0, torch.ones_like(d), d)
     rot = vh.transpose(1, 2) @ (fix[..., None] * u.transpose(1, 2))
-    t = cc - (rot @ ca[..., None])[..., 0]
-    return torch.nan_to_num(t[:, :2].norm(dim=1), nan=0.0).to(p_xyz.dtype)
+    return rot, cc - (rot @ ca[..., None])[..., 0]
 
 
 def sorted_minmax(v: torch.Tensor, valid: torch.Tensor, min_spread: float = 0.05) -> torch.Tensor:
