@@ -90,6 +90,8 @@ sgv:  # SpectralGV handcrafted re-ranker.
   power_iterations: 5  # range [1, 100]
   offset_sigma_m: 3.0  # m, range [0.0, 1000.0]
   retrieval_exponent: 3.0  # range [0.0, 100.0]
+msgv:  # MSGV re-ranker at inference (the head itself is model.msgv).
+  geometry: false
 retrieval:  # Global-descriptor search over the map database (faiss inner product).
   top_k: 20  # candidates, range [1, 1000]
   index: flat  # one of flat|ivf

@@ -174,6 +174,18 @@ class SGVConfig:
 
 
 @dataclass
+class MSGVInferenceConfig:
+    """MSGV re-ranker at inference (the head itself is model.msgv)."""
+
+    geometry: bool = spec(False, doc="compute MSGV's geometric logit for the polar fusion; "
+                                     'false = the fusion of the polar similarity and the '
+                                     'retrieval score only (the shipped fit weighs the logit '
+                                     '-0.12: no top-1 of 655 lists changes without it, ~60 '
+                                     'ms less per query; docs/training.md). Networks without '
+                                     'the fusion always compute it')
+
+
+@dataclass
 class RegistrationConfig:
     """Coarse-to-fine registration head (GeoTransformer + patches + Sinkhorn + LGR)."""
 
@@ -580,6 +592,7 @@ class HotflocConfig:
     preprocess: PreprocessConfig = section(PreprocessConfig)
     model: ModelConfig = section(ModelConfig)
     sgv: SGVConfig = section(SGVConfig)
+    msgv: MSGVInferenceConfig = section(MSGVInferenceConfig)
     retrieval: RetrievalConfig = section(RetrievalConfig)
     accept: AcceptConfig = section(AcceptConfig)
     refine: RefineConfig = section(RefineConfig)

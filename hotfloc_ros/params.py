@@ -31,8 +31,8 @@ READ_ONLY = (
     'node.odom_topic', 'node.reliability', 'node.input_mode', 'node.pipelined',
 )
 # Changing these requires the Localiser to be rebuilt (the worker does it before the next submap).
-LOCALISER_SECTIONS = ('reranker', 'aerial_reranker', 'preprocess.', 'sgv.', 'retrieval.',
-                      'accept.', 'refine.')
+LOCALISER_SECTIONS = ('reranker', 'aerial_reranker', 'preprocess.', 'sgv.', 'msgv.',
+                      'retrieval.', 'accept.', 'refine.')
 
 
 @dataclass(frozen=True)

@@ -368,3 +368,51 @@ def test_hotfloc_train_polar_then_local_context_keeps_both_records(tmp_path):
     assert json.loads(meta['local_context_train'])['val']['step'] == 3
     assert net.fingerprint() == load_network(tmp_path / 'out' /
                                              'polar_final.safetensors').fingerprint()
+
+
+def test_msgv_without_geometry_fuses_polar_and_retrieval_only():
+    """msgv.geometry false: MSGV's logit is never computed and the fused score is the fusion
+    of the polar similarity and the retrieval score; true: the logit enters with its weight."""
+    from hotfloc_core.model.msgv import MSGV
+    from hotfloc_core.rerank import make_reranker
+    from hotfloc_core.rerank.polar import PolarMaps
+    from hotfloc_core.types import LevelFeatures
+
+    torch.manual_seed(0)
+    net = PolarDescriptor(32, 64, 30.0, (8, 16, 32), 1, 32, align_stages=2).eval()
+    places = [polar_bev(torch.from_numpy(_forest(s)), 32, 64, 30.0) for s in range(4)]
+    with torch.no_grad():
+        maps, _ = net.maps_and_descriptors(torch.stack(places))
+    msgv = MSGV([8], [8], [2.0], feat_dim=8, polar_fusion=True).eval()
+    with torch.no_grad():
+        msgv.fusion.linear.weight.copy_(torch.tensor([[5.0, 10.0, 2.0]]))
+    calls = []
+    real_logits = msgv.logits
+    msgv.logits = lambda q, c: calls.append(len(c)) or real_logits(q, c)
+    gen = torch.Generator().manual_seed(1)
+    level = lambda: [LevelFeatures(torch.rand(16, 3, generator=gen) * 20,  # noqa: E731
+                                   torch.randn(16, 8, generator=gen),
+                                   torch.full((16,), -1, dtype=torch.long),
+                                   torch.zeros(16, dtype=torch.long))]
+    query, cands = level(), [level() for _ in range(4)]
+    retrieval = np.array([0.9, 0.8, 0.7, 0.6])
+    polar = PolarMaps(torch.roll(maps[2], 5, -1), maps)
+    shell = type('Net', (), {'msgv': msgv, 'polar': net})()
+    cfg = HotflocConfig()
+    assert cfg.msgv.geometry is False
+    order, probs = make_reranker('msgv', shell, cfg).rerank(query, cands, retrieval, polar=polar)
+    assert calls == [] and order[0] == 2
+    from hotfloc_core.model.polar import aligned_similarity
+    sim, _ = aligned_similarity(polar.query, polar.candidates)
+    with torch.no_grad():
+        expected = torch.sigmoid(10.0 * sim + 2.0 * torch.tensor(retrieval).float()
+                                 + msgv.fusion.linear.bias).numpy()
+    np.testing.assert_allclose(probs, expected, rtol=1e-5)
+    cfg.msgv.geometry = True
+    _, with_logit = make_reranker('msgv', shell, cfg).rerank(query, cands, retrieval,
+                                                             polar=polar)
+    assert calls == [4]
+    with torch.no_grad():
+        logit = real_logits(query, cands).numpy()
+    np.testing.assert_allclose(np.log(with_logit / (1 - with_logit)) -
+                               np.log(probs / (1 - probs)), 5.0 * logit, rtol=1e-3, atol=1e-4)

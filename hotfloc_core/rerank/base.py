@@ -10,6 +10,7 @@ retrieval score first, then the input order.
 
 from __future__ import annotations
 
+import logging
 from typing import Any, Protocol
 
 import numpy as np
@@ -19,6 +20,8 @@ from hotfloc_core.config import RERANKER_NAMES, HotflocConfig
 from hotfloc_core.errors import ConfigError, ModelError
 from hotfloc_core.rerank.scores import check_lengths, finite_scores, order_by_score
 from hotfloc_core.types import LevelFeatures
+
+log = logging.getLogger(__name__)
 
 
 class Reranker(Protocol):
@@ -50,13 +53,22 @@ class MSGVReranker:
 
     With the polar fusion (``model.msgv.polar_fusion``, networks with the polar branch) beta is
     the sigmoid of the learned fusion of MSGV's logit, the yaw-aligned polar similarity and the
-    retrieval score (``model.msgv.PolarFusion``)."""
+    retrieval score (``model.msgv.PolarFusion``). ``geometry=False`` (``msgv.geometry``) feeds
+    the fusion 0 for MSGV's logit instead of computing it; without the fusion it is always
+    computed."""
 
     name = 'msgv'
 
-    def __init__(self, msgv: torch.nn.Module):
+    def __init__(self, msgv: torch.nn.Module, geometry: bool = True):
         self.msgv = msgv
-        self.needs_polar = getattr(msgv, 'fusion', None) is not None
+        fusion = getattr(msgv, 'fusion', None)
+        self.needs_polar = fusion is not None
+        self.geometry = bool(geometry) or fusion is None
+        if not self.geometry:
+            weight = float(fusion.linear.weight.detach()[0, 0])
+            if abs(weight) > 1.0:
+                log.warning("msgv.geometry is off but the fusion weighs MSGV's logit %.2f: "
+                            'set msgv.geometry: true for these weights', weight)
 
     def rerank(self, query_levels: list[LevelFeatures],
                candidate_levels_list: list[list[LevelFeatures]],
@@ -69,7 +81,8 @@ class MSGVReranker:
         query = [_on(lv, device) for lv in query_levels]
         cands = [[_on(lv, device) for lv in c] for c in candidate_levels_list]
         with torch.no_grad():
-            logits = self.msgv.logits(query, cands)
+            logits = self.msgv.logits(query, cands) if self.geometry else \
+                torch.zeros(len(cands), device=device)
             if self.needs_polar:
                 from hotfloc_core.rerank.polar import polar_scores
 
@@ -119,5 +132,5 @@ def make_reranker(name: str, network: Any, cfg: HotflocConfig) -> Reranker:
         msgv = getattr(network, 'msgv', None)
         if msgv is None:
             raise ModelError("reranker 'msgv' needs a network with an MSGV head (.msgv)")
-        return MSGVReranker(msgv)
+        return MSGVReranker(msgv, geometry=cfg.msgv.geometry)
     raise ConfigError(f"reranker: '{name}' is not one of {list(RERANKER_NAMES)}")
