@@ -74,11 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     from _head_settings import apply_config_settings, apply_head_settings
     from tqdm import tqdm
 
+    from hotfloc_core import localiser as localiser_module
     from hotfloc_core.config import HotflocConfig
     from hotfloc_core.eval.report import write_json
     from hotfloc_core.geometry import rre_deg, rte_m
     from hotfloc_core.localiser import Localiser, estimate_pose
     from hotfloc_core.mapping import write_map_from_clouds
+    from hotfloc_core.model.icp import refine_registration
     from hotfloc_core.model.network import load_network
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.datasets import SubmapSet
@@ -115,9 +117,11 @@ def main(argv: list[str] | None = None) -> int:
                 loc.selection, loc.max_registrations = selection, n_reg
                 loc.confident_inliers = confident
                 loc.agree_inliers = 0 if name in AGREEMENT_OFF else cfg.accept.agree_inliers
-                calls = {'_register_pair': 0, '_refine_pair': 0}
-                for method in calls:
-                    setattr(loc, method, _counted(getattr(loc, method), method, calls))
+                calls = {'_register_pair': 0, 'refine_registration': 0}
+                loc._register_pair = _counted(loc._register_pair, '_register_pair', calls)
+                # ICP runs (the head's start and the polar yaw start count one each)
+                localiser_module.refine_registration = _counted(
+                    refine_registration, 'refine_registration', calls)
                 for q in tqdm(qs, desc=f'{Path(world).name}: {name}', leave=False):
                     query = loc.encode(Submap(data.points[q], int(q)))
                     calls.update(dict.fromkeys(calls, 0))
@@ -131,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
                     r['success'].append(ok)
                     r['accepted'].append(res.accepted)
                     r['registrations'].append(calls['_register_pair'])
-                    r['refinements'].append(calls['_refine_pair'])
+                    r['refinements'].append(calls['refine_registration'])
                     r['ms'].append(ms)
     out = {'weights': args.weights, 'reranker': reranker, 'data': args.data,
            'threads': args.threads, 'head': args.head, 'policies': {}}

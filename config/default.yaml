@@ -128,6 +128,7 @@ refine:  # ICP refinement of the best registrations on the fine-level octant cen
   search_yaw_step_deg: 3.0  # deg, range [0.1, 90.0]
   search_xy_m: 4.0  # m, range [0.0, 50.0]
   search_xy_step_m: 1.0  # m, range [0.05, 10.0]
+  polar_yaw: true
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32)
   device: cpu
   num_threads: 1  # threads, range [1, 256]

@@ -346,6 +346,12 @@ class RefineConfig:
     search_xy_m: float = spec(4.0, lo=0.0, hi=50.0, unit='m',
                               doc='its horizontal offsets up to this in x and y')
     search_xy_step_m: float = spec(1.0, lo=0.05, hi=10.0, unit='m', doc='its offset step')
+    polar_yaw: bool = spec(True, doc='an attempt below accept.min_inliers is also refined from '
+                                     "the yaw of the polar maps' alignment (translation 0) and "
+                                     'keeps the start with most recounted inliers: where the '
+                                     "head's pose is off (sparse sensors), the polar yaw + ICP "
+                                     'is often right (networks with the polar branch, ground '
+                                     'maps)')
 
     def validate(self, path: str) -> None:
         if not self.radii_m:

@@ -11,6 +11,7 @@ first) so evaluation can still measure it.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -27,6 +28,7 @@ from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import rre_deg, rte_m
 from hotfloc_core.model.fitness_search import FitnessSearch
 from hotfloc_core.model.icp import refine_registration
+from hotfloc_core.model.polar import polar_yaw_start
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
 log = logging.getLogger(__name__)
@@ -102,6 +104,7 @@ class RefineSettings:
     search_yaw_step_deg: float = _REFINE_DEFAULTS.search_yaw_step_deg
     search_xy_m: float = _REFINE_DEFAULTS.search_xy_m
     search_xy_step_m: float = _REFINE_DEFAULTS.search_xy_step_m
+    polar_yaw: bool = _REFINE_DEFAULTS.polar_yaw
 
     @classmethod
     def from_config(cls, cfg) -> RefineSettings:
@@ -109,7 +112,7 @@ class RefineSettings:
                    int(cfg.iterations), float(cfg.tolerance_m), int(cfg.hypotheses),
                    int(cfg.screen_points), int(cfg.fine_points), float(cfg.search_yaw_deg),
                    float(cfg.search_yaw_step_deg), float(cfg.search_xy_m),
-                   float(cfg.search_xy_step_m))
+                   float(cfg.search_xy_step_m), bool(cfg.polar_yaw))
 
     @property
     def search(self) -> FitnessSearch | None:
@@ -122,6 +125,8 @@ class RefineSettings:
 
 # One source of defaults: a hand-built Localiser behaves like the node with the default config.
 _DEFAULTS = HotflocConfig()
+# The polar yaw start is skipped when the refined pose's rotation is already this close to it.
+POLAR_YAW_SAME_DEG = 10.0
 
 
 def _ms(t0: float) -> float:
@@ -408,7 +413,7 @@ class Localiser:
             try:
                 reg = self._register_pair(query.levels, levels, db, cand.index)
                 if first_passing:
-                    reg = self._refine_pair(query.levels, levels, reg)
+                    reg = self._refine_pair(query, levels, reg, db, cand.index)
             except (RegistrationError, InputError) as exc:
                 reasons.append(f'#{rank} (map {cand.index}): {exc}')
                 continue
@@ -418,7 +423,7 @@ class Localiser:
                                              and reg.inlier_count >= self.confident_inliers)):
                 break
         if not first_passing and self.refine.candidates:
-            attempts = self._refine_most_inliers(query, attempts, reasons)
+            attempts = self._refine_most_inliers(query, attempts, reasons, db)
         gated = [(rank, cand, reg, self._gate(reg, cand)) for rank, cand, reg, _ in attempts]
         reasons += [f'#{rank} (map {cand.index}): {why}' for rank, cand, _, why in gated if why]
         passing = [a for a in gated if not a[3]]
@@ -461,9 +466,11 @@ class Localiser:
                 break
             try:
                 reg = self._register_pair(query.levels, levels, db, cand.index)
-                if reg.inlier_count >= self.promising_inliers:
+                head_promising = reg.inlier_count >= self.promising_inliers
+                reg = self._refine_pair(query, levels, reg, db, cand.index,
+                                        head=head_promising)
+                if head_promising or reg.inlier_count >= self.promising_inliers:
                     promising = True
-                    reg = self._refine_pair(query.levels, levels, reg)
             except (RegistrationError, InputError) as exc:
                 reasons.append(f'#{rank} (map {cand.index}): {exc}')
                 continue
@@ -508,7 +515,8 @@ class Localiser:
             query.stamp_ns, True, T_map_query, covariance_to_map(reg.covariance, cand.T_map_cand),
             candidates, reg, cand.index, {}, reason='')
 
-    def _refine_most_inliers(self, query: EncodedQuery, attempts: list, reasons: list) -> list:
+    def _refine_most_inliers(self, query: EncodedQuery, attempts: list, reasons: list,
+                             db) -> list:
         """The ``refine.candidates`` attempts with most inliers, ICP-refined (rank order)."""
         best = sorted(attempts, key=_most_inliers, reverse=True)[:self.refine.candidates]
         kept = {a[0] for a in best}
@@ -519,23 +527,54 @@ class Localiser:
         refined = []
         for rank, cand, reg, levels in sorted(best, key=lambda a: a[0]):
             try:
-                refined.append((rank, cand, self._refine_pair(query.levels, levels, reg),
-                                levels))
+                refined.append((rank, cand, self._refine_pair(query, levels, reg, db,
+                                                              cand.index), levels))
             except InputError as exc:
                 reasons.append(f'#{rank} (map {cand.index}): refinement: {exc}')
         return refined
 
-    def _refine_pair(self, q_levels, levels, reg):
-        """ICP refinement of one registration (unchanged when off or without correspondences)."""
+    def _refine_pair(self, query: EncodedQuery, levels, reg, db=None, index: int | None = None,
+                     head: bool = True):
+        """ICP refinement of one registration (unchanged when off or without correspondences).
+
+        ``head``: refine from the head's pose (and its runner-ups). With ``refine.polar_yaw``,
+        a result below ``min_inliers`` is also refined from the polar maps' yaw (translation
+        0, ``polar_yaw_start``); the one with more recounted inliers is kept (ties: the
+        head's)."""
         if not self.refine.candidates or reg.corr_query is None:
             return reg
-        head = self.network.registration
-        lv = head.fine_level
-        return refine_registration(
-            reg, q_levels[lv].xyz.detach().cpu().numpy(), levels[lv].xyz.detach().cpu().numpy(),
-            head.acceptance_radius_m, self.refine.radii_m, self.refine.iterations,
-            self.refine.tolerance_m, self.refine.hypotheses, self.refine.screen_points,
-            self.refine.fine_points, self.refine.search)
+        net = self.network.registration
+        lv = net.fine_level
+        q_xyz = query.levels[lv].xyz.detach().cpu().numpy()
+        c_xyz = levels[lv].xyz.detach().cpu().numpy()
+
+        def refine(r, hypotheses):
+            return refine_registration(
+                r, q_xyz, c_xyz, net.acceptance_radius_m, self.refine.radii_m,
+                self.refine.iterations, self.refine.tolerance_m, hypotheses,
+                self.refine.screen_points, self.refine.fine_points, self.refine.search)
+
+        out = refine(reg, self.refine.hypotheses) if head else reg
+        if not self.refine.polar_yaw or out.inlier_count >= self.min_inliers:
+            return out
+        T_yaw = self._polar_yaw_start(query, db, index)
+        if T_yaw is None or rre_deg(T_yaw, np.asarray(out.T_cand_query)) < POLAR_YAW_SAME_DEG:
+            return out
+        start = dataclasses.replace(reg, T_cand_query=T_yaw, alternatives=None,
+                                    inlier_count=max(int(reg.inlier_count), 3))
+        alt = refine(start, 0)
+        return alt if alt.refined and alt.inlier_count > out.inlier_count else out
+
+    def _polar_yaw_start(self, query: EncodedQuery, db, index: int | None):
+        """T_cand_query (4, 4) float64 of the polar yaw hypothesis, or None (no polar maps, a
+        map of aerial tiles)."""
+        if index is None or db is None or query.polar_map is None or \
+                not hasattr(db, 'polar_maps') or is_aerial_map(db):
+            return None
+        maps = db.polar_maps(np.array([int(index)]))
+        if maps is None:
+            return None
+        return polar_yaw_start(query.polar_map, torch.from_numpy(np.asarray(maps))[0])
 
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""

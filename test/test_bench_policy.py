@@ -33,7 +33,8 @@ def test_policy_bench_runs_the_chosen_policies_and_their_rates_add_up(tmp_path):
     for name, m in report['policies'].items():
         assert m['localised'] + m['wrong'] + m['silent'] == pytest.approx(1.0), name
         assert m['localised'] <= m['sr_all'] + 1e-9       # published-and-right is settled-right
-        assert m['registrations_mean'] >= m['refinements_mean'] >= 0
+        # ICP runs: at most the head's start and the polar yaw start per registration
+        assert 2 * m['registrations_mean'] >= m['refinements_mean'] >= 0
     assert report['policies']['top 1']['registrations_mean'] <= 1.0
     assert 'head settings' in proc.stdout
 

@@ -385,3 +385,66 @@ def test_bad_input_raises_input_error():
     loc.preprocessor = strict
     with pytest.raises(InputError):
         loc.localise(submap(1.0))
+
+
+def test_polar_yaw_start_is_the_rolled_maps_yaw():
+    from hotfloc_core.model.polar import polar_yaw_start
+
+    cand = torch.rand(3, 4, 60, generator=torch.Generator().manual_seed(0))
+    for k in (0, 7, 45):
+        T = polar_yaw_start(torch.roll(cand, k, -1), cand)
+        assert np.allclose(T, make_transform(rotation_z(-2 * np.pi * k / 60), [0, 0, 0]))
+        assert T.dtype == np.float64
+
+
+def test_a_failed_head_pose_is_recovered_from_the_polar_yaw():
+    """The head's pose is 90 deg off with few inliers; the polar maps say the query is the
+    candidate turned by 48 deg: ICP from that yaw finds the pose, the recount on the head's
+    correspondences passes the gate and the localiser publishes the right pose. Without the
+    polar yaw (refine.polar_yaw off) the same query stays silent."""
+    rng = np.random.default_rng(3)
+    yaw = -2 * np.pi * 8 / 60                                 # the maps rolled by 8 sectors
+    T_true = make_transform(rotation_z(yaw), [0.6, -0.4, 0.0])
+    trunks = rng.uniform(-25, 25, (40, 2))
+    cand_xyz = np.concatenate([np.c_[np.repeat(trunks, 12, 0) + rng.normal(0, 0.1, (480, 2)),
+                                     rng.uniform(0, 8, 480)],
+                               np.c_[rng.uniform(-25, 25, (300, 2)), np.zeros(300)]])
+    query_xyz = (cand_xyz - T_true[:3, 3]) @ T_true[:3, :3]    # T_true maps query -> cand
+    cand_map = torch.rand(2, 4, 60, generator=torch.Generator().manual_seed(1))
+
+    class PolarDatabase(FakeDatabase):
+        def levels(self, i, device='cpu'):
+            lv = levels_for(i, len(cand_xyz))[0]
+            return [LevelFeatures(torch.from_numpy(cand_xyz).float(), lv.feats, lv.parent,
+                                  lv.batch)]
+
+        def polar_maps(self, indices):
+            return cand_map.numpy()[None].repeat(len(indices), 0)
+
+    class PolarNetwork(FakeNetwork):
+        def encode(self, clouds):
+            enc = super().encode(clouds)
+            q = LevelFeatures(torch.from_numpy(query_xyz).float(),
+                              torch.zeros(len(query_xyz), 4), torch.full((len(query_xyz),), -1),
+                              torch.zeros(len(query_xyz)).long())
+            return Encoding([q], enc.global_desc, torch.roll(cand_map, 8, -1)[None])
+
+    net = PolarNetwork()
+    loc = Localiser(net, PolarDatabase(), {'none': IdentityReranker()},
+                    preprocessor=lambda p: np.asarray(p, np.float32), default_reranker='none',
+                    top_k=1, min_inliers=50, min_inlier_ratio=0.1, max_registrations=1,
+                    selection='adaptive', free_registrations=1, promising_inliers=40,
+                    refine=RefineSettings(candidates=1), candidate_cache=0)
+    wrong = make_transform(rotation_z(yaw + np.pi / 2), [3.0, 1.0, 0.0])
+    src = query_xyz[::7]
+    dst = src @ T_true[:3, :3].T + T_true[:3, 3]
+    net.registration.table = {0: (wrong, 20, 0.2)}
+    net.registration.corr = {0: (src, dst)}
+    res = loc.localise(submap(0.0))
+    assert res.accepted and res.registration.refined
+    assert res.registration.inlier_count == len(src)
+    T_est = loc.database.pose(0) @ res.registration.T_cand_query
+    assert np.allclose(T_est, loc.database.pose(0) @ T_true, atol=0.05)
+    loc.refine = RefineSettings(candidates=1, polar_yaw=False)
+    res = loc.localise(submap(0.0))
+    assert not res.accepted and res.registration.inlier_count == 20

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -182,3 +183,15 @@ def aligned_similarity(query: Tensor, cands: Tensor) -> tuple[Tensor, Tensor]:
     sim = corr / both.clamp_min(1.0)
     best = sim.max(dim=1)
     return best.values, best.indices
+
+
+def polar_yaw_start(query: Tensor, cand: Tensor) -> np.ndarray:
+    """T_cand_query (4, 4) float64: the rotation about z by the yaw that aligns the query's
+    polar map (C, R, S) to the candidate's (``aligned_similarity``'s best shift, -shift * 2 pi
+    / S rad, so one sector of resolution), no translation. A start for ICP where the two clouds
+    were taken within a few metres of each other."""
+    _, shift = aligned_similarity(query.float(), cand.float()[None])
+    yaw = -2.0 * math.pi * float(shift[0]) / int(query.shape[-1])
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    return T
