@@ -34,6 +34,7 @@
     accept.odometry.translation_per_m: 0.05  # odometry drift: tolerance added per metre of odometry path since the reference fix; unit m per m travelled; range [0.0, 10.0]
     accept.odometry.yaw_per_m_deg: 0.1  # odometry yaw drift: tolerance added per metre travelled; unit deg per m travelled; range [0.0, 180.0]
     accept.odometry.max_gap_s: 120.0  # a reference (or held) fix older than this is not trusted: the next fix is published unchecked and becomes the reference; unit s; range [0.0, 86400.0]
+    accept.odometry.max_speed_mps: 5.0  # without odometry at a fix's stamp: the fix must lie within max_translation_m + this x the seconds since the last published fix (yaw unchecked), else it is held until the next fix confirms it; raise it for fast vehicles, 0 = no check without odometry; unit m/s; range [0.0, 100.0]
     refine.candidates: 3  # most_inliers: refine the registrations with most inliers, then gate and select on the inliers recounted under the refined poses (the others are not selected); first_passing / adaptive: refine each (adaptive: each promising) attempt before its gate; 0 = off; unit registrations; range [0, 100]
     refine.radii_m: [3.0, 2.0, 1.0]  # ICP match radius of each stage, coarse to fine; unit m; range [0.05, 50.0]
     refine.iterations: 10  # ICP steps per radius at most; range [1, 100]

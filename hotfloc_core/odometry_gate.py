@@ -15,10 +15,16 @@ odometry, that next fix is published (``confirmed``) and becomes the reference: 
 kidnapped robot (or a wrong first fix) recovers, one fix late. A next fix that agrees with the
 reference instead drops the pending one.
 
+Without odometry at the fix's stamp (no odometry topic, or none near that stamp) the robot is
+only assumed to move at most ``max_speed_mps``: the prediction is the reference fix itself,
+the translation tolerance ``max_translation_m + max_speed_mps * seconds since the reference``,
+and the yaw is not checked. A reference made with odometry is not compared with a fix made
+without it (or the other way round): the new fix becomes the reference.
+
 No-op cases (the fix passes unchanged): the gate is disabled, there is no odometry at the fix's
-stamp, there is no reference yet, or the reference (and pending fix) is older than
-``max_gap_s``; in the last two cases the fix becomes the reference. A result the localiser did
-not accept passes unchanged and does not touch the gate's state.
+stamp and ``max_speed_mps`` is 0, there is no reference yet, or the reference (and pending fix)
+is older than ``max_gap_s``; in the last two cases the fix becomes the reference. A result the
+localiser did not accept passes unchanged and does not touch the gate's state.
 
 Pure numpy, no ROS: the node feeds ``OdometryTrack`` from its ``odom`` subscription, the offline
 replay from the bag's odometry topic (``read_bag_odometry``).
@@ -143,11 +149,12 @@ class OdometryTrack:
 
 @dataclass
 class Fix:
-    """A fix the gate remembers: stamp, T_map_body and the odometry pose at that stamp."""
+    """A fix the gate remembers: stamp, T_map_body and the odometry pose at that stamp (None:
+    checked by the speed bound, without odometry)."""
 
     stamp_ns: int
     T_map_body: np.ndarray
-    T_odom_body: np.ndarray
+    T_odom_body: np.ndarray | None
 
 
 @dataclass
@@ -236,8 +243,13 @@ class OdometryGate:
         return (c.max_translation_m + c.translation_per_m * travelled,
                 c.max_yaw_deg + c.yaw_per_m_deg * travelled)
 
-    def _against(self, ref: Fix, stamp_ns: int, T_map_body: np.ndarray, T_odom: np.ndarray
-                 ) -> tuple[bool, float, float, float, float, float]:
+    def _against(self, ref: Fix, stamp_ns: int, T_map_body: np.ndarray,
+                 T_odom: np.ndarray | None) -> tuple[bool, float, float, float, float, float]:
+        if T_odom is None:      # the speed bound: at most max_speed_mps since the reference
+            travelled = self.cfg.max_speed_mps * abs(stamp_ns - ref.stamp_ns) * 1e-9
+            dt, dyaw = pose_difference(ref.T_map_body, T_map_body)
+            tol_t = self.cfg.max_translation_m + travelled
+            return dt <= tol_t, dt, dyaw, tol_t, 180.0, travelled
         travelled = self.track.travelled(ref.stamp_ns, stamp_ns)
         if travelled is None:   # odometry at ref's stamp was known; fall back to displacement
             travelled = float(np.linalg.norm(T_odom[:3, 3] - ref.T_odom_body[:3, 3]))
@@ -245,8 +257,9 @@ class OdometryGate:
         tol_t, tol_yaw = self._tolerance(travelled)
         return dt <= tol_t and dyaw <= tol_yaw, dt, dyaw, tol_t, tol_yaw, travelled
 
-    def _fresh(self, fix: Fix | None, stamp_ns: int) -> bool:
-        return fix is not None and abs(stamp_ns - fix.stamp_ns) <= self.cfg.max_gap_s * 1e9
+    def _fresh(self, fix: Fix | None, stamp_ns: int, odometry: bool) -> bool:
+        return fix is not None and abs(stamp_ns - fix.stamp_ns) <= self.cfg.max_gap_s * 1e9 \
+            and (fix.T_odom_body is not None) == odometry
 
     def check(self, stamp_ns: int, T_map_body: np.ndarray) -> GateDecision:
         """Decide about one fix (T_map_body at ``stamp_ns``) and update the gate's state."""
@@ -254,13 +267,14 @@ class OdometryGate:
         if not self.cfg.enabled:
             return self._set(GateDecision('off', True))
         T_odom = self.track.at(stamp_ns) if self.track is not None else None
-        if T_odom is None:
+        if T_odom is None and self.cfg.max_speed_mps <= 0:
             self.stats.unchecked += 1
             return self._set(GateDecision('no_odometry', True))
         fix = Fix(int(stamp_ns), T_map_body, T_odom)
-        if not self._fresh(self.pending, stamp_ns):
+        odometry = T_odom is not None
+        if not self._fresh(self.pending, stamp_ns, odometry):
             self.pending = None
-        if not self._fresh(self.reference, stamp_ns):
+        if not self._fresh(self.reference, stamp_ns, odometry):
             self.reference, self.pending = fix, None
             self.stats.unchecked += 1
             return self._set(GateDecision('reference', True))
@@ -280,9 +294,15 @@ class OdometryGate:
                 return self._set(GateDecision('confirmed', True, '', *p_vals))
         self.pending = fix
         self.stats.held += 1
-        reason = (f'{REASON}: {dt:.1f} m / {dyaw:.1f} deg from the odometry prediction '
-                  f'(tolerance {tol_t:.1f} m / {tol_yaw:.1f} deg after {travelled:.1f} m); '
-                  'held until the next fix confirms it')
+        if odometry:
+            reason = (f'{REASON}: {dt:.1f} m / {dyaw:.1f} deg from the odometry prediction '
+                      f'(tolerance {tol_t:.1f} m / {tol_yaw:.1f} deg after {travelled:.1f} m); '
+                      'held until the next fix confirms it')
+        else:
+            seconds = abs(stamp_ns - self.reference.stamp_ns) * 1e-9
+            reason = (f'{REASON}: {dt:.1f} m from the last published fix {seconds:.1f} s '
+                      f'earlier, no odometry (tolerance {tol_t:.1f} m at '
+                      f'{self.cfg.max_speed_mps:g} m/s); held until the next fix confirms it')
         return self._set(GateDecision('held', False, reason, dt, dyaw, tol_t, tol_yaw,
                                       travelled))
 

@@ -137,13 +137,12 @@ def test_a_confirmed_jump_is_published_on_the_next_fix_and_becomes_the_reference
     assert gate.check(int(stamps[180]), _noisy(gt_after[180], rng)).status == 'consistent'
 
 
-def test_without_odometry_the_gate_is_a_no_op():
+def test_without_odometry_and_speed_bound_the_gate_is_a_no_op():
     stamps, gt, odom = _trajectory(200)
-    for gate in (OdometryGate(OdometryGateConfig(), None),
-                 OdometryGate(OdometryGateConfig(), OdometryTrack()),
+    cfg = OdometryGateConfig(max_speed_mps=0.0)
+    for gate in (OdometryGate(cfg, None), OdometryGate(cfg, OdometryTrack()),
                  # odometry that stops before the fixes
-                 OdometryGate(OdometryGateConfig(), OdometryTrack.from_arrays(stamps[:5],
-                                                                              odom[:5]))):
+                 OdometryGate(cfg, OdometryTrack.from_arrays(stamps[:5], odom[:5]))):
         fixes = [gt[0], _offset(gt[50], 80.0), gt[100], _offset(gt[150], -50.0, 90.0)]
         ds = [gate.check(int(stamps[i]), T) for i, T in zip((20, 50, 100, 150), fixes)]
         assert all(d.published and d.status == 'no_odometry' for d in ds)
@@ -151,6 +150,35 @@ def test_without_odometry_the_gate_is_a_no_op():
     off = _gate(stamps, odom, enabled=False)
     assert off.check(int(stamps[0]), gt[0]).status == 'off'
     assert off.check(int(stamps[50]), _offset(gt[50], 80.0)).published
+
+
+def test_without_odometry_the_speed_bound_holds_jumps_and_confirms_a_kidnap():
+    """2 m/s along the trajectory, fixes every 2 s, no odometry: right fixes pass (their
+    distance <= 4 m + 5 m/s x 2 s), an isolated 60 m alias is held, a kidnap (two fixes that
+    agree with each other, 80 m off) is published one fix late; a reference made with
+    odometry is not compared with a fix made without."""
+    stamps, gt, odom = _trajectory(400)
+    rng = np.random.default_rng(4)
+    gate = OdometryGate(OdometryGateConfig(), OdometryTrack())
+    seen = [gate.check(int(stamps[i]), _noisy(gt[i], rng)).status for i in (0, 20, 40)]
+    assert seen == ['reference', 'consistent', 'consistent']
+    alias = gate.check(int(stamps[60]), _offset(gt[60], 60.0))
+    assert alias.status == 'held' and not alias.published and 'no odometry' in alias.reason
+    assert gate.check(int(stamps[80]), _noisy(gt[80], rng)).status == 'consistent'
+    moved = [_offset(gt[i], 80.0) for i in (100, 120, 140)]     # kidnapped: a new consistent
+    ds = [gate.check(int(stamps[i]), T) for i, T in zip((100, 120, 140), moved)]
+    assert [d.status for d in ds] == ['held', 'confirmed', 'consistent']
+    assert gate.stats.held == 2 and gate.stats.confirmed == 1
+    # a fast vehicle: raise the bound
+    fast = OdometryGate(OdometryGateConfig(max_speed_mps=40.0), OdometryTrack())
+    fast.check(int(stamps[0]), gt[0])
+    assert fast.check(int(stamps[20]), _offset(gt[20], 60.0)).status == 'consistent'
+    # odometry appears: the odometry-made fix becomes the reference (not compared)
+    mixed = OdometryGate(OdometryGateConfig(), OdometryTrack.from_arrays(stamps[200:],
+                                                                         odom[200:]))
+    assert mixed.check(int(stamps[100]), gt[100]).status == 'reference'
+    assert mixed.check(int(stamps[220]), _offset(gt[220], 300.0)).status == 'reference'
+    assert mixed.check(int(stamps[240]), gt[240]).status == 'held'
 
 
 def test_tolerance_grows_with_the_distance_travelled():

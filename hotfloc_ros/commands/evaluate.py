@@ -90,16 +90,23 @@ def manifest_sources(database) -> list[str]:
 
 
 def _with_odometry_gate(localiser, args, cfg, queries):
-    """The localiser behind the odometry gate when the query bag has odometry (the node gates
-    its fixes the same way); -> (localiser, odometry topic or None)."""
+    """The localiser behind the odometry gate (the node gates its fixes the same way): with
+    the query bag's odometry, or without it (``--odom-topic none`` or a bag without odometry)
+    behind the gate's speed bound (``accept.odometry.max_speed_mps``; 0 = ungated);
+    -> (localiser, label of what gates it, or None)."""
     from hotfloc_core.odometry_gate import GatedLocaliser, read_bag_odometry
 
-    if args.odom_topic == 'none' or not cfg.accept.odometry.enabled:
+    gate = cfg.accept.odometry
+    if not gate.enabled:
         return localiser, None
-    odo = read_bag_odometry(args.queries, args.odom_topic, exclude=(str(queries.pose_topic),))
-    if odo is None:
+    odo = None if args.odom_topic == 'none' else \
+        read_bag_odometry(args.queries, args.odom_topic, exclude=(str(queries.pose_topic),))
+    if odo is not None:
+        return GatedLocaliser(localiser, gate, odo.track), odo.topic
+    if gate.max_speed_mps <= 0:
         return localiser, None
-    return GatedLocaliser(localiser, cfg.accept.odometry, odo.track), odo.topic
+    return GatedLocaliser(localiser, gate, None), f'none, speed bound {gate.max_speed_mps:g} m/s'
+
 
 
 def _odometry_gate_summary(localiser, topic: str | None) -> dict:
