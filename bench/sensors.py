@@ -2,12 +2,15 @@
 
 For each (preset, sensor) pair: simulate two sessions with ``hotfloc simulate --sensor``, build
 the map from session 0 and evaluate session 1 with the default re-ranker through the public CLI,
-once with the bag's odometry (the odometry gate) and once without it (``--odom-topic none``,
-what a robot without odometry gets). Prints one markdown table: what the node publishes
-(localised / wrong / silent), the gate-free R@1 (3 m) and SR all, and the mean time per query.
+three times: with the bag's odometry (the odometry gate), without it (``--odom-topic none``,
+what a robot without odometry gets by default) and without it behind the gate's speed bound
+(``accept.odometry.max_speed_mps`` = --speed-bound). Prints one markdown table: what the node
+publishes (localised / wrong / silent) each way, the gate-free R@1 (3 m) and SR all, and the
+mean time per query.
 
     .venv/bin/python bench/sensors.py [--out bench_out/sensors] [--seed 6] [--submaps 30]
-        [--pairs pine_plantation:hdl32,open_woodland:os0_128,...] [--json OUT.json]
+        [--pairs pine_plantation:hdl32,open_woodland:os0_128,...] [--speed-bound 5]
+        [--json OUT.json]
 
 Resumable: worlds, maps and result JSONs already in --out are reused (--fresh redoes them).
 """
@@ -47,9 +50,14 @@ def run_pair(preset: str, sensor: str, args) -> dict:
     if args.fresh or not (map_dir / 'manifest.json').exists():
         hotfloc(['build-map', str(world / 'bags' / 'session_00'), '-o', str(map_dir),
                  '--overwrite', '--no-progress'] + common)
+    bound = world / 'speed_bound.yaml'
+    bound.write_text(f'accept:\n  odometry:\n    max_speed_mps: {args.speed_bound}\n')
     out = {}
-    for label, extra in (('odometry', []), ('no odometry', ['--odom-topic', 'none'])):
+    for label, extra in (('odometry', []), ('no odometry', ['--odom-topic', 'none']),
+                         ('speed bound', ['--odom-topic', 'none', '--config', str(bound)])):
         result = world / f'result_{label.replace(" ", "_")}.json'
+        if label == 'speed bound':
+            result = world / f'result_speed_bound_{args.speed_bound:g}.json'
         if args.fresh or not result.exists():
             hotfloc(['evaluate', str(world / 'bags' / 'session_01'), '--map', str(map_dir),
                      '--json', str(result), '--no-progress'] + common + extra)
@@ -59,7 +67,7 @@ def run_pair(preset: str, sensor: str, args) -> dict:
 
 def row(preset: str, sensor: str, runs: dict) -> str:
     cells = []
-    for label in ('odometry', 'no odometry'):
+    for label in ('odometry', 'no odometry', 'speed bound'):
         (name, m), = runs[label]['results'].items()
         p = m['published']
         cells.append(f"{100 * p['localised']:.0f} / {100 * p['wrong']:.0f} / "
@@ -68,7 +76,7 @@ def row(preset: str, sensor: str, runs: dict) -> str:
     r1 = m['recall_at_1']['3']
     total = m['runtime_ms']['total']
     total = total['mean'] if isinstance(total, dict) else total
-    return (f'| {preset} | {sensor} | {cells[0]} | {cells[1]} | {100 * r1:.0f} | '
+    return (f'| {preset} | {sensor} | {cells[0]} | {cells[1]} | {cells[2]} | {100 * r1:.0f} | '
             f"{100 * m['success_rate_all']:.0f} | {total:.0f} | {m['num_queries']} |")
 
 
@@ -79,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--submaps', type=int, default=30)
     ap.add_argument('--pairs', default=DEFAULT_PAIRS, help='comma list of preset:sensor')
     ap.add_argument('--weights', default=None, help='default: the shipped weights')
+    ap.add_argument('--speed-bound', type=float, default=5.0,
+                    help='accept.odometry.max_speed_mps of the third run (m/s)')
     ap.add_argument('--fresh', action='store_true')
     ap.add_argument('--json', default=None, help='write {preset:sensor: {...}} here')
     args = ap.parse_args(argv)
@@ -87,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f'--pairs: expected preset:sensor items, got {args.pairs!r}')
     t0 = time.time()
     lines = ['| preset | sensor | with odometry: localised / wrong / silent | without '
-             'odometry | R@1 3 m | SR all | ms per query | queries |',
-             '|---|---|---|---|---|---|---|---|']
+             f'odometry | without, speed bound {args.speed_bound:g} m/s | R@1 3 m | SR all | '
+             'ms per query | queries |', '|---|---|---|---|---|---|---|---|---|']
     payload = {}
     for preset, sensor in pairs:
         runs = run_pair(preset, sensor, args)

@@ -248,7 +248,7 @@ class RetrievalConfig:
 
 @dataclass
 class OdometryGateConfig:
-    """Odometry consistency gate of successive fixes (a speed bound without odometry).
+    """Odometry consistency gate of successive fixes (optionally a speed bound without it).
 
     hotfloc_core/odometry_gate.py; the node reads the ``odom`` topic, evaluate the bag's."""
 
@@ -267,12 +267,14 @@ class OdometryGateConfig:
     max_gap_s: float = spec(120.0, lo=0.0, hi=86400.0, unit='s',
                             doc='a reference (or held) fix older than this is not trusted: the '
                                 'next fix is published unchecked and becomes the reference')
-    max_speed_mps: float = spec(5.0, lo=0.0, hi=100.0, unit='m/s',
+    max_speed_mps: float = spec(0.0, lo=0.0, hi=100.0, unit='m/s',
                                 doc="without odometry at a fix's stamp: the fix must lie "
                                     'within max_translation_m + this x the seconds since the '
                                     'last published fix (yaw unchecked), else it is held until '
-                                    'the next fix confirms it; raise it for fast vehicles, 0 = '
-                                    'no check without odometry')
+                                    'the next fix confirms it; needs stamps that are capture '
+                                    'times (a feed re-stamped faster than it was recorded '
+                                    'looks like a fast robot); e.g. 5 for a walking or '
+                                    'tracked robot; 0 = no check without odometry')
 
 
 @dataclass

@@ -139,7 +139,7 @@ def test_a_confirmed_jump_is_published_on_the_next_fix_and_becomes_the_reference
 
 def test_without_odometry_and_speed_bound_the_gate_is_a_no_op():
     stamps, gt, odom = _trajectory(200)
-    cfg = OdometryGateConfig(max_speed_mps=0.0)
+    cfg = OdometryGateConfig()
     for gate in (OdometryGate(cfg, None), OdometryGate(cfg, OdometryTrack()),
                  # odometry that stops before the fixes
                  OdometryGate(cfg, OdometryTrack.from_arrays(stamps[:5], odom[:5]))):
@@ -159,7 +159,8 @@ def test_without_odometry_the_speed_bound_holds_jumps_and_confirms_a_kidnap():
     odometry is not compared with a fix made without."""
     stamps, gt, odom = _trajectory(400)
     rng = np.random.default_rng(4)
-    gate = OdometryGate(OdometryGateConfig(), OdometryTrack())
+    assert OdometryGateConfig().max_speed_mps == 0.0        # off unless asked for
+    gate = OdometryGate(OdometryGateConfig(max_speed_mps=5.0), OdometryTrack())
     seen = [gate.check(int(stamps[i]), _noisy(gt[i], rng)).status for i in (0, 20, 40)]
     assert seen == ['reference', 'consistent', 'consistent']
     alias = gate.check(int(stamps[60]), _offset(gt[60], 60.0))
@@ -174,7 +175,8 @@ def test_without_odometry_the_speed_bound_holds_jumps_and_confirms_a_kidnap():
     fast.check(int(stamps[0]), gt[0])
     assert fast.check(int(stamps[20]), _offset(gt[20], 60.0)).status == 'consistent'
     # odometry appears: the odometry-made fix becomes the reference (not compared)
-    mixed = OdometryGate(OdometryGateConfig(), OdometryTrack.from_arrays(stamps[200:],
+    mixed = OdometryGate(OdometryGateConfig(max_speed_mps=5.0),
+                         OdometryTrack.from_arrays(stamps[200:],
                                                                          odom[200:]))
     assert mixed.check(int(stamps[100]), gt[100]).status == 'reference'
     assert mixed.check(int(stamps[220]), _offset(gt[220], 300.0)).status == 'reference'
