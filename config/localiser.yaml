@@ -46,7 +46,7 @@
     refine.search_yaw_step_deg: 3.0  # its yaw step; unit deg; range [0.1, 90.0]
     refine.search_xy_m: 4.0  # its horizontal offsets up to this in x and y; unit m; range [0.0, 50.0]
     refine.search_xy_step_m: 1.0  # its offset step; unit m; range [0.05, 10.0]
-    refine.polar_yaw: true  # an attempt below accept.min_inliers is also refined from the yaw of the polar maps' alignment (translation 0) and keeps the start with most recounted inliers: where the head's pose is off (sparse sensors), the polar yaw + ICP is often right (networks with the polar branch, ground maps)
+    refine.polar_yaw: true  # an attempt below accept.min_inliers is also refined from the yaw of the polar maps' alignment (translation 0) and keeps it with more recounted inliers and no lower fitness than the head's pose: where the head's pose is off (sparse sensors), the polar yaw + ICP is often right (networks with the polar branch, ground maps)
     runtime.device: cpu  # runtime.device; read-only at run time
     runtime.num_threads: 1  # torch CPU threads; 1 is the robust choice (docs/performance.md: 2 threads only pay on an otherwise idle machine with OMP_WAIT_POLICY unset); unit threads; range [1, 256]; read-only at run time
     runtime.candidate_cache: 32  # LRU of map entries (features + registration preparation) reused by consecutive queries; 0 = off; ~6 MB per entry; unit map entries; range [0, 100000]; read-only at run time

@@ -356,7 +356,8 @@ class RefineConfig:
     search_xy_step_m: float = spec(1.0, lo=0.05, hi=10.0, unit='m', doc='its offset step')
     polar_yaw: bool = spec(True, doc='an attempt below accept.min_inliers is also refined from '
                                      "the yaw of the polar maps' alignment (translation 0) and "
-                                     'keeps the start with most recounted inliers: where the '
+                                     'keeps it with more recounted inliers and no lower '
+                                     "fitness than the head's pose: where the "
                                      "head's pose is off (sparse sensors), the polar yaw + ICP "
                                      'is often right (networks with the polar branch, ground '
                                      'maps)')

@@ -539,8 +539,8 @@ class Localiser:
 
         ``head``: refine from the head's pose (and its runner-ups). With ``refine.polar_yaw``,
         a result below ``min_inliers`` is also refined from the polar maps' yaw (translation
-        0, ``polar_yaw_start``); the one with more recounted inliers is kept (ties: the
-        head's)."""
+        0, ``polar_yaw_start``); it replaces the head's result with more recounted inliers
+        and no lower fitness (more inliers alone once picked a pose 9 deg off)."""
         if not self.refine.candidates or reg.corr_query is None:
             return reg
         net = self.network.registration
@@ -563,7 +563,8 @@ class Localiser:
         start = dataclasses.replace(reg, T_cand_query=T_yaw, alternatives=None,
                                     inlier_count=max(int(reg.inlier_count), 3))
         alt = refine(start, 0)
-        return alt if alt.refined and alt.inlier_count > out.inlier_count else out
+        better = alt.inlier_count > out.inlier_count and alt.fitness >= out.fitness
+        return alt if alt.refined and better else out
 
     def _polar_yaw_start(self, query: EncodedQuery, db, index: int | None):
         """T_cand_query (4, 4) float64 of the polar yaw hypothesis, or None (no polar maps, a
