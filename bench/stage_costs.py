@@ -2,8 +2,10 @@
 
 Stages (process CPU ms, one thread):
 - ``msgv``: the MSGV re-ranker (``MSGVReranker.rerank``, polar fusion included) for k
-  retrieved candidates seen for the first time; ``msgv_warm``: the same with the candidates'
-  sides memoised (map entries that the previous queries retrieved too);
+  retrieved candidates seen for the first time (with the default ``msgv.geometry: false``
+  that is the polar fusion alone; ``--msgv-geometry`` times MSGV's logit too);
+  ``msgv_warm``: the same with the candidates' sides memoised (map entries that the previous
+  queries retrieved too);
 - ``register``: one ``RegistrationHead.register`` of the query against a candidate whose
   preparation (``prepare``) is done and with the query's preparation memoised (as for the
   2nd..kth candidate of a query, or a map entry in the candidate cache); split into
@@ -120,13 +122,17 @@ def main() -> None:
                     help="ICP fine_points (default: the localiser's refine settings)")
     ap.add_argument('--profile', choices=('msgv', 'register'), default=None,
                     help='cProfile that stage (top functions by own time)')
+    ap.add_argument('--msgv-geometry', action='store_true',
+                    help="compute MSGV's logit in the msgv stage (msgv.geometry: true)")
     ap.add_argument('--save', type=Path, default=None)
     ap.add_argument('--compare', type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    loc = Localiser.from_config(HotflocConfig(), MAP, rerankers=('msgv',), verify_map=False)
+    cfg = HotflocConfig()
+    cfg.msgv.geometry = args.msgv_geometry
+    loc = Localiser.from_config(cfg, MAP, rerankers=('msgv',), verify_map=False)
     db, head, reranker = loc.database, loc.network.registration, loc.rerankers['msgv']
     msgv = reranker.msgv
     fl = head.fine_level
