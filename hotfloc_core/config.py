@@ -267,6 +267,14 @@ class OdometryGateConfig:
     max_gap_s: float = spec(120.0, lo=0.0, hi=86400.0, unit='s',
                             doc='a reference (or held) fix older than this is not trusted: the '
                                 'next fix is published unchecked and becomes the reference')
+    near_miss_m: float = spec(1.0, lo=0.0, hi=100.0, unit='m',
+                              doc='a near miss (not accepted, >= accept.agree_inliers, every '
+                                  'other gate passed) is published when it lies within this '
+                                  '(+ translation_per_m of drift) of the last published fix '
+                                  'carried forward by odometry (needs odometry); 0 = never')
+    near_miss_deg: float = spec(2.0, lo=0.0, hi=180.0, unit='deg',
+                                doc='and within this rotation (all three axes; + '
+                                    'yaw_per_m_deg of drift)')
     max_speed_mps: float = spec(0.0, lo=0.0, hi=100.0, unit='m/s',
                                 doc="without odometry at a fix's stamp: the fix must lie "
                                     'within max_translation_m + this x the seconds since the '

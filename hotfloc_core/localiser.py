@@ -487,10 +487,17 @@ class Localiser:
         if not candidates:
             reasons.append('map returned no candidates')
         settled = max(attempts, key=lambda a: (int(a[2].inlier_count), -a[0]), default=None)
+        near_miss = None
+        if settled and self.agree_inliers and \
+                settled[2].inlier_count >= self.agree_inliers and \
+                not self._gate(settled[2], settled[1], min_inliers=0):
+            T_map_cand = settled[1].T_map_cand
+            near_miss = (T_map_cand @ np.asarray(settled[2].T_cand_query, dtype=np.float64),
+                         covariance_to_map(settled[2].covariance, T_map_cand))
         return LocalisationResult(
             query.stamp_ns, False, None, None, candidates,
             settled[2] if settled else None, settled[1].index if settled else None, {},
-            reason='; '.join(reasons) or 'no registration attempted')
+            reason='; '.join(reasons) or 'no registration attempted', near_miss=near_miss)
 
     def _agreeing(self, near: list, cand: Candidate, reg) -> tuple | None:
         """((cand, reg), (cand, reg)) when ``reg`` agrees with an earlier near miss in

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from hotfloc_core.config import OdometryGateConfig
-from hotfloc_core.geometry import interpolate_pose, invert
+from hotfloc_core.geometry import interpolate_pose, invert, rre_deg
 from hotfloc_core.types import LocalisationResult
 
 log = logging.getLogger(__name__)
@@ -51,7 +51,8 @@ log = logging.getLogger(__name__)
 REASON = 'odometry_jump'
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
 # Gate statuses (GateDecision.status and the node's diagnostics key ``odometry_gate``).
-STATUSES = ('off', 'not_accepted', 'no_odometry', 'reference', 'consistent', 'confirmed', 'held')
+STATUSES = ('off', 'not_accepted', 'no_odometry', 'reference', 'consistent', 'confirmed', 'held',
+            'promoted')
 
 
 class OdometryTrack:
@@ -196,6 +197,7 @@ class GateStats:
     held: int = 0
     confirmed: int = 0
     unchecked: int = 0     # published without a check (no odometry, no / stale reference)
+    promoted: int = 0      # near misses published because the odometry confirmed them
 
     def as_dict(self) -> dict[str, int]:
         return dataclasses.asdict(self)
@@ -317,13 +319,45 @@ class OdometryGate:
         copy with ``accepted=False``, no pose and the gate's reason (``registration`` and
         ``matched_index`` kept, so evaluation still scores the estimate)."""
         if not result.accepted or result.T_map_query is None:
-            self.last = GateDecision('not_accepted', False)
-            return result
+            promoted = self._promote(result)
+            if promoted is None:
+                self.last = GateDecision('not_accepted', False)
+                return result
+            return promoted
         decision = self.check(result.stamp_ns, result.T_map_query)
         if decision.published:
             return result
         return dataclasses.replace(result, accepted=False, T_map_query=None, covariance=None,
                                    reason=decision.reason)
+
+
+    def _promote(self, result: LocalisationResult) -> LocalisationResult | None:
+        """The near miss of ``result`` as an accepted fix when the odometry since the (fresh)
+        reference puts it within ``near_miss_m`` / ``near_miss_deg`` (+ drift), else None."""
+        c = self.cfg
+        if result.near_miss is None or not c.enabled or c.near_miss_m <= 0 or \
+                self.track is None:
+            return None
+        T_odom = self.track.at(result.stamp_ns)
+        if T_odom is None or not self._fresh(self.reference, result.stamp_ns, True):
+            return None
+        T, cov = result.near_miss
+        travelled = self.track.travelled(self.reference.stamp_ns, result.stamp_ns)
+        if travelled is None:
+            travelled = float(np.linalg.norm(T_odom[:3, 3] - self.reference.T_odom_body[:3, 3]))
+        pred = predict(self.reference, T_odom)
+        # the whole rotation, not only the yaw: a near miss may be tilted
+        dt, dyaw = pose_difference(pred, T)[0], rre_deg(pred, T)
+        tol_t = c.near_miss_m + c.translation_per_m * travelled
+        tol_yaw = c.near_miss_deg + c.yaw_per_m_deg * travelled
+        if dt > tol_t or dyaw > tol_yaw:
+            return None
+        self.reference, self.pending = Fix(int(result.stamp_ns), np.asarray(T), T_odom), None
+        self.stats.checked += 1
+        self.stats.promoted += 1
+        self._set(GateDecision('promoted', True, '', dt, dyaw, tol_t, tol_yaw, travelled))
+        return dataclasses.replace(result, accepted=True, T_map_query=np.asarray(T),
+                                   covariance=np.asarray(cov), reason='')
 
 
 class GatedLocaliser:

@@ -148,3 +148,7 @@ class LocalisationResult:
     matched_index: int | None
     timings_ms: dict[str, float]
     reason: str = ''
+    # Not accepted, but the settled attempt is a near miss (>= accept.agree_inliers and every
+    # other gate passed): its T_map_query (4, 4) and map-frame covariance (6, 6), which the
+    # odometry gate may publish when the odometry from the last published fix confirms it.
+    near_miss: tuple[np.ndarray, np.ndarray] | None = None

@@ -260,6 +260,15 @@ def test_adaptive_stops_at_the_first_passing_and_gives_up_without_a_promising_at
     assert 'stopped after 2 attempts' in res.reason
     assert res.matched_index == 0 and res.registration.inlier_count == 30   # most inliers
     assert not res.registration.refined              # not promising: not refined
+    # the settled attempt is a near miss when it has agree_inliers and passes the other gates
+    loc.agree_inliers = 25
+    res = loc.localise(submap(2.0))
+    T_map = loc.database.pose(0) @ T
+    assert res.near_miss is not None and np.allclose(res.near_miss[0], T_map)
+    assert np.allclose(res.near_miss[1], covariance_to_map(
+        np.diag([0.04, 0.01, 0.09, 1e-4, 2e-4, 3e-4]), loc.database.pose(0)))
+    loc.agree_inliers = 31
+    assert loc.localise(submap(2.0)).near_miss is None              # 30 < 31: not a near miss
     # a near miss (promising, gated out by the ratio) keeps the search going past the free two
     net.registration.calls.clear()
     net.registration.table.update({0: (T, 45, 0.01), 1: (T, 20, 0.5)})

@@ -411,3 +411,36 @@ def test_via_ros_replay_sends_the_odometry_up_to_each_submap(tmp_path):
                                atol=1e-6)
     off = load_config(None, {'accept': {'odometry': {'enabled': False}}})
     assert _bag_odometry(off, tmp_path / 'kidnap', open_source(tmp_path / 'kidnap')) is None
+
+
+def test_a_near_miss_that_the_odometry_confirms_is_published():
+    """A fix that the localiser did not accept but whose near miss lies within 1 m / 2 deg of
+    the last published fix carried forward by odometry is published (status 'promoted', it
+    becomes the reference); one 3 m off, one tilted 8 deg, one without odometry or without a
+    reference stay silent; near_miss_m 0 turns it off."""
+    import dataclasses
+
+    stamps, gt, odom = _trajectory(300, scale_err=0.0, yaw_bias_deg_per_m=0.0)
+    rng = np.random.default_rng(5)
+
+    def near(i, T):
+        return dataclasses.replace(_result(int(stamps[i]), None), near_miss=(T, np.eye(6) * 2))
+
+    gate = _gate(stamps, odom)
+    assert gate.apply(near(10, gt[10])).accepted is False              # no reference yet
+    assert gate.apply(_result(int(stamps[20]), _noisy(gt[20], rng, 0.05, 0.2))).accepted
+    out = gate.apply(near(40, _noisy(gt[40], rng, 0.1, 0.3)))
+    assert out.accepted and gate.last.status == 'promoted' and gate.stats.promoted == 1
+    assert np.allclose(out.T_map_query, out.near_miss[0])
+    assert np.allclose(out.covariance, np.eye(6) * 2)
+    assert gate.reference.stamp_ns == int(stamps[40])
+    assert not gate.apply(near(60, _offset(gt[60], 3.0))).accepted
+    tilt = gt[80] @ make_transform(axis_angle_to_matrix([np.radians(8.0), 0, 0]), [0, 0, 0])
+    assert not gate.apply(near(80, tilt)).accepted
+    assert gate.stats.promoted == 1
+    late = OdometryGate(OdometryGateConfig(), OdometryTrack.from_arrays(stamps[:30], odom[:30]))
+    late.apply(_result(int(stamps[20]), gt[20]))
+    assert not late.apply(near(100, gt[100])).accepted                  # no odometry there
+    off = _gate(stamps, odom, near_miss_m=0.0)
+    off.apply(_result(int(stamps[20]), gt[20]))
+    assert not off.apply(near(40, gt[40])).accepted
