@@ -109,6 +109,9 @@ accept:  # Gates a registration must pass for the pose to be published.
   confident_inliers: 0  # correspondences, range [0, 100000]
   min_inlier_ratio: 0.02  # range [0.0, 1.0]
   min_rerank_score: 0.0  # range [0.0, 1.0]
+  max_yaw_flatness: 0.8  # range [0.0, 10.0]
+  flatness_yaw_deg: 10.0  # deg, range [0.5, 90.0]
+  flatness_radius_m: 0.75  # m, range [0.05, 10.0]
   odometry:  # Odometry consistency gate of successive fixes (optionally a speed bound without it).
     enabled: true
     max_translation_m: 4.0  # m, range [0.0, 1000.0]

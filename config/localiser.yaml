@@ -28,6 +28,9 @@
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
     accept.min_inlier_ratio: 0.02  # inliers / correspondences; correspondences grow with point density, so dense forests (plantations) have right poses at 0.03-0.05 (docs/evaluation.md); range [0.0, 1.0]
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
+    accept.max_yaw_flatness: 0.8  # fine overlap (share of query fine octants within flatness_radius_m of a candidate one) after turning the query by +-flatness_yaw_deg about its origin, over the overlap at the pose: a pose whose rotation the clouds do not pin down (the ground rings of a single sweep) is refused above this (bench/foreign_forest.py); 0 = off; range [0.0, 10.0]
+    accept.flatness_yaw_deg: 10.0  # accept.flatness_yaw_deg; unit deg; range [0.5, 90.0]
+    accept.flatness_radius_m: 0.75  # accept.flatness_radius_m; unit m; range [0.05, 10.0]
     accept.odometry.enabled: true  # hold a fix that the odometry since the last published fix contradicts until the next fix confirms it
     accept.odometry.max_translation_m: 4.0  # allowed distance between a fix and the last published fix carried forward by odometry, before drift; unit m; range [0.0, 1000.0]
     accept.odometry.max_yaw_deg: 5.0  # allowed yaw difference to that prediction, before drift; unit deg; range [0.0, 180.0]

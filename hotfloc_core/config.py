@@ -325,6 +325,16 @@ class AcceptConfig:
                                        'point density, so dense forests (plantations) have '
                                        'right poses at 0.03-0.05 (docs/evaluation.md)')
     min_rerank_score: float = spec(0.0, lo=0.0, hi=1.0)
+    max_yaw_flatness: float = spec(0.8, lo=0.0, hi=10.0,
+                                   doc='fine overlap (share of query fine octants within '
+                                       'flatness_radius_m of a candidate one) after turning the '
+                                       'query by +-flatness_yaw_deg about its origin, over the '
+                                       'overlap at the pose: a pose whose rotation the clouds do '
+                                       'not pin down (the ground rings of a single sweep) is '
+                                       'refused '
+                                       'above this (bench/foreign_forest.py); 0 = off')
+    flatness_yaw_deg: float = spec(10.0, lo=0.5, hi=90.0, unit='deg')
+    flatness_radius_m: float = spec(0.75, lo=0.05, hi=10.0, unit='m')
     odometry: OdometryGateConfig = section(OdometryGateConfig)
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
@@ -29,6 +30,7 @@ from hotfloc_core.geometry import rre_deg, rte_m
 from hotfloc_core.model.fitness_search import FitnessSearch
 from hotfloc_core.model.icp import refine_registration
 from hotfloc_core.model.polar import polar_yaw_start
+from hotfloc_core.model.yaw_flatness import yaw_flatness
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
 log = logging.getLogger(__name__)
@@ -158,6 +160,9 @@ class Localiser:
                  agree_inliers: int = _DEFAULTS.accept.agree_inliers,
                  agree_m: float = _DEFAULTS.accept.agree_m,
                  agree_deg: float = _DEFAULTS.accept.agree_deg,
+                 max_yaw_flatness: float = _DEFAULTS.accept.max_yaw_flatness,
+                 flatness_yaw_deg: float = _DEFAULTS.accept.flatness_yaw_deg,
+                 flatness_radius_m: float = _DEFAULTS.accept.flatness_radius_m,
                  refine: RefineSettings | None = None,
                  aerial_reranker: str | None = None,
                  device: str | torch.device = 'cpu') -> None:
@@ -171,6 +176,9 @@ class Localiser:
         self.promising_inliers = int(promising_inliers)
         self.agree_inliers = int(agree_inliers)
         self.agree_m, self.agree_deg = float(agree_m), float(agree_deg)
+        self.max_yaw_flatness = float(max_yaw_flatness)
+        self.flatness_yaw_deg = float(flatness_yaw_deg)
+        self.flatness_radius_m = float(flatness_radius_m)
         self.refine = refine if refine is not None else RefineSettings.from_config(
             _DEFAULTS.refine)
         self.candidate_cache = CandidateCache(candidate_cache)
@@ -237,6 +245,8 @@ class Localiser:
                    promising_inliers=a.promising_inliers, agree_inliers=a.agree_inliers,
                    aerial_reranker=swap,
                    agree_m=a.agree_m, agree_deg=a.agree_deg,
+                   max_yaw_flatness=a.max_yaw_flatness, flatness_yaw_deg=a.flatness_yaw_deg,
+                   flatness_radius_m=a.flatness_radius_m,
                    refine=RefineSettings.from_config(cfg.refine), device=dev)
 
     # ------------------------------------------------------------------ database
@@ -388,6 +398,9 @@ class Localiser:
             reasons.append(f'rerank score {cand.rerank_score:.3f} < {self.min_rerank_score:.3f}')
         if not np.isfinite(reg.T_cand_query).all():
             reasons.append('non-finite transform')
+        flat = getattr(reg, 'yaw_flatness', None)
+        if self.max_yaw_flatness > 0 and flat is not None and flat > self.max_yaw_flatness:
+            reasons.append(f'yaw flatness {flat:.2f} > {self.max_yaw_flatness:.2f}')
         return ', '.join(reasons)
 
     def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,
@@ -424,6 +437,8 @@ class Localiser:
                 break
         if not first_passing and self.refine.candidates:
             attempts = self._refine_most_inliers(query, attempts, reasons, db)
+        attempts = [(rank, cand, self._with_flatness(query, levels, reg, db, cand.index), levels)
+                    for rank, cand, reg, levels in attempts]
         gated = [(rank, cand, reg, self._gate(reg, cand)) for rank, cand, reg, _ in attempts]
         reasons += [f'#{rank} (map {cand.index}): {why}' for rank, cand, _, why in gated if why]
         passing = [a for a in gated if not a[3]]
@@ -542,6 +557,33 @@ class Localiser:
 
     def _refine_pair(self, query: EncodedQuery, levels, reg, db=None, index: int | None = None,
                      head: bool = True):
+        """``_refine_icp``, then the refined pose's yaw flatness (``_with_flatness``)."""
+        reg = self._refine_icp(query, levels, reg, db, index, head)
+        return self._with_flatness(query, levels, reg, db, index)
+
+    def _with_flatness(self, query: EncodedQuery, levels, reg, db=None,
+                       index: int | None = None):
+        """``reg`` with its ``yaw_flatness`` (``model.yaw_flatness`` on the fine level), where the
+        gate uses it: the check on, not computed yet, enough inliers to pass or to count as a
+        near miss, a finite pose."""
+        floor = min(self.min_inliers, self.agree_inliers or self.min_inliers)
+        if self.max_yaw_flatness <= 0 or reg.yaw_flatness is not None or \
+                reg.inlier_count < floor or not np.isfinite(reg.T_cand_query).all():
+            return reg
+        head = self.network.registration
+        lv = getattr(head, 'fine_level', 0)
+        tree = None
+        if index is not None and self.candidate_cache.size and hasattr(head, 'prepare'):
+            tree = self.candidate_cache.prepared(db, index, levels, head).get('fine_tree')
+        if tree is None:
+            tree = cKDTree(levels[lv].xyz.detach().cpu().numpy().astype(np.float64))
+        q_xyz = query.levels[lv].xyz.detach().cpu().numpy().astype(np.float64)
+        flat = yaw_flatness(q_xyz, tree, reg.T_cand_query, self.flatness_yaw_deg,
+                            self.flatness_radius_m)
+        return dataclasses.replace(reg, yaw_flatness=float(flat))
+
+    def _refine_icp(self, query: EncodedQuery, levels, reg, db=None, index: int | None = None,
+                    head: bool = True):
         """ICP refinement of one registration (unchanged when off or without correspondences).
 
         ``head``: refine from the head's pose (and its runner-ups). With ``refine.polar_yaw``,

@@ -14,6 +14,10 @@ from hotfloc_core.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
 
+# Key boxes up to this many voxels are grouped through a dense occupancy table (fast, ~9 bytes
+# per cell touched sparsely); larger ones through np.unique.
+DENSE_VOXEL_CELLS = 2 ** 25
+
 
 class Preprocessor:
     """Callable ``(N, 3) points -> (M, 3) float32`` cleaned, voxelised, capped cloud.
@@ -54,11 +58,14 @@ class Preprocessor:
                              f'({self.max_input_points}); raise preprocess.max_input_points')
         pts = pts.astype(np.float64, copy=False)
         n_in = pts.shape[0]
-        # 1. Finite filter.
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        # 2. Range crop (body-frame Euclidean range).
-        r2 = np.einsum('ij,ij->i', pts, pts)
-        pts = pts[(r2 >= self.min_range_m ** 2) & (r2 <= self.crop_radius_m ** 2)]
+        # 1.-2. Finite filter and range crop (body-frame Euclidean range), one pass.
+        # Per-column tests: ``isfinite(pts).all(axis=1)`` is a slow small-axis reduction.
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        with np.errstate(invalid='ignore', over='ignore'):
+            r2 = x * x + y * y + z * z
+            keep = np.isfinite(x) & np.isfinite(y) & np.isfinite(z) & \
+                (r2 >= self.min_range_m ** 2) & (r2 <= self.crop_radius_m ** 2)
+        pts = pts.take(np.flatnonzero(keep), axis=0)     # ~8x faster than pts[keep] here
         # 3. Voxel grid: centroid per occupied voxel, ordered by voxel key.
         pts = voxel_centroids(pts, self.voxel_size_m)
         # 4. Deterministic cap.
@@ -78,14 +85,29 @@ def voxel_centroids(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """(N, 3) float64 points -> (V, 3) float64 centroid of each occupied voxel, sorted by key."""
     if points.shape[0] == 0:
         return points.reshape(0, 3)
-    keys = np.floor(points / voxel_size_m).astype(np.int64)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0 ** 62:
-        linear = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    # Per column: reductions over axis 0 of an (N, 3) array are slow strided loops.
+    cols = [np.floor(points[:, a] / voxel_size_m).astype(np.int64) for a in range(3)]
+    for c in cols:
+        c -= c.min()
+    dims = np.array([c.max() + 1 for c in cols], dtype=np.int64)
+    cells = float(dims[0]) * float(dims[1]) * float(dims[2])
+    if cells <= DENSE_VOXEL_CELLS:
+        # Occupancy table over the key box: the same sorted order and grouping as np.unique
+        # without its sort (a 30 m crop at 0.4 m is ~3.4 M cells).
+        linear = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
+        occupied = np.zeros(int(cells), dtype=bool)
+        occupied[linear] = True
+        ids = np.flatnonzero(occupied)
+        table = np.empty(int(cells), dtype=np.int64)
+        table[ids] = np.arange(len(ids))
+        inverse = table[linear]
+        counts = np.bincount(inverse, minlength=len(ids))
+    elif cells < 2.0 ** 62:
+        linear = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
         _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
     else:
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        _, inverse, counts = np.unique(np.stack(cols, axis=1), axis=0, return_inverse=True,
+                                       return_counts=True)
     inverse = inverse.reshape(-1)
     sums = np.zeros((counts.shape[0], 3))
     for axis in range(3):

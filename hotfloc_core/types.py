@@ -121,6 +121,8 @@ class RegistrationResult:
         under it.
     alternatives: (A, 4, 4) float64 runner-up LGR hypotheses (T_cand_query, best first), or
         None; a refinement may start from them too.
+    yaw_flatness: fine overlap after a small turn of the query over the overlap at the pose
+        (``model.yaw_flatness``; near 1 = rotation not determined), or None when not computed.
     """
 
     T_cand_query: np.ndarray
@@ -133,6 +135,7 @@ class RegistrationResult:
     corr_cand: np.ndarray | None = None
     refined: bool = False
     alternatives: np.ndarray | None = None
+    yaw_flatness: float | None = None
 
 
 @dataclass

@@ -116,7 +116,8 @@ def make(db=None, **kw):
     """A localiser on fakes; these tests exercise the first-passing policy unless they ask."""
     net = FakeNetwork()
     policy = {'max_registrations': 3, 'selection': 'first_passing',
-              'refine': RefineSettings(candidates=0), 'candidate_cache': 0, **kw}
+              'refine': RefineSettings(candidates=0), 'candidate_cache': 0,
+              'max_yaw_flatness': 0.0, **kw}   # fake levels have no geometry to turn
     loc = Localiser(net, db or FakeDatabase(), {'none': IdentityReranker(),
                                                'rev': ReverseReranker()},
                     preprocessor=lambda p: np.asarray(p, np.float32), default_reranker='none',
@@ -135,10 +136,12 @@ def test_constructor_defaults_are_the_config_defaults():
     a = cfg.accept
     assert (loc.max_registrations, loc.selection, loc.min_inliers, loc.min_inlier_ratio,
             loc.min_rerank_score, loc.confident_inliers, loc.free_registrations,
-            loc.promising_inliers, loc.agree_inliers, loc.agree_m, loc.agree_deg) == (
+            loc.promising_inliers, loc.agree_inliers, loc.agree_m, loc.agree_deg,
+            loc.max_yaw_flatness, loc.flatness_yaw_deg, loc.flatness_radius_m) == (
         a.max_registrations, a.selection, a.min_inliers, a.min_inlier_ratio,
         a.min_rerank_score, a.confident_inliers, a.free_registrations, a.promising_inliers,
-        a.agree_inliers, a.agree_m, a.agree_deg)
+        a.agree_inliers, a.agree_m, a.agree_deg, a.max_yaw_flatness, a.flatness_yaw_deg,
+        a.flatness_radius_m)
     assert loc.refine == RefineSettings.from_config(cfg.refine)
     assert loc.candidate_cache.size == cfg.runtime.candidate_cache
 
@@ -457,3 +460,59 @@ def test_a_failed_head_pose_is_recovered_from_the_polar_yaw():
     loc.refine = RefineSettings(candidates=1, polar_yaw=False)
     res = loc.localise(submap(0.0))
     assert not res.accepted and res.registration.inlier_count == 20
+
+
+class _GeoNetwork(FakeNetwork):
+    """FakeNetwork whose query level holds the cloud's own points (for the geometric checks)."""
+
+    def encode(self, clouds):
+        enc = super().encode(clouds)
+        c = torch.as_tensor(clouds[0], dtype=torch.float32)
+        lv = enc.levels[0]
+        return Encoding([LevelFeatures(c, lv.feats, lv.parent, lv.batch)], enc.global_desc)
+
+
+def _ring_points():
+    pts = []
+    for r in np.arange(3.0, 25.0, 2.0):
+        a = np.arange(0, 2 * np.pi, 0.5 / r)
+        pts.append(np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)]))
+    return np.concatenate(pts)
+
+
+def _trunk_points(seed):
+    xy = np.random.default_rng(seed).uniform(-20, 20, (30, 2))
+    z = np.arange(0.5, 6.0, 0.3)
+    return np.concatenate([np.column_stack([np.repeat(p[None], len(z), 0), z]) for p in xy])
+
+
+def test_a_pose_resting_on_ground_rings_is_refused_and_the_next_candidate_taken():
+    """Map entry 0 shares only the sweep's ground rings with the query (another place: its
+    trunks are elsewhere), entry 1 the rings and the trunks: both register at the identity with
+    100 inliers, the yaw-flatness gate refuses entry 0 and the adaptive loop accepts entry 1."""
+    rings, trunks = _ring_points(), _trunk_points(3)
+    geo = {0: np.concatenate([rings, _trunk_points(4)]), 1: np.concatenate([rings, trunks])}
+
+    class GeoDatabase(FakeDatabase):
+        def levels(self, i, device='cpu'):
+            lv = levels_for(i)[0]
+            xyz = torch.as_tensor(geo.get(i, rings), dtype=torch.float32)
+            n = len(xyz)
+            return [LevelFeatures(xyz, lv.feats[:1].expand(n, -1), torch.full((n,), -1),
+                                  torch.zeros(n).long())]
+
+    query = np.concatenate([np.zeros((1, 3)), rings, trunks]).astype(np.float32)
+    for max_flat, expect in ((0.8, 1), (0.0, 0)):
+        net = _GeoNetwork()
+        loc = Localiser(net, GeoDatabase(), {'none': IdentityReranker()},
+                        preprocessor=lambda p: np.asarray(p, np.float32),
+                        default_reranker='none', top_k=4, min_inliers=10,
+                        min_inlier_ratio=0.1, selection='adaptive',
+                        refine=RefineSettings(candidates=0), candidate_cache=0,
+                        max_yaw_flatness=max_flat)
+        net.registration.table = {0: (np.eye(4), 100, 0.5), 1: (np.eye(4), 100, 0.5)}
+        res = loc.localise(Submap(query, 7))
+        assert res.accepted and res.matched_index == expect, (max_flat, res.reason)
+        if max_flat:
+            assert net.registration.calls == [0, 1]
+            assert res.registration.yaw_flatness < 0.8

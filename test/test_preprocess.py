@@ -73,3 +73,28 @@ def test_bad_shape_raises():
 def test_bad_parameters_raise_config_error():
     with pytest.raises(ConfigError):
         Preprocessor(min_range_m=10.0, crop_radius_m=5.0)
+
+
+def test_voxel_grouping_paths_agree_with_a_brute_force_reference(monkeypatch):
+    """The dense occupancy table, the np.unique of linear keys and of key rows give the same
+    centroids, in voxel-key order, as grouping the points one by one."""
+    from collections import defaultdict
+
+    from hotfloc_core import preprocess
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-12, 12, (3000, 3))
+    pts[:500] = np.round(pts[:500])              # shared voxels, points on voxel faces
+    groups = defaultdict(list)
+    for p in pts:
+        groups[tuple(np.floor(p / 0.4).astype(int))].append(p)
+    ref = np.array([np.mean(groups[k], axis=0) for k in sorted(groups)])
+    dense = preprocess.voxel_centroids(pts, 0.4)
+    monkeypatch.setattr(preprocess, 'DENSE_VOXEL_CELLS', 0)
+    linear = preprocess.voxel_centroids(pts, 0.4)
+    np.testing.assert_allclose(dense, ref, atol=1e-12)
+    np.testing.assert_array_equal(dense, linear)
+    # a key box beyond 2**62 cells takes the row-wise np.unique path
+    wide = np.concatenate([pts, [[4e3, 4e3, 4e3]]])
+    out = preprocess.voxel_centroids(wide, 1e-3)
+    assert len(out) == len(np.unique(np.floor(wide / 1e-3), axis=0))
