@@ -428,7 +428,7 @@ def summarise(name: str, sc: Scenario, js: dict) -> dict:
            'r5_msgv': 100 * m['recall_at_5']['3'], 'sr_all': 100 * m['success_rate_all'],
            'ms': m['runtime_ms']['total']['mean'],
            'map_sensor': sc.map_sensor, 'query_sensor': sc.query_sensor}
-    sc_peer = res.get('scan_context')
+    sc_peer = res.get('peers', {}).get('scan_context')
     if sc_peer:
         row['r1_scan_context'] = 100 * sc_peer['recall_at_1']['3']
         row['sr_scan_context'] = 100 * sc_peer['success_rate_all']
@@ -444,6 +444,8 @@ def main() -> None:
     ap.add_argument('--spacing', type=float, default=4.0, help='m between submaps')
     ap.add_argument('--no-peers', action='store_true')
     ap.add_argument('--fresh', action='store_true')
+    ap.add_argument('--reuse', action='store_true',
+                    help='only summarise the result.json files already in --out')
     ap.add_argument('--margin', type=float, default=45.0, help='m of forest beside the path')
     ap.add_argument('--weights', default=None)
     args = ap.parse_args()
@@ -452,6 +454,10 @@ def main() -> None:
         if args.only and not any(s in sc.name for s in args.only.split(',')):
             continue
         d = args.out / sc.name
+        if args.reuse:
+            if (d / 'result.json').is_file():
+                rows.append(summarise(sc.name, sc, json.loads((d / 'result.json').read_text())))
+            continue
         if args.fresh and d.exists():
             shutil.rmtree(d)
         d.mkdir(parents=True, exist_ok=True)

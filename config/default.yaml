@@ -119,6 +119,7 @@ accept:  # Gates a registration must pass for the pose to be published.
     translation_per_m: 0.05  # m per m travelled, range [0.0, 10.0]
     yaw_per_m_deg: 0.1  # deg per m travelled, range [0.0, 180.0]
     max_gap_s: 120.0  # s, range [0.0, 86400.0]
+    confirm_first: false
     near_miss_m: 1.0  # m, range [0.0, 100.0]
     near_miss_deg: 2.0  # deg, range [0.0, 180.0]
     max_speed_mps: 0.0  # m/s, range [0.0, 100.0]

@@ -28,7 +28,7 @@
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
     accept.min_inlier_ratio: 0.02  # inliers / correspondences; correspondences grow with point density, so dense forests (plantations) have right poses at 0.03-0.05 (docs/evaluation.md); range [0.0, 1.0]
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]
-    accept.max_yaw_flatness: 0.8  # fine overlap (share of query fine octants within flatness_radius_m of a candidate one) after turning the query by +-flatness_yaw_deg about its origin, over the overlap at the pose: a pose whose rotation the clouds do not pin down (the ground rings of a single sweep) is refused above this (bench/foreign_forest.py); 0 = off; range [0.0, 10.0]
+    accept.max_yaw_flatness: 0.8  # fine overlap (share of query fine octants within flatness_radius_m of a candidate one) after turning the query by +-flatness_yaw_deg about its origin, over the overlap at the pose: a pose whose rotation the clouds do not pin down (the ground rings of a single sweep) is refused above this when it would be accepted alone (agreeing near misses and odometry-confirmed ones are not held to it; bench/foreign_forest.py); 0 = off; range [0.0, 10.0]
     accept.flatness_yaw_deg: 10.0  # accept.flatness_yaw_deg; unit deg; range [0.5, 90.0]
     accept.flatness_radius_m: 0.75  # accept.flatness_radius_m; unit m; range [0.05, 10.0]
     accept.odometry.enabled: true  # hold a fix that the odometry since the last published fix contradicts until the next fix confirms it
@@ -37,6 +37,7 @@
     accept.odometry.translation_per_m: 0.05  # odometry drift: tolerance added per metre of odometry path since the reference fix; unit m per m travelled; range [0.0, 10.0]
     accept.odometry.yaw_per_m_deg: 0.1  # odometry yaw drift: tolerance added per metre travelled; unit deg per m travelled; range [0.0, 180.0]
     accept.odometry.max_gap_s: 120.0  # a reference (or held) fix older than this is not trusted: the next fix is published unchecked and becomes the reference; unit s; range [0.0, 86400.0]
+    accept.odometry.confirm_first: false  # also hold a fix that has no fresh reference to be checked against (the first one, or the first after max_gap_s) until the next fix agrees with it by odometry (or the speed bound): one fix later, an isolated first alias is never published
     accept.odometry.near_miss_m: 1.0  # a near miss (not accepted, >= accept.agree_inliers, every other gate passed) is published when it lies within this (+ translation_per_m of drift) of the last published fix carried forward by odometry (needs odometry); 0 = never; unit m; range [0.0, 100.0]
     accept.odometry.near_miss_deg: 2.0  # and within this rotation (all three axes; + yaw_per_m_deg of drift); unit deg; range [0.0, 180.0]
     accept.odometry.max_speed_mps: 0.0  # without odometry at a fix's stamp: the fix must lie within max_translation_m + this x the seconds since the last published fix (yaw unchecked), else it is held until the next fix confirms it; needs stamps that are capture times (a feed re-stamped faster than it was recorded looks like a fast robot); e.g. 5 for a walking or tracked robot; 0 = no check without odometry; unit m/s; range [0.0, 100.0]

@@ -267,6 +267,11 @@ class OdometryGateConfig:
     max_gap_s: float = spec(120.0, lo=0.0, hi=86400.0, unit='s',
                             doc='a reference (or held) fix older than this is not trusted: the '
                                 'next fix is published unchecked and becomes the reference')
+    confirm_first: bool = spec(False, doc='also hold a fix that has no fresh reference to be '
+                                          'checked against (the first one, or the first after '
+                                          'max_gap_s) until the next fix agrees with it by '
+                                          'odometry (or the speed bound): one fix later, an '
+                                          'isolated first alias is never published')
     near_miss_m: float = spec(1.0, lo=0.0, hi=100.0, unit='m',
                               doc='a near miss (not accepted, >= accept.agree_inliers, every '
                                   'other gate passed) is published when it lies within this '
@@ -331,8 +336,10 @@ class AcceptConfig:
                                        'query by +-flatness_yaw_deg about its origin, over the '
                                        'overlap at the pose: a pose whose rotation the clouds do '
                                        'not pin down (the ground rings of a single sweep) is '
-                                       'refused '
-                                       'above this (bench/foreign_forest.py); 0 = off')
+                                       'refused above this when it would be accepted '
+                                       'alone (agreeing near misses and odometry-confirmed '
+                                       'ones are not held to it; bench/foreign_forest.py); '
+                                       '0 = off')
     flatness_yaw_deg: float = spec(10.0, lo=0.5, hi=90.0, unit='deg')
     flatness_radius_m: float = spec(0.75, lo=0.05, hi=10.0, unit='m')
     odometry: OdometryGateConfig = section(OdometryGateConfig)

@@ -385,9 +385,11 @@ class Localiser:
         # Re-ranker contract: scores[i] belongs to candidate i (input order).
         return order, np.asarray(rr_scores, dtype=np.float64).reshape(-1)
 
-    def _gate(self, reg, cand: Candidate, min_inliers: int | None = None) -> str:
+    def _gate(self, reg, cand: Candidate, min_inliers: int | None = None,
+              flatness: bool = True) -> str:
         """'' when the registration passes every gate, else the reasons (``min_inliers``:
-        instead of the configured inlier gate)."""
+        instead of the configured inlier gate; ``flatness`` False: without the yaw-flatness
+        gate, for a pose that other evidence confirms)."""
         reasons = []
         need = self.min_inliers if min_inliers is None else min_inliers
         if reg.inlier_count < need:
@@ -399,7 +401,8 @@ class Localiser:
         if not np.isfinite(reg.T_cand_query).all():
             reasons.append('non-finite transform')
         flat = getattr(reg, 'yaw_flatness', None)
-        if self.max_yaw_flatness > 0 and flat is not None and flat > self.max_yaw_flatness:
+        if flatness and self.max_yaw_flatness > 0 and flat is not None and \
+                flat > self.max_yaw_flatness:
             reasons.append(f'yaw flatness {flat:.2f} > {self.max_yaw_flatness:.2f}')
         return ', '.join(reasons)
 
@@ -505,7 +508,7 @@ class Localiser:
         near_miss = None
         if settled and self.agree_inliers and \
                 settled[2].inlier_count >= self.agree_inliers and \
-                not self._gate(settled[2], settled[1], min_inliers=0):
+                not self._gate(settled[2], settled[1], min_inliers=0, flatness=False):
             T_map_cand = settled[1].T_map_cand
             near_miss = (T_map_cand @ np.asarray(settled[2].T_cand_query, dtype=np.float64),
                          covariance_to_map(settled[2].covariance, T_map_cand))
@@ -519,7 +522,9 @@ class Localiser:
         ``near`` (which it joins when it qualifies), else None."""
         if not self.agree_inliers or reg.inlier_count < self.agree_inliers:
             return None
-        if self._gate(reg, cand, min_inliers=0):       # every gate but the inlier count
+        # every gate but the inlier count and the yaw flatness: an agreeing second map entry
+        # (or, for a near miss, the odometry) is the evidence that the pose is determined
+        if self._gate(reg, cand, min_inliers=0, flatness=False):
             return None
         T = cand.T_map_cand @ np.asarray(reg.T_cand_query, dtype=np.float64)
         for c, r, T_other in near:
@@ -564,11 +569,10 @@ class Localiser:
     def _with_flatness(self, query: EncodedQuery, levels, reg, db=None,
                        index: int | None = None):
         """``reg`` with its ``yaw_flatness`` (``model.yaw_flatness`` on the fine level), where the
-        gate uses it: the check on, not computed yet, enough inliers to pass or to count as a
-        near miss, a finite pose."""
-        floor = min(self.min_inliers, self.agree_inliers or self.min_inliers)
+        gate uses it: the check on, not computed yet, enough inliers to pass alone (agreeing
+        near misses are not held to it), a finite pose."""
         if self.max_yaw_flatness <= 0 or reg.yaw_flatness is not None or \
-                reg.inlier_count < floor or not np.isfinite(reg.T_cand_query).all():
+                reg.inlier_count < self.min_inliers or not np.isfinite(reg.T_cand_query).all():
             return reg
         head = self.network.registration
         lv = getattr(head, 'fine_level', 0)

@@ -23,7 +23,9 @@ without it (or the other way round): the new fix becomes the reference.
 
 No-op cases (the fix passes unchanged): the gate is disabled, there is no odometry at the fix's
 stamp and ``max_speed_mps`` is 0, there is no reference yet, or the reference (and pending fix)
-is older than ``max_gap_s``; in the last two cases the fix becomes the reference. A result the
+is older than ``max_gap_s``; in the last two cases the fix becomes the reference, unless
+``confirm_first``: then it is held as pending too, and the next fix that agrees with it is
+published (``confirmed``) and becomes the reference. A result the
 localiser did not accept passes unchanged and does not touch the gate's state.
 
 Pure numpy, no ROS: the node feeds ``OdometryTrack`` from its ``odom`` subscription, the offline
@@ -277,9 +279,22 @@ class OdometryGate:
         if not self._fresh(self.pending, stamp_ns, odometry):
             self.pending = None
         if not self._fresh(self.reference, stamp_ns, odometry):
-            self.reference, self.pending = fix, None
-            self.stats.unchecked += 1
-            return self._set(GateDecision('reference', True))
+            if not self.cfg.confirm_first:
+                self.reference, self.pending = fix, None
+                self.stats.unchecked += 1
+                return self._set(GateDecision('reference', True))
+            if self.pending is not None:
+                p_ok, *p_vals = self._against(self.pending, stamp_ns, T_map_body, T_odom)
+                self.stats.checked += 1
+                if p_ok:
+                    self.reference, self.pending = fix, None
+                    self.stats.confirmed += 1
+                    return self._set(GateDecision('confirmed', True, '', *p_vals))
+            self.pending = fix
+            self.stats.held += 1
+            return self._set(GateDecision(
+                'held', False, f'{REASON}: no earlier fix to check this one against '
+                '(accept.odometry.confirm_first); held until the next fix confirms it'))
         self.stats.checked += 1
         ok, dt, dyaw, tol_t, tol_yaw, travelled = self._against(self.reference, stamp_ns,
                                                                 T_map_body, T_odom)
@@ -333,19 +348,26 @@ class OdometryGate:
 
     def _promote(self, result: LocalisationResult) -> LocalisationResult | None:
         """The near miss of ``result`` as an accepted fix when the odometry since the (fresh)
-        reference puts it within ``near_miss_m`` / ``near_miss_deg`` (+ drift), else None."""
+        reference (with ``confirm_first`` and no reference: the held first fix) puts it
+        within ``near_miss_m`` / ``near_miss_deg`` (+ drift), else None."""
         c = self.cfg
         if result.near_miss is None or not c.enabled or c.near_miss_m <= 0 or \
                 self.track is None:
             return None
         T_odom = self.track.at(result.stamp_ns)
-        if T_odom is None or not self._fresh(self.reference, result.stamp_ns, True):
+        if T_odom is None:
             return None
+        ref = self.reference
+        if not self._fresh(ref, result.stamp_ns, True):
+            # confirm_first: a held first fix that the near miss agrees with confirms it
+            if not (c.confirm_first and self._fresh(self.pending, result.stamp_ns, True)):
+                return None
+            ref = self.pending
         T, cov = result.near_miss
-        travelled = self.track.travelled(self.reference.stamp_ns, result.stamp_ns)
+        travelled = self.track.travelled(ref.stamp_ns, result.stamp_ns)
         if travelled is None:
-            travelled = float(np.linalg.norm(T_odom[:3, 3] - self.reference.T_odom_body[:3, 3]))
-        pred = predict(self.reference, T_odom)
+            travelled = float(np.linalg.norm(T_odom[:3, 3] - ref.T_odom_body[:3, 3]))
+        pred = predict(ref, T_odom)
         # the whole rotation, not only the yaw: a near miss may be tilted
         dt, dyaw = pose_difference(pred, T)[0], rre_deg(pred, T)
         tol_t = c.near_miss_m + c.translation_per_m * travelled

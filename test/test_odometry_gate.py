@@ -444,3 +444,43 @@ def test_a_near_miss_that_the_odometry_confirms_is_published():
     off = _gate(stamps, odom, near_miss_m=0.0)
     off.apply(_result(int(stamps[20]), gt[20]))
     assert not off.apply(near(40, gt[40])).accepted
+
+
+def test_confirm_first_holds_an_isolated_first_alias_and_publishes_the_confirmed_fix():
+    """confirm_first: the first fix waits for a second that agrees with it by odometry; a first
+    alias (a wrong place 60 m off) is never published, and right fixes follow one fix late."""
+    stamps, gt, odom = _trajectory(400)
+    rng = np.random.default_rng(7)
+    gate = _gate(stamps, odom, confirm_first=True)
+    alias = gate.check(int(stamps[0]), _offset(gt[0], 60.0, 30.0))
+    right = [gate.check(int(stamps[i]), _noisy(gt[i], rng)) for i in (20, 40, 60)]
+    assert alias.status == 'held' and not alias.published
+    assert 'confirm_first' in alias.reason
+    # the first right fix disagrees with the held alias: it is held in its place ...
+    assert [d.status for d in right] == ['held', 'confirmed', 'consistent']
+    assert gate.reference.stamp_ns == int(stamps[60])
+    # ... and without the option the alias is the reference and the right fixes are held
+    plain = _gate(stamps, odom)
+    assert plain.check(int(stamps[0]), _offset(gt[0], 60.0, 30.0)).status == 'reference'
+    assert plain.check(int(stamps[20]), _noisy(gt[20], rng)).status == 'held'
+    # a held fix older than max_gap_s confirms nothing: the next fix is a first fix again
+    short = _gate(stamps, odom, confirm_first=True, max_gap_s=1.0)
+    assert [short.check(int(stamps[i]), _noisy(gt[i], rng)).status
+            for i in (0, 20, 25)] == ['held', 'held', 'confirmed']
+
+
+def test_confirm_first_lets_an_agreeing_near_miss_confirm_the_held_first_fix():
+    import dataclasses
+
+    stamps, gt, odom = _trajectory(300, scale_err=0.0, yaw_bias_deg_per_m=0.0)
+    rng = np.random.default_rng(6)
+
+    def near(i, T):
+        return dataclasses.replace(_result(int(stamps[i]), None), near_miss=(T, np.eye(6)))
+
+    gate = _gate(stamps, odom, confirm_first=True)
+    assert not gate.apply(_result(int(stamps[20]), _noisy(gt[20], rng, 0.05, 0.2))).accepted
+    assert not gate.apply(near(40, _offset(gt[40], 5.0))).accepted      # disagrees: nothing
+    out = gate.apply(near(60, _noisy(gt[60], rng, 0.1, 0.3)))
+    assert out.accepted and gate.last.status == 'promoted'
+    assert gate.reference.stamp_ns == int(stamps[60]) and gate.pending is None
