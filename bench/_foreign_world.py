@@ -158,25 +158,27 @@ def _lobed_crown(mesh, centre, radii, lobes, density, rng, leaf_on, limb_from):
         cards(mesh, np.concatenate(leaves), 0.14, rng)
 
 
-def birch(mesh, base, rng, leaf_on=True, scale=1.0):
-    h = rng.uniform(9, 20) * scale
-    r = rng.uniform(0.08, 0.2) * scale
-    axis, _ = _polyline_trunk(mesh, base, h * 0.7, r, rng.normal(0, 0.08, 2), rng, top_ratio=0.4)
+def _broadleaf(mesh, base, rng, leaf_on, scale, height, radius, lean_sd, trunk_frac, segments,
+               top_ratio, crown_xy, crown_z, crown_jitter, lift, lobes, density):
+    """Trunk to ``trunk_frac`` of the height, then a crown of lobes above its top."""
+    h = rng.uniform(*height) * scale
+    r = rng.uniform(*radius) * scale
+    axis, _ = _polyline_trunk(mesh, base, h * trunk_frac, r, rng.normal(0, lean_sd, 2), rng,
+                              segments=segments, top_ratio=top_ratio)
     top = axis[-1]
-    crown = np.array([2.0, 2.0, h * 0.25]) * rng.uniform(0.7, 1.3) * scale
-    _lobed_crown(mesh, top + np.array([0, 0, crown[2] * 0.6]), crown, int(rng.integers(4, 8)),
-                 90.0, rng, leaf_on, top)
+    crown = np.array([crown_xy, crown_xy, h * crown_z]) * rng.uniform(*crown_jitter) * scale
+    _lobed_crown(mesh, top + np.array([0, 0, crown[2] * lift]), crown,
+                 int(rng.integers(*lobes)), density, rng, leaf_on, top)
+
+
+def birch(mesh, base, rng, leaf_on=True, scale=1.0):
+    _broadleaf(mesh, base, rng, leaf_on, scale, (9, 20), (0.08, 0.2), 0.08, 0.7, 6, 0.4, 2.0,
+               0.25, (0.7, 1.3), 0.6, (4, 8), 90.0)
 
 
 def oak(mesh, base, rng, leaf_on=True, scale=1.0):
-    h = rng.uniform(8, 16) * scale
-    r = rng.uniform(0.2, 0.45) * scale
-    axis, _ = _polyline_trunk(mesh, base, h * 0.4, r, rng.normal(0, 0.03, 2), rng, segments=3,
-                              top_ratio=0.7)
-    top = axis[-1]
-    crown = np.array([4.5, 4.5, h * 0.3]) * rng.uniform(0.7, 1.2) * scale
-    _lobed_crown(mesh, top + np.array([0, 0, crown[2] * 0.8]), crown, int(rng.integers(6, 11)),
-                 45.0, rng, leaf_on, top)
+    _broadleaf(mesh, base, rng, leaf_on, scale, (8, 16), (0.2, 0.45), 0.03, 0.4, 3, 0.7, 4.5,
+               0.3, (0.7, 1.2), 0.8, (6, 11), 45.0)
 
 
 def snag(mesh, base, rng, leaf_on=True, scale=1.0):

@@ -31,7 +31,9 @@ def add_load_arguments(p: argparse.ArgumentParser, duration_s: float) -> None:
     p.add_argument('--reranker', default='msgv', choices=('msgv', 'sgv', 'none'))
     p.add_argument('--max-points', type=int, default=None,
                    help='preprocess.max_points for the node (default: config default)')
-    p.add_argument('--reliability', default='best_effort', choices=('best_effort', 'reliable'))
+    p.add_argument('--reliability', default='auto', choices=('auto', 'best_effort', 'reliable'),
+                   help="the node's cloud subscription QoS (node.reliability); the bench "
+                        'publishes reliably')
     p.add_argument('--param', nargs='*', default=[], metavar='NAME=VALUE',
                    help='further node parameters (YAML values), e.g. pipelined=false')
     p.add_argument('--json', default=None, help='write the figures as JSON here')

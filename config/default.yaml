@@ -155,7 +155,7 @@ node:  # ROS node wiring (only hotfloc_ros reads these).
   cloud_topic: cloud
   odom_topic: odom
   map_frame: map
-  reliability: best_effort  # one of best_effort|reliable
+  reliability: auto  # one of auto|best_effort|reliable
   publish_rate_limit: 0.0  # Hz, range [0.0, 1000.0]
   input_mode: submap  # one of submap|scans
   accumulate_distance_m: 20.0  # m, range [0.1, 1000.0]

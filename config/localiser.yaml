@@ -61,7 +61,7 @@
     cloud_topic: cloud  # PointCloud2 input (submaps, or raw scans); read-only at run time
     odom_topic: odom  # nav_msgs/Odometry input (scans mode: required; both modes: the odometry gate accept.odometry); read-only at run time
     map_frame: map  # frame_id of the published pose and candidates
-    reliability: best_effort  # QoS reliability of the cloud subscription; one of best_effort|reliable; read-only at run time
+    reliability: auto  # QoS reliability of the cloud subscription; auto = a best effort and a reliable one, each cloud used once (large clouds from a reliable publisher arrive only over the reliable one; a best-effort publisher matches only the other); one of auto|best_effort|reliable; read-only at run time
     publish_rate_limit: 0.0  # max submaps localised per second (0 = no limit); unit Hz; range [0.0, 1000.0]
     input_mode: submap  # submap: cloud is a body-frame submap; scans: accumulate scans; one of submap|scans; read-only at run time
     accumulate_distance_m: 20.0  # scans mode: travel per accumulated submap; unit m; range [0.1, 1000.0]

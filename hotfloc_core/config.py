@@ -440,8 +440,12 @@ class NodeConfig:
     odom_topic: str = spec('odom', doc='nav_msgs/Odometry input (scans mode: required; '
                                        'both modes: the odometry gate accept.odometry)')
     map_frame: str = spec('map', doc='frame_id of the published pose and candidates')
-    reliability: str = spec('best_effort', choices=('best_effort', 'reliable'),
-                            doc='QoS reliability of the cloud subscription')
+    reliability: str = spec('auto', choices=('auto', 'best_effort', 'reliable'),
+                            doc='QoS reliability of the cloud subscription; auto = a best '
+                                'effort and a reliable one, each cloud used once (large '
+                                'clouds from a reliable publisher arrive only over the '
+                                'reliable one; a best-effort publisher matches only the '
+                                'other)')
     publish_rate_limit: float = spec(0.0, lo=0.0, hi=1000.0, unit='Hz',
                                      doc='max submaps localised per second (0 = no limit)')
     input_mode: str = spec('submap', choices=('submap', 'scans'),

@@ -284,12 +284,10 @@ class OdometryGate:
                 self.stats.unchecked += 1
                 return self._set(GateDecision('reference', True))
             if self.pending is not None:
-                p_ok, *p_vals = self._against(self.pending, stamp_ns, T_map_body, T_odom)
                 self.stats.checked += 1
-                if p_ok:
-                    self.reference, self.pending = fix, None
-                    self.stats.confirmed += 1
-                    return self._set(GateDecision('confirmed', True, '', *p_vals))
+                confirmed = self._confirm_pending(fix, T_odom)
+                if confirmed is not None:
+                    return confirmed
             self.pending = fix
             self.stats.held += 1
             return self._set(GateDecision(
@@ -304,11 +302,9 @@ class OdometryGate:
             return self._set(GateDecision('consistent', True, '', dt, dyaw, tol_t, tol_yaw,
                                           travelled))
         if self.pending is not None:
-            p_ok, *p_vals = self._against(self.pending, stamp_ns, T_map_body, T_odom)
-            if p_ok:
-                self.reference, self.pending = fix, None
-                self.stats.confirmed += 1
-                return self._set(GateDecision('confirmed', True, '', *p_vals))
+            confirmed = self._confirm_pending(fix, T_odom)
+            if confirmed is not None:
+                return confirmed
         self.pending = fix
         self.stats.held += 1
         if odometry:
@@ -322,6 +318,16 @@ class OdometryGate:
                       f'{self.cfg.max_speed_mps:g} m/s); held until the next fix confirms it')
         return self._set(GateDecision('held', False, reason, dt, dyaw, tol_t, tol_yaw,
                                       travelled))
+
+    def _confirm_pending(self, fix: Fix, T_odom: np.ndarray | None) -> GateDecision | None:
+        """'confirmed' (``fix`` becomes the reference) when it agrees with the pending fix
+        carried forward, else None."""
+        p_ok, *p_vals = self._against(self.pending, fix.stamp_ns, fix.T_map_body, T_odom)
+        if not p_ok:
+            return None
+        self.reference, self.pending = fix, None
+        self.stats.confirmed += 1
+        return self._set(GateDecision('confirmed', True, '', *p_vals))
 
     def _set(self, decision: GateDecision) -> GateDecision:
         self.last = decision

@@ -32,6 +32,7 @@ class NodeCounters:
     dropped_rate_limit: int = 0  # skipped because of publish_rate_limit
     dropped_scans: int = 0  # scans mode: scan queue overflow or no odometry for the scan
     held_odometry: int = 0  # accepted fixes the odometry gate held back (odometry_jump)
+    duplicates: int = 0  # reliability auto: copies of a cloud the second subscription delivered
 
     def as_pairs(self) -> list[tuple[str, str]]:
         pairs = [(f.name, str(getattr(self, f.name))) for f in fields(self)]

@@ -71,7 +71,7 @@ from hotfloc_ros.params import (
     needs_localiser_rebuild,
     parameter_specs,
 )
-from hotfloc_ros.qos import OUTPUT_QOS, POSE_QOS, cloud_qos
+from hotfloc_ros.qos import OUTPUT_QOS, POSE_QOS, subscribe_clouds
 
 log = logging.getLogger(__name__)
 HEARTBEAT_PERIOD_S = 1.0
@@ -115,14 +115,15 @@ class LocaliserNode(Node):
         self._timer_group = MutuallyExclusiveCallbackGroup()
         node_cfg = self.cfg.node
         self._scans = None
+        self._duplicates = None
         if node_cfg.input_mode == 'scans':
             from hotfloc_ros.scan_input import ScanInput
             self._scans = ScanInput(self, node_cfg, self._slot.put, self._report_error,
                                     self._sub_group, on_odometry=self._odom_track.add)
         else:
-            self.create_subscription(PointCloud2, node_cfg.cloud_topic, self._on_cloud,
-                                     cloud_qos(node_cfg.reliability),
-                                     callback_group=self._sub_group)
+            self._duplicates = subscribe_clouds(self, PointCloud2, node_cfg.cloud_topic,
+                                                self._on_cloud, node_cfg.reliability,
+                                                self._sub_group)
             self.create_subscription(Odometry, node_cfg.odom_topic, self._on_odom, 50,
                                      callback_group=self._sub_group)
         self.create_service(Trigger, '~/reload_map', self._on_reload_map,
@@ -220,6 +221,9 @@ class LocaliserNode(Node):
             if loaded and self._map_error:
                 level, message = diag.WARN, self._map_error
             counters = diag.NodeCounters(**vars(self.counters))
+        dedupe = self._duplicates or (self._scans.duplicates if self._scans else None)
+        if dedupe is not None:
+            counters.duplicates = dedupe.duplicates
         since = [t for t in (self._busy_since, self._back_busy_since) if t is not None]
         busy = 0.0 if not since else time.monotonic() - min(since)
         if busy > BUSY_WARN_S and level == diag.OK:
@@ -367,6 +371,9 @@ class LocaliserNode(Node):
             if gate.status == 'held':
                 self.counters.held_odometry += 1
             counters = diag.NodeCounters(**vars(self.counters))
+        dedupe = self._duplicates or (self._scans.duplicates if self._scans else None)
+        if dedupe is not None:
+            counters.duplicates = dedupe.duplicates
         status = diag.result_status(result, counters, self._hw,
                                     self._info_pairs() + gate.as_pairs())
         self.diag_pub.publish(diag.diagnostic_array([status], self._now_ns()))
@@ -376,6 +383,9 @@ class LocaliserNode(Node):
         with self._lock:
             self.counters.errors += 1
             counters = diag.NodeCounters(**vars(self.counters))
+        dedupe = self._duplicates or (self._scans.duplicates if self._scans else None)
+        if dedupe is not None:
+            counters.duplicates = dedupe.duplicates
         self.get_logger().warning(reason, throttle_duration_sec=1.0)
         status = diag.error_status(reason, stamp_ns, counters, self._hw, self._info_pairs())
         self.diag_pub.publish(diag.diagnostic_array([status], self._now_ns()))

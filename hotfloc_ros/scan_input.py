@@ -28,7 +28,7 @@ class ScanInput:
 
     def __init__(self, node, node_cfg, emit: Callable, report_error: Callable,
                  callback_group, on_odometry: Callable | None = None) -> None:
-        from hotfloc_ros.qos import cloud_qos
+        from hotfloc_ros.qos import subscribe_clouds
 
         self._node = node
         self._emit = emit
@@ -39,8 +39,8 @@ class ScanInput:
         self._odom = OdometryBuffer()
         self._acc = ScanAccumulator(node_cfg.accumulate_distance_m)
         self._stop = threading.Event()
-        node.create_subscription(PointCloud2, node_cfg.cloud_topic, self._on_scan,
-                                 cloud_qos(node_cfg.reliability), callback_group=callback_group)
+        self.duplicates = subscribe_clouds(node, PointCloud2, node_cfg.cloud_topic,
+                                           self._on_scan, node_cfg.reliability, callback_group)
         node.create_subscription(Odometry, node_cfg.odom_topic, self._on_odom, 50,
                                  callback_group=callback_group)
         self._thread = threading.Thread(target=self._run, name='hotfloc-scans', daemon=True)

@@ -83,4 +83,4 @@ def test_shipped_localiser_yaml_is_generated_and_valid():
     specs = parameter_specs()
     assert set(params) <= {s.name for s in specs}
     assert config_from_values(params, specs) == HotflocConfig()
-    assert params['reliability'] == 'best_effort'  # sensor-data QoS by default
+    assert params['reliability'] == 'auto'  # best effort + reliable subscriptions by default
