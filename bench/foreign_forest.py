@@ -11,7 +11,7 @@ runs ``hotfloc build-map`` on session 0 and ``hotfloc evaluate --json`` on sessi
 as the CLI contract says, and prints what the node would publish.
 
     .venv/bin/python bench/foreign_forest.py [--only NAME,...] [--no-peers] [--fresh]
-        [--out bench_out/foreign] [--submaps 36] [--margin 45]
+        [--out bench_out/foreign] [--submaps 36] [--margin 45] [--seed-offset 0] [--reuse]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -259,7 +259,8 @@ def voxel_keep(points: np.ndarray, voxel: float) -> np.ndarray:
     return np.sort(idx)
 
 
-def simulate(world: World, sc: Scenario, session: int, num_submaps: int, spacing_m: float):
+def simulate(world: World, sc: Scenario, session: int, num_submaps: int, spacing_m: float,
+             progress: bool = False):
     """-> (clouds [(points, ring)], T_map_body (m, 4, 4), stamps_ns, odom (n, 4, 4), odom stamps,
     (travel stamps))."""
     import open3d as o3d
@@ -277,7 +278,11 @@ def simulate(world: World, sc: Scenario, session: int, num_submaps: int, spacing
     centres = np.searchsorted(travel, first + spacing_m * np.arange(num_submaps))
     centres = centres[centres < len(travel) - int(sc.window_m / 0.2) - 2]
     clouds = []
-    for c in centres:
+    todo = centres
+    if progress:
+        from tqdm import tqdm
+        todo = tqdm(centres, desc=f'{sc.name} session {session}', unit='submap', leave=False)
+    for c in todo:
         if sc.window_m <= 0:
             pts, ring = scan(scene, sensor, T[c], rng)
         else:
@@ -446,6 +451,9 @@ def main() -> None:
     ap.add_argument('--fresh', action='store_true')
     ap.add_argument('--reuse', action='store_true',
                     help='only summarise the result.json files already in --out')
+    ap.add_argument('--seed-offset', type=int, default=0,
+                    help='added to every scenario seed: new worlds from the same recipes '
+                         '(use another --out)')
     ap.add_argument('--margin', type=float, default=45.0, help='m of forest beside the path')
     ap.add_argument('--weights', default=None)
     args = ap.parse_args()
@@ -453,6 +461,7 @@ def main() -> None:
     for sc in SCENARIOS:
         if args.only and not any(s in sc.name for s in args.only.split(',')):
             continue
+        sc = replace(sc, seed=sc.seed + args.seed_offset)     # other worlds, same recipes
         d = args.out / sc.name
         if args.reuse:
             if (d / 'result.json').is_file():
@@ -468,7 +477,8 @@ def main() -> None:
             n = sc.extra.get('submaps', args.submaps) if args.submaps == SUBMAPS else args.submaps
             world = make_world(sc, n * args.spacing + sc.window_m + 12, args.margin)
             for s, bag in enumerate(bags):
-                clouds, T_gt, stamps, odom, odom_stamps = simulate(world, sc, s, n, args.spacing)
+                clouds, T_gt, stamps, odom, odom_stamps = simulate(world, sc, s, n, args.spacing,
+                                                                   progress=True)
                 sensor = SENSORS[sc.map_sensor if s == 0 else sc.query_sensor]
                 write_bag(bag, sensor, clouds, T_gt, stamps, odom, odom_stamps)
                 print(f'{sc.name} session {s}: {len(clouds)} submaps, '
