@@ -562,9 +562,25 @@ class Localiser:
 
     def _refine_pair(self, query: EncodedQuery, levels, reg, db=None, index: int | None = None,
                      head: bool = True):
-        """``_refine_icp``, then the refined pose's yaw flatness (``_with_flatness``)."""
-        reg = self._refine_icp(query, levels, reg, db, index, head)
-        return self._with_flatness(query, levels, reg, db, index)
+        """``_refine_icp``, then the refined pose's yaw flatness (``_with_flatness``). A pose too
+        flat to be accepted alone gets the polar yaw start (``refine.polar_yaw``) like one
+        below the inlier gate: the start's ICP result replaces it when that passes the inlier
+        gate and is not flat (a single sweep's rings hold the head at a wrong yaw of the right
+        place)."""
+        out = self._with_flatness(query, levels,
+                                  self._refine_icp(query, levels, reg, db, index, head),
+                                  db, index)
+        if not (self.refine.candidates and self.refine.polar_yaw) or not self._too_flat(out):
+            return out
+        alt = self._polar_refined(query, levels, reg, db, index, out)
+        if alt is None or not alt.refined:
+            return out
+        alt = self._with_flatness(query, levels, alt, db, index)
+        return alt if alt.inlier_count >= self.min_inliers and not self._too_flat(alt) else out
+
+    def _too_flat(self, reg) -> bool:
+        flat = getattr(reg, 'yaw_flatness', None)
+        return self.max_yaw_flatness > 0 and flat is not None and flat > self.max_yaw_flatness
 
     def _with_flatness(self, query: EncodedQuery, levels, reg, db=None,
                        index: int | None = None):
@@ -596,28 +612,35 @@ class Localiser:
         and no lower fitness (more inliers alone once picked a pose 9 deg off)."""
         if not self.refine.candidates or reg.corr_query is None:
             return reg
-        net = self.network.registration
-        lv = net.fine_level
-        q_xyz = query.levels[lv].xyz.detach().cpu().numpy()
-        c_xyz = levels[lv].xyz.detach().cpu().numpy()
-
-        def refine(r, hypotheses):
-            return refine_registration(
-                r, q_xyz, c_xyz, net.acceptance_radius_m, self.refine.radii_m,
-                self.refine.iterations, self.refine.tolerance_m, hypotheses,
-                self.refine.screen_points, self.refine.fine_points, self.refine.search)
-
-        out = refine(reg, self.refine.hypotheses) if head else reg
+        out = self._icp(query, levels, reg, self.refine.hypotheses) if head else reg
         if not self.refine.polar_yaw or out.inlier_count >= self.min_inliers:
             return out
+        alt = self._polar_refined(query, levels, reg, db, index, out)
+        better = alt is not None and alt.refined and alt.inlier_count > out.inlier_count and \
+            alt.fitness >= out.fitness
+        return alt if better else out
+
+    def _icp(self, query: EncodedQuery, levels, reg, hypotheses: int):
+        """``refine_registration`` of ``reg`` on the fine levels with the refine settings."""
+        net = self.network.registration
+        lv = net.fine_level
+        return refine_registration(
+            reg, query.levels[lv].xyz.detach().cpu().numpy(),
+            levels[lv].xyz.detach().cpu().numpy(), net.acceptance_radius_m,
+            self.refine.radii_m, self.refine.iterations, self.refine.tolerance_m, hypotheses,
+            self.refine.screen_points, self.refine.fine_points, self.refine.search)
+
+    def _polar_refined(self, query: EncodedQuery, levels, reg, db, index, out):
+        """ICP from the polar yaw start (translation 0) with the head's correspondences of
+        ``reg``, or None when there is no such start or it is within POLAR_YAW_SAME_DEG of
+        ``out``'s rotation."""
         T_yaw = self._polar_yaw_start(query, db, index)
         if T_yaw is None or rre_deg(T_yaw, np.asarray(out.T_cand_query)) < POLAR_YAW_SAME_DEG:
-            return out
+            return None
         start = dataclasses.replace(reg, T_cand_query=T_yaw, alternatives=None,
-                                    inlier_count=max(int(reg.inlier_count), 3))
-        alt = refine(start, 0)
-        better = alt.inlier_count > out.inlier_count and alt.fitness >= out.fitness
-        return alt if alt.refined and better else out
+                                    inlier_count=max(int(reg.inlier_count), 3),
+                                    yaw_flatness=None)
+        return self._icp(query, levels, start, 0)
 
     def _polar_yaw_start(self, query: EncodedQuery, db, index: int | None):
         """T_cand_query (4, 4) float64 of the polar yaw hypothesis, or None (no polar maps, a

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from hotfloc_core.errors import InputError, RegistrationError
-from hotfloc_core.geometry import axis_angle_to_matrix, make_transform, rotation_z
+from hotfloc_core.geometry import axis_angle_to_matrix, make_transform, rotation_z, rre_deg
 from hotfloc_core.localiser import (
     Localiser,
     RefineSettings,
@@ -516,3 +516,62 @@ def test_a_pose_resting_on_ground_rings_is_refused_and_the_next_candidate_taken(
         if max_flat:
             assert net.registration.calls == [0, 1]
             assert res.registration.yaw_flatness < 0.8
+
+
+def test_a_flat_pose_at_a_wrong_yaw_is_replaced_from_the_polar_yaw():
+    """A single sweep's rings hold the head 60 deg off at the right place with 100 ring
+    inliers: that pose passes the inlier gate but is flat, so the polar yaw start is tried,
+    its ICP lands on the true pose (its 80 trunk correspondences recounted) and that is
+    published. With the flatness gate off the wrong pose is published instead."""
+    rng = np.random.default_rng(4)
+    yaw = -2 * np.pi * 8 / 60
+    T_true = make_transform(rotation_z(yaw), [0.5, -0.3, 0.0])
+    rings = _ring_points()
+    trunks = _trunk_points(5)
+    cand_xyz = np.concatenate([rings, trunks])
+    query_xyz = (cand_xyz - T_true[:3, 3]) @ T_true[:3, :3]     # T_true maps query -> cand
+    cand_map = torch.rand(2, 4, 60, generator=torch.Generator().manual_seed(2))
+    T_wrong = T_true @ make_transform(rotation_z(np.radians(60.0)), [0.0, 0.0, 0.0])
+    n_ring = len(rings)
+    ring_src = query_xyz[:n_ring][rng.choice(n_ring, 100, replace=False)]
+    trunk_src = query_xyz[n_ring:][rng.choice(len(trunks), 80, replace=False)]
+    src = np.concatenate([ring_src, trunk_src])
+    dst = np.concatenate([ring_src @ T_wrong[:3, :3].T + T_wrong[:3, 3],
+                          trunk_src @ T_true[:3, :3].T + T_true[:3, 3]])
+
+    class PolarDatabase(FakeDatabase):
+        def levels(self, i, device='cpu'):
+            lv = levels_for(i, len(cand_xyz))[0]
+            return [LevelFeatures(torch.from_numpy(cand_xyz).float(), lv.feats, lv.parent,
+                                  lv.batch)]
+
+        def polar_maps(self, indices):
+            return cand_map.numpy()[None].repeat(len(indices), 0)
+
+    class PolarNetwork(FakeNetwork):
+        def encode(self, clouds):
+            enc = super().encode(clouds)
+            q = LevelFeatures(torch.from_numpy(query_xyz).float(),
+                              torch.zeros(len(query_xyz), 4), torch.full((len(query_xyz),), -1),
+                              torch.zeros(len(query_xyz)).long())
+            return Encoding([q], enc.global_desc, torch.roll(cand_map, 8, -1)[None])
+
+    outcomes = {}
+    for max_flat in (0.8, 0.0):
+        net = PolarNetwork()
+        loc = Localiser(net, PolarDatabase(), {'none': IdentityReranker()},
+                        preprocessor=lambda p: np.asarray(p, np.float32),
+                        default_reranker='none', top_k=1, min_inliers=50, min_inlier_ratio=0.1,
+                        max_registrations=1, selection='adaptive', free_registrations=1,
+                        promising_inliers=40, refine=RefineSettings(candidates=1),
+                        candidate_cache=0, max_yaw_flatness=max_flat)
+        net.registration.table = {0: (T_wrong, 100, 0.5)}
+        net.registration.corr = {0: (src, dst)}
+        res = loc.localise(submap(0.0))
+        T_est = None if not res.accepted else res.T_map_query
+        outcomes[max_flat] = (res.accepted, T_est, res.registration)
+    ok, T_est, reg = outcomes[0.8]
+    assert ok and rre_deg(T_est, loc.database.pose(0) @ T_true) < 2.0
+    assert reg.yaw_flatness < 0.8 and reg.inlier_count >= 50
+    ok, T_est, _ = outcomes[0.0]
+    assert ok and rre_deg(T_est, loc.database.pose(0) @ T_true) > 30.0
