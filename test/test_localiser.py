@@ -409,20 +409,10 @@ def test_polar_yaw_start_is_the_rolled_maps_yaw():
         assert T.dtype == np.float64
 
 
-def test_a_failed_head_pose_is_recovered_from_the_polar_yaw():
-    """The head's pose is 90 deg off with few inliers; the polar maps say the query is the
-    candidate turned by 48 deg: ICP from that yaw finds the pose, the recount on the head's
-    correspondences passes the gate and the localiser publishes the right pose. Without the
-    polar yaw (refine.polar_yaw off) the same query stays silent."""
-    rng = np.random.default_rng(3)
-    yaw = -2 * np.pi * 8 / 60                                 # the maps rolled by 8 sectors
-    T_true = make_transform(rotation_z(yaw), [0.6, -0.4, 0.0])
-    trunks = rng.uniform(-25, 25, (40, 2))
-    cand_xyz = np.concatenate([np.c_[np.repeat(trunks, 12, 0) + rng.normal(0, 0.1, (480, 2)),
-                                     rng.uniform(0, 8, 480)],
-                               np.c_[rng.uniform(-25, 25, (300, 2)), np.zeros(300)]])
-    query_xyz = (cand_xyz - T_true[:3, 3]) @ T_true[:3, :3]    # T_true maps query -> cand
-    cand_map = torch.rand(2, 4, 60, generator=torch.Generator().manual_seed(1))
+def _polar_fakes(cand_xyz: np.ndarray, query_xyz: np.ndarray, cand_map: torch.Tensor):
+    """(database class, network class) of fakes whose map entry has ``cand_xyz`` as its one
+    level and ``cand_map`` as its polar map, and whose query has ``query_xyz`` and that map
+    rolled by 8 sectors."""
 
     class PolarDatabase(FakeDatabase):
         def levels(self, i, device='cpu'):
@@ -440,6 +430,26 @@ def test_a_failed_head_pose_is_recovered_from_the_polar_yaw():
                               torch.zeros(len(query_xyz), 4), torch.full((len(query_xyz),), -1),
                               torch.zeros(len(query_xyz)).long())
             return Encoding([q], enc.global_desc, torch.roll(cand_map, 8, -1)[None])
+
+    return PolarDatabase, PolarNetwork
+
+
+def test_a_failed_head_pose_is_recovered_from_the_polar_yaw():
+    """The head's pose is 90 deg off with few inliers; the polar maps say the query is the
+    candidate turned by 48 deg: ICP from that yaw finds the pose, the recount on the head's
+    correspondences passes the gate and the localiser publishes the right pose. Without the
+    polar yaw (refine.polar_yaw off) the same query stays silent."""
+    rng = np.random.default_rng(3)
+    yaw = -2 * np.pi * 8 / 60                                 # the maps rolled by 8 sectors
+    T_true = make_transform(rotation_z(yaw), [0.6, -0.4, 0.0])
+    trunks = rng.uniform(-25, 25, (40, 2))
+    cand_xyz = np.concatenate([np.c_[np.repeat(trunks, 12, 0) + rng.normal(0, 0.1, (480, 2)),
+                                     rng.uniform(0, 8, 480)],
+                               np.c_[rng.uniform(-25, 25, (300, 2)), np.zeros(300)]])
+    query_xyz = (cand_xyz - T_true[:3, 3]) @ T_true[:3, :3]    # T_true maps query -> cand
+    cand_map = torch.rand(2, 4, 60, generator=torch.Generator().manual_seed(1))
+
+    PolarDatabase, PolarNetwork = _polar_fakes(cand_xyz, query_xyz, cand_map)
 
     net = PolarNetwork()
     loc = Localiser(net, PolarDatabase(), {'none': IdentityReranker()},
@@ -539,22 +549,7 @@ def test_a_flat_pose_at_a_wrong_yaw_is_replaced_from_the_polar_yaw():
     dst = np.concatenate([ring_src @ T_wrong[:3, :3].T + T_wrong[:3, 3],
                           trunk_src @ T_true[:3, :3].T + T_true[:3, 3]])
 
-    class PolarDatabase(FakeDatabase):
-        def levels(self, i, device='cpu'):
-            lv = levels_for(i, len(cand_xyz))[0]
-            return [LevelFeatures(torch.from_numpy(cand_xyz).float(), lv.feats, lv.parent,
-                                  lv.batch)]
-
-        def polar_maps(self, indices):
-            return cand_map.numpy()[None].repeat(len(indices), 0)
-
-    class PolarNetwork(FakeNetwork):
-        def encode(self, clouds):
-            enc = super().encode(clouds)
-            q = LevelFeatures(torch.from_numpy(query_xyz).float(),
-                              torch.zeros(len(query_xyz), 4), torch.full((len(query_xyz),), -1),
-                              torch.zeros(len(query_xyz)).long())
-            return Encoding([q], enc.global_desc, torch.roll(cand_map, 8, -1)[None])
+    PolarDatabase, PolarNetwork = _polar_fakes(cand_xyz, query_xyz, cand_map)
 
     outcomes = {}
     for max_flat in (0.8, 0.0):
