@@ -320,38 +320,33 @@ def drift(T: np.ndarray, rng) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- bags
+# PointField datatype of each numpy field format the layouts use
+POINTFIELD_TYPES = {'<u2': 4, '<u4': 6, '<f4': 7}
+# driver layouts: (numpy dtype of one point, frame_id)
+LAYOUTS = {
+    # Velodyne: x y z intensity (float32), ring (uint16), time (float32), 22-byte points
+    'velodyne': (np.dtype({'names': ['x', 'y', 'z', 'intensity', 'ring', 'time'],
+                           'formats': ['<f4', '<f4', '<f4', '<f4', '<u2', '<f4'],
+                           'offsets': [0, 4, 8, 12, 16, 18], 'itemsize': 22}), 'velodyne'),
+    # Ouster: padding after z, 48-byte points
+    'ouster': (np.dtype({'names': ['x', 'y', 'z', 'intensity', 't', 'reflectivity', 'ring',
+                                   'ambient', 'range'],
+                         'formats': ['<f4', '<f4', '<f4', '<f4', '<u4', '<u2', '<u2', '<u2',
+                                     '<u4'],
+                         'offsets': [0, 4, 8, 16, 20, 24, 26, 28, 32], 'itemsize': 48}),
+               'os_sensor'),
+}
+
+
 def _cloud_msg(ts, pts: np.ndarray, ring: np.ndarray, stamp: int, layout: str):
     t = ts.types
     F = t['sensor_msgs/msg/PointField']
     n = len(pts)
     intensity = np.clip(np.linalg.norm(pts, axis=1) * 3, 0, 255).astype(np.float32)
-    if layout == 'velodyne':      # x y z intensity (float32), ring (uint16), time (float32)
-        dt = np.dtype({'names': ['x', 'y', 'z', 'intensity', 'ring', 'time'],
-                       'formats': ['<f4', '<f4', '<f4', '<f4', '<u2', '<f4'],
-                       'offsets': [0, 4, 8, 12, 16, 18], 'itemsize': 22})
-        fields = [F(name='x', offset=0, datatype=7, count=1),
-                  F(name='y', offset=4, datatype=7, count=1),
-                  F(name='z', offset=8, datatype=7, count=1),
-                  F(name='intensity', offset=12, datatype=7, count=1),
-                  F(name='ring', offset=16, datatype=4, count=1),
-                  F(name='time', offset=18, datatype=7, count=1)]
-        frame = 'velodyne'
-    else:                         # Ouster: padding after z, 48-byte points
-        dt = np.dtype({'names': ['x', 'y', 'z', 'intensity', 't', 'reflectivity', 'ring',
-                                 'ambient', 'range'],
-                       'formats': ['<f4', '<f4', '<f4', '<f4', '<u4', '<u2', '<u2', '<u2',
-                                   '<u4'],
-                       'offsets': [0, 4, 8, 16, 20, 24, 26, 28, 32], 'itemsize': 48})
-        fields = [F(name='x', offset=0, datatype=7, count=1),
-                  F(name='y', offset=4, datatype=7, count=1),
-                  F(name='z', offset=8, datatype=7, count=1),
-                  F(name='intensity', offset=16, datatype=7, count=1),
-                  F(name='t', offset=20, datatype=6, count=1),
-                  F(name='reflectivity', offset=24, datatype=4, count=1),
-                  F(name='ring', offset=26, datatype=4, count=1),
-                  F(name='ambient', offset=28, datatype=4, count=1),
-                  F(name='range', offset=32, datatype=6, count=1)]
-        frame = 'os_sensor'
+    dt, frame = LAYOUTS[layout]
+    fields = [F(name=name, offset=dt.fields[name][1],
+                datatype=POINTFIELD_TYPES[dt.fields[name][0].str], count=1)
+              for name in dt.names]
     rec = np.zeros(n, dt)
     rec['x'], rec['y'], rec['z'] = pts[:, 0], pts[:, 1], pts[:, 2]
     rec['intensity'], rec['ring'] = intensity, ring

@@ -400,10 +400,8 @@ class Localiser:
             reasons.append(f'rerank score {cand.rerank_score:.3f} < {self.min_rerank_score:.3f}')
         if not np.isfinite(reg.T_cand_query).all():
             reasons.append('non-finite transform')
-        flat = getattr(reg, 'yaw_flatness', None)
-        if flatness and self.max_yaw_flatness > 0 and flat is not None and \
-                flat > self.max_yaw_flatness:
-            reasons.append(f'yaw flatness {flat:.2f} > {self.max_yaw_flatness:.2f}')
+        if flatness and self._too_flat(reg):
+            reasons.append(f'yaw flatness {reg.yaw_flatness:.2f} > {self.max_yaw_flatness:.2f}')
         return ', '.join(reasons)
 
     def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,

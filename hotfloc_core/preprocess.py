@@ -91,10 +91,11 @@ def voxel_centroids(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
         c -= c.min()
     dims = np.array([c.max() + 1 for c in cols], dtype=np.int64)
     cells = float(dims[0]) * float(dims[1]) * float(dims[2])
+    if cells < 2.0 ** 62:
+        linear = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
     if cells <= DENSE_VOXEL_CELLS:
         # Occupancy table over the key box: the same sorted order and grouping as np.unique
         # without its sort (a 30 m crop at 0.4 m is ~3.4 M cells).
-        linear = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
         occupied = np.zeros(int(cells), dtype=bool)
         occupied[linear] = True
         ids = np.flatnonzero(occupied)
@@ -103,7 +104,6 @@ def voxel_centroids(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
         inverse = table[linear]
         counts = np.bincount(inverse, minlength=len(ids))
     elif cells < 2.0 ** 62:
-        linear = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
         _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
     else:
         _, inverse, counts = np.unique(np.stack(cols, axis=1), axis=0, return_inverse=True,

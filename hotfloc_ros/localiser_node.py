@@ -120,6 +120,7 @@ class LocaliserNode(Node):
             from hotfloc_ros.scan_input import ScanInput
             self._scans = ScanInput(self, node_cfg, self._slot.put, self._report_error,
                                     self._sub_group, on_odometry=self._odom_track.add)
+            self._duplicates = self._scans.duplicates
         else:
             self._duplicates = subscribe_clouds(self, PointCloud2, node_cfg.cloud_topic,
                                                 self._on_cloud, node_cfg.reliability,
@@ -209,6 +210,13 @@ class LocaliserNode(Node):
         (self.get_logger().warning if note else self.get_logger().info)(response.message)
         return response
 
+    def _counters_snapshot(self) -> diag.NodeCounters:
+        """A copy of the counters with the duplicate filter's count (caller holds _lock)."""
+        counters = diag.NodeCounters(**vars(self.counters))
+        if self._duplicates is not None:
+            counters.duplicates = self._duplicates.duplicates
+        return counters
+
     def _heartbeat(self) -> None:
         self.diag_pub.publish(diag.diagnostic_array([self.heartbeat_status()], self._now_ns()))
 
@@ -220,10 +228,7 @@ class LocaliserNode(Node):
             level = diag.OK if loaded else diag.ERROR
             if loaded and self._map_error:
                 level, message = diag.WARN, self._map_error
-            counters = diag.NodeCounters(**vars(self.counters))
-        dedupe = self._duplicates or (self._scans.duplicates if self._scans else None)
-        if dedupe is not None:
-            counters.duplicates = dedupe.duplicates
+            counters = self._counters_snapshot()
         since = [t for t in (self._busy_since, self._back_busy_since) if t is not None]
         busy = 0.0 if not since else time.monotonic() - min(since)
         if busy > BUSY_WARN_S and level == diag.OK:
@@ -370,10 +375,7 @@ class LocaliserNode(Node):
                 self.counters.rejected += 1
             if gate.status == 'held':
                 self.counters.held_odometry += 1
-            counters = diag.NodeCounters(**vars(self.counters))
-        dedupe = self._duplicates or (self._scans.duplicates if self._scans else None)
-        if dedupe is not None:
-            counters.duplicates = dedupe.duplicates
+            counters = self._counters_snapshot()
         status = diag.result_status(result, counters, self._hw,
                                     self._info_pairs() + gate.as_pairs())
         self.diag_pub.publish(diag.diagnostic_array([status], self._now_ns()))
@@ -382,10 +384,7 @@ class LocaliserNode(Node):
         """ERROR diagnostic (bad cloud, no map, failed reload); the node carries on."""
         with self._lock:
             self.counters.errors += 1
-            counters = diag.NodeCounters(**vars(self.counters))
-        dedupe = self._duplicates or (self._scans.duplicates if self._scans else None)
-        if dedupe is not None:
-            counters.duplicates = dedupe.duplicates
+            counters = self._counters_snapshot()
         self.get_logger().warning(reason, throttle_duration_sec=1.0)
         status = diag.error_status(reason, stamp_ns, counters, self._hw, self._info_pairs())
         self.diag_pub.publish(diag.diagnostic_array([status], self._now_ns()))

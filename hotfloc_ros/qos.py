@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import collections
+import threading
+
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
@@ -32,9 +35,6 @@ class DuplicateFilter:
     duplicate. Thread-safe; ``duplicates`` counts what it dropped."""
 
     def __init__(self, size: int = 16) -> None:
-        import collections
-        import threading
-
         self._recent: collections.deque = collections.deque(maxlen=size)
         self._lock = threading.Lock()
         self.duplicates = 0
