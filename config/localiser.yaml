@@ -21,6 +21,7 @@
     accept.selection: adaptive  # adaptive: register in re-ranked order, ICP-refine the promising attempts, stop at the first that passes; after free_registrations attempts go on only while one was promising (bench/policy.py); most_inliers: register all max_registrations candidates, keep the passing one with most inliers; first_passing: refine every attempt, stop at the first passing; one of adaptive|most_inliers|first_passing
     accept.free_registrations: 2  # adaptive: attempts made before a query without a promising attempt is given up; unit candidates; range [1, 100]
     accept.promising_inliers: 40  # adaptive: head inliers (before ICP) that make an attempt worth refining, and worth going on past free_registrations (bench/policy.py: below 40 none of 261 validation attempts passed after ICP); unit correspondences; range [0, 100000]
+    accept.continue_inliers: 40  # adaptive: registering goes on past free_registrations only while some attempt reached this many inliers (head or after ICP); unit correspondences; range [0, 100000]
     accept.min_inliers: 70  # accept.min_inliers; unit correspondences; range [3, 100000]
     accept.agree_inliers: 40  # adaptive: two attempts against different map entries, each with at least this many inliers (and passing the other gates), whose map poses agree within agree_m / agree_deg are accepted (the one with more inliers); 0 = off (bench/policy.py); unit correspondences; range [0, 100000]
     accept.agree_m: 1.0  # accept.agree_m; unit m; range [0.0, 100.0]

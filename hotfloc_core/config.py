@@ -313,6 +313,10 @@ class AcceptConfig:
                                       'worth refining, and worth going on past '
                                       'free_registrations (bench/policy.py: below 40 none of '
                                       '261 validation attempts passed after ICP)')
+    continue_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
+                                 doc='adaptive: registering goes on past free_registrations '
+                                     'only while some attempt reached this many inliers (head '
+                                     'or after ICP)')
     min_inliers: int = spec(70, lo=3, hi=100_000, unit='correspondences')
     agree_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
                               doc='adaptive: two attempts against different map entries, each '

@@ -27,7 +27,7 @@ from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
 from hotfloc_core.database import is_aerial_map
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import rre_deg, rte_m
-from hotfloc_core.model.fitness_search import FitnessSearch
+from hotfloc_core.model.fitness_search import FitnessSearch, search_grid
 from hotfloc_core.model.icp import refine_registration
 from hotfloc_core.model.polar import polar_yaw_start
 from hotfloc_core.model.yaw_flatness import yaw_flatness
@@ -157,6 +157,7 @@ class Localiser:
                  confident_inliers: int = _DEFAULTS.accept.confident_inliers,
                  free_registrations: int = _DEFAULTS.accept.free_registrations,
                  promising_inliers: int = _DEFAULTS.accept.promising_inliers,
+                 continue_inliers: int = _DEFAULTS.accept.continue_inliers,
                  agree_inliers: int = _DEFAULTS.accept.agree_inliers,
                  agree_m: float = _DEFAULTS.accept.agree_m,
                  agree_deg: float = _DEFAULTS.accept.agree_deg,
@@ -174,6 +175,7 @@ class Localiser:
         self.confident_inliers = int(confident_inliers)
         self.free_registrations = int(free_registrations)
         self.promising_inliers = int(promising_inliers)
+        self.continue_inliers = int(continue_inliers)
         self.agree_inliers = int(agree_inliers)
         self.agree_m, self.agree_deg = float(agree_m), float(agree_deg)
         self.max_yaw_flatness = float(max_yaw_flatness)
@@ -242,7 +244,8 @@ class Localiser:
                    selection=a.selection, candidate_cache=cfg.runtime.candidate_cache,
                    confident_inliers=a.confident_inliers,
                    free_registrations=a.free_registrations,
-                   promising_inliers=a.promising_inliers, agree_inliers=a.agree_inliers,
+                   promising_inliers=a.promising_inliers,
+                   continue_inliers=a.continue_inliers, agree_inliers=a.agree_inliers,
                    aerial_reranker=swap,
                    agree_m=a.agree_m, agree_deg=a.agree_deg,
                    max_yaw_flatness=a.max_yaw_flatness, flatness_yaw_deg=a.flatness_yaw_deg,
@@ -464,29 +467,28 @@ class Localiser:
         only promising attempts are ICP-refined (refinement did not lift a single weaker one
         over the gates on the validation split, bench/policy.py). After ``free_registrations``
         attempts, registering goes on (up to ``max_registrations``) only while some attempt
-        was promising: a near miss says the right place may be next, a query whose first
-        attempts found nothing is given up. Two attempts against different map entries that
-        each have ``agree_inliers`` (and pass the other gates) and put the query at the same
-        map pose (within ``agree_m`` / ``agree_deg``) confirm each other: the one with more
-        inliers is accepted. Not accepted: the result carries the attempt with most inliers
-        (refined ones counted after refinement).
+        reached ``continue_inliers`` (head or refined): a near miss says the right place may
+        be next, a query whose first attempts found little is given up. Two attempts against
+        different map entries that each have ``agree_inliers`` (and pass the other gates) and
+        put the query at the same map pose (within ``agree_m`` / ``agree_deg``) confirm each
+        other: the one with more inliers is accepted. Not accepted: the result carries the
+        attempt with most inliers (refined ones counted after refinement).
         """
         attempts, reasons = [], []          # attempts: (rank, candidate, registration)
         near = []                           # (candidate, registration, T_map_query) for agreement
-        promising = False
+        best = 0                            # most inliers of an attempt so far (head or refined)
         for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
                                                   cand_levels)):
-            if rank >= self.free_registrations and not promising:
+            if rank >= self.free_registrations and best < self.continue_inliers:
                 reasons.append(f'stopped after {rank} attempts: none had '
-                               f'{self.promising_inliers} head inliers')
+                               f'{self.continue_inliers} inliers')
                 break
             try:
                 reg = self._register_pair(query.levels, levels, db, cand.index)
-                head_promising = reg.inlier_count >= self.promising_inliers
+                head_inliers = int(reg.inlier_count)
                 reg = self._refine_pair(query, levels, reg, db, cand.index,
-                                        head=head_promising)
-                if head_promising or reg.inlier_count >= self.promising_inliers:
-                    promising = True
+                                        head=head_inliers >= self.promising_inliers)
+                best = max(best, head_inliers, int(reg.inlier_count))
             except (RegistrationError, InputError) as exc:
                 reasons.append(f'#{rank} (map {cand.index}): {exc}')
                 continue
@@ -588,13 +590,8 @@ class Localiser:
         if self.max_yaw_flatness <= 0 or reg.yaw_flatness is not None or \
                 reg.inlier_count < self.min_inliers or not np.isfinite(reg.T_cand_query).all():
             return reg
-        head = self.network.registration
-        lv = getattr(head, 'fine_level', 0)
-        tree = None
-        if index is not None and self.candidate_cache.size and hasattr(head, 'prepare'):
-            tree = self.candidate_cache.prepared(db, index, levels, head).get('fine_tree')
-        if tree is None:
-            tree = cKDTree(levels[lv].xyz.detach().cpu().numpy().astype(np.float64))
+        lv = getattr(self.network.registration, 'fine_level', 0)
+        tree = self._cand_geometry(levels, db, index)[0]
         q_xyz = query.levels[lv].xyz.detach().cpu().numpy().astype(np.float64)
         flat = yaw_flatness(q_xyz, tree, reg.T_cand_query, self.flatness_yaw_deg,
                             self.flatness_radius_m)
@@ -610,7 +607,7 @@ class Localiser:
         and no lower fitness (more inliers alone once picked a pose 9 deg off)."""
         if not self.refine.candidates or reg.corr_query is None:
             return reg
-        out = self._icp(query, levels, reg, self.refine.hypotheses) if head else reg
+        out = self._icp(query, levels, reg, self.refine.hypotheses, db, index) if head else reg
         if not self.refine.polar_yaw or out.inlier_count >= self.min_inliers:
             return out
         alt = self._polar_refined(query, levels, reg, db, index, out)
@@ -618,15 +615,37 @@ class Localiser:
             alt.fitness >= out.fitness
         return alt if better else out
 
-    def _icp(self, query: EncodedQuery, levels, reg, hypotheses: int):
+    def _icp(self, query: EncodedQuery, levels, reg, hypotheses: int, db=None,
+             index: int | None = None):
         """``refine_registration`` of ``reg`` on the fine levels with the refine settings."""
         net = self.network.registration
         lv = net.fine_level
+        tree, grid = self._cand_geometry(levels, db, index, self.refine.search)
         return refine_registration(
             reg, query.levels[lv].xyz.detach().cpu().numpy(),
             levels[lv].xyz.detach().cpu().numpy(), net.acceptance_radius_m,
             self.refine.radii_m, self.refine.iterations, self.refine.tolerance_m, hypotheses,
-            self.refine.screen_points, self.refine.fine_points, self.refine.search)
+            self.refine.screen_points, self.refine.fine_points, self.refine.search,
+            cand_tree=tree, grid=grid)
+
+    def _cand_geometry(self, levels, db=None, index: int | None = None, search=None) -> tuple:
+        """(cKDTree of the candidate's fine octant centroids (float64), its fitness-search
+        OccupancyGrid for ``search`` or None): kept in the candidate cache's preparation of map
+        entry ``index`` (the head's fitness uses the same tree), built here otherwise."""
+        head = self.network.registration
+        prep = None
+        if index is not None and self.candidate_cache.size and hasattr(head, 'prepare'):
+            prep = self.candidate_cache.prepared(db, index, levels, head)
+        xyz = levels[getattr(head, 'fine_level', 0)].xyz.detach().cpu().numpy()
+        prep = {} if prep is None else prep
+        if prep.get('fine_tree') is None:
+            prep['fine_tree'] = cKDTree(xyz.astype(np.float64))
+        if search is None:
+            return prep['fine_tree'], None
+        key = ('fitness_grid', search)
+        if prep.get(key) is None:
+            prep[key] = search_grid(xyz, search)
+        return prep['fine_tree'], prep[key]
 
     def _polar_refined(self, query: EncodedQuery, levels, reg, db, index, out):
         """ICP from the polar yaw start (translation 0) with the head's correspondences of
@@ -638,7 +657,7 @@ class Localiser:
         start = dataclasses.replace(reg, T_cand_query=T_yaw, alternatives=None,
                                     inlier_count=max(int(reg.inlier_count), 3),
                                     yaw_flatness=None)
-        return self._icp(query, levels, start, 0)
+        return self._icp(query, levels, start, 0, db, index)
 
     def _polar_yaw_start(self, query: EncodedQuery, db, index: int | None):
         """T_cand_query (4, 4) float64 of the polar yaw hypothesis, or None (no polar maps, a

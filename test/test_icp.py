@@ -131,3 +131,31 @@ def test_numpy_kabsch_matches_the_torch_one():
     np.testing.assert_allclose(_kabsch(src, dst), weighted_kabsch(
         torch.from_numpy(src), torch.from_numpy(dst)).numpy(), atol=1e-12)
     np.testing.assert_allclose(_kabsch(src, src @ T[:3, :3].T + T[:3, 3]), T, atol=1e-10)
+
+
+def test_refine_with_a_prebuilt_tree_and_grid_gives_the_same_result():
+    """The localiser keeps a map entry's cKDTree and fitness grid across queries: passing them
+    must change nothing."""
+    from scipy.spatial import cKDTree
+
+    from hotfloc_core.model.fitness_search import FitnessSearch, search_grid
+
+    rng = np.random.default_rng(5)
+    cand = forest_centroids(rng)
+    T_true = make_transform(rotation_z(np.deg2rad(20.0)), [1.0, -2.0, 0.0])
+    query = (cand - T_true[:3, 3]) @ T_true[:3, :3]
+    pick = rng.choice(len(query), 100, replace=False)
+    T_est = make_transform(rotation_z(np.deg2rad(29.0)), [2.5, -1.0, 0.0])
+    reg = _registration(T_est, query[pick], cand[pick], 40)
+    search = FitnessSearch()
+    fresh = refine_registration(reg, query, cand, 2.0, search=search)
+    kept = refine_registration(reg, query, cand, 2.0, search=search,
+                               cand_tree=cKDTree(cand.astype(np.float64)),
+                               grid=search_grid(cand, search))
+    np.testing.assert_array_equal(kept.T_cand_query, fresh.T_cand_query)
+    assert kept.inlier_count == fresh.inlier_count and kept.fitness == fresh.fitness
+    assert rte_m(fresh.T_cand_query, T_true) < 0.05
+    # the passed tree is the one searched: in a tree of far-away points nothing is matched
+    far = refine_registration(reg, query, cand, 2.0, search=search,
+                              cand_tree=cKDTree(cand + 100.0))
+    assert fresh.fitness > 0.9 and far.fitness == 0.0

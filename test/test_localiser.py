@@ -136,12 +136,12 @@ def test_constructor_defaults_are_the_config_defaults():
     a = cfg.accept
     assert (loc.max_registrations, loc.selection, loc.min_inliers, loc.min_inlier_ratio,
             loc.min_rerank_score, loc.confident_inliers, loc.free_registrations,
-            loc.promising_inliers, loc.agree_inliers, loc.agree_m, loc.agree_deg,
-            loc.max_yaw_flatness, loc.flatness_yaw_deg, loc.flatness_radius_m) == (
+            loc.promising_inliers, loc.continue_inliers, loc.agree_inliers, loc.agree_m,
+            loc.agree_deg, loc.max_yaw_flatness, loc.flatness_yaw_deg, loc.flatness_radius_m) == (
         a.max_registrations, a.selection, a.min_inliers, a.min_inlier_ratio,
         a.min_rerank_score, a.confident_inliers, a.free_registrations, a.promising_inliers,
-        a.agree_inliers, a.agree_m, a.agree_deg, a.max_yaw_flatness, a.flatness_yaw_deg,
-        a.flatness_radius_m)
+        a.continue_inliers, a.agree_inliers, a.agree_m, a.agree_deg, a.max_yaw_flatness,
+        a.flatness_yaw_deg, a.flatness_radius_m)
     assert loc.refine == RefineSettings.from_config(cfg.refine)
     assert loc.candidate_cache.size == cfg.runtime.candidate_cache
 
@@ -244,7 +244,8 @@ def test_refinement_selects_on_recounted_inliers_among_the_refined():
 
 def test_adaptive_stops_at_the_first_passing_and_gives_up_without_a_promising_attempt():
     loc, net = make(max_registrations=4, selection='adaptive', free_registrations=2,
-                    promising_inliers=40, refine=RefineSettings(candidates=1))
+                    promising_inliers=40, continue_inliers=40,
+                    refine=RefineSettings(candidates=1))
     T = make_transform(rotation_z(0.1), [0.5, 0.0, 0.0])
     # re-ranked order 2, 0, 1, 3; entry 2 weak, entry 0 passes
     net.registration.table = {2: (T, 12, 0.05), 0: (T, 60, 0.5), 1: (T, 90, 0.5),
@@ -279,6 +280,12 @@ def test_adaptive_stops_at_the_first_passing_and_gives_up_without_a_promising_at
     res = loc.localise(submap(2.0))
     assert net.registration.calls == [2, 0, 1, 3]
     assert res.accepted and res.matched_index == 3
+    # ... unless it has fewer than continue_inliers
+    net.registration.calls.clear()
+    loc.continue_inliers = 46
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0] and not res.accepted
+    assert 'stopped after 2 attempts: none had 46 inliers' in res.reason
 
 
 def test_adaptive_accepts_two_near_misses_that_agree_on_the_map_pose():
@@ -570,3 +577,33 @@ def test_a_flat_pose_at_a_wrong_yaw_is_replaced_from_the_polar_yaw():
     assert reg.yaw_flatness < 0.8 and reg.inlier_count >= 50
     ok, T_est, _ = outcomes[0.0]
     assert ok and rre_deg(T_est, loc.database.pose(0) @ T_true) > 30.0
+
+
+def test_candidate_tree_and_fitness_grid_are_built_once_per_cached_entry():
+    """ICP, the fitness search and the yaw-flatness check of every query registered against a
+    cached map entry share one cKDTree and one occupancy grid (built on first use)."""
+    from hotfloc_core.model.fitness_search import FitnessSearch
+
+    class PreparingRegistration(FakeRegistration):
+        def __init__(self):
+            super().__init__()
+            self.prepared = 0
+
+        def prepare(self, levels):
+            self.prepared += 1
+            return {}
+
+    loc, net = make(candidate_cache=4)
+    net.registration = PreparingRegistration()
+    db = loc.database
+    levels = loc.candidate_cache.levels(db, 2, 'cpu')
+    levels[0].xyz[:] = torch.arange(15, dtype=torch.float32).view(5, 3)
+    search = FitnessSearch()
+    tree, grid = loc._cand_geometry(levels, db, 2, search)
+    again = loc._cand_geometry(levels, db, 2, search)
+    assert again[0] is tree and again[1] is grid and net.registration.prepared == 1
+    assert tree.n == 5 and grid.grid.any()
+    assert loc._cand_geometry(levels, db, 2)[1] is None        # no search: no grid
+    uncached, _ = make(candidate_cache=0)
+    assert uncached._cand_geometry(levels, db, 2, search)[0] is not \
+        uncached._cand_geometry(levels, db, 2, search)[0]

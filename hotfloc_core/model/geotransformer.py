@@ -46,25 +46,42 @@ class GeometricStructureEmbedding(nn.Module):
 
     def forward(self, xyz: torch.Tensor) -> torch.Tensor:
         xyz = xyz.to(torch.float32)
+        n = len(xyz)
         dist = torch.cdist(xyz, xyz, compute_mode=_EXACT)  # (N, N)
         bins, table = self._table(dist / self.sigma_d, self.proj_d)
-        emb = nn.functional.embedding(bins, table)
-        k = min(self.angle_k, len(xyz) - 1)
+        emb = _rows(table, bins.reshape(-1))  # (N * N, dim)
+        k = min(self.angle_k, n - 1)
         if k > 0:
             knn = dist.topk(k + 1, dim=1, largest=False).indices[:, 1:]  # (N, k)
             ref = xyz[knn] - xyz[:, None]  # (N, k, 3) to the k nearest neighbours
             anc = xyz[None, :] - xyz[:, None]  # (N, N, 3) x_j - x_i
             ref_b, anc_b = ref[:, None], anc[:, :, None]  # (N, 1, k, 3), (N, N, 1, 3)
-            sin = torch.linalg.cross(ref_b.expand(-1, len(xyz), -1, -1),
+            sin = torch.linalg.cross(ref_b.expand(-1, n, -1, -1),
                                      anc_b.expand(-1, -1, k, -1)).norm(dim=-1)
             cos = (ref_b * anc_b).sum(-1)
             angle_deg = torch.rad2deg(torch.atan2(sin, cos))  # (N, N, k)
             bins, table = self._table(angle_deg / self.sigma_a, self.proj_a)
-            a_emb = nn.functional.embedding(bins[..., 0], table)
-            for j in range(1, k):  # running max over the k triplets: no (N, N, k, dim) tensor
-                a_emb = torch.maximum(a_emb, nn.functional.embedding(bins[..., j], table))
-            emb = emb + a_emb
-        return emb
+            bins = bins.reshape(n * n, k).t().contiguous()  # (k, N * N)
+            a_emb = _rows(table, bins[0])
+            # running max over the k triplets: no (N, N, k, dim) tensor; in place without
+            # autograd (fresh N * N * dim buffers cost as much as the gathers themselves)
+            inplace = not torch.is_grad_enabled()
+            rows = torch.empty_like(a_emb) if inplace and k > 1 else None
+            for j in range(1, k):
+                b = _rows(table, bins[j], rows)
+                a_emb = torch.maximum(a_emb, b, out=a_emb) if inplace else torch.maximum(a_emb, b)
+            emb = emb.add_(a_emb) if inplace else emb + a_emb
+        return emb.view(n, n, -1)
+
+
+def _rows(table: torch.Tensor, index: torch.Tensor, out: torch.Tensor | None = None
+          ) -> torch.Tensor:
+    """table[index] for a 1-D index: (len(index), dim) rows. ``index_select`` instead of
+    ``embedding`` (~3x faster on one thread for these N * N-row gathers); ``out`` only without
+    autograd (training differentiates through the table)."""
+    if out is None:
+        return torch.index_select(table, 0, index)
+    return torch.index_select(table, 0, index, out=out)
 
 
 class _FeedForward(nn.Module):

@@ -23,6 +23,7 @@ from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.fitness_search import (
     SWITCH_RATIO,
     FitnessSearch,
+    OccupancyGrid,
     search_grid,
     search_pose,
     spread,
@@ -114,8 +115,9 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
                         acceptance_radius_m: float, radii_m: tuple[float, ...] = (3.0, 2.0, 1.0),
                         iterations: int = 10, tol_m: float = 0.02,
                         hypotheses: int = 0, screen_points: int = 0,
-                        fine_points: int = 0,
-                        search: FitnessSearch | None = None) -> RegistrationResult:
+                        fine_points: int = 0, search: FitnessSearch | None = None,
+                        cand_tree: cKDTree | None = None,
+                        grid: OccupancyGrid | None = None) -> RegistrationResult:
     """ICP-refined copy of a head registration, inliers and covariance recounted under it.
 
     query_xyz / cand_xyz: (N, 3) / (M, 3) fine-level octant centroids (body frames, metres).
@@ -137,9 +139,12 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
     """
     if reg.inlier_count < 3 or reg.corr_query is None or reg.corr_cand is None:
         return reg
-    tree = cKDTree(np.asarray(cand_xyz, dtype=np.float64))
+    tree = cand_tree if cand_tree is not None else cKDTree(np.asarray(cand_xyz, np.float64))
     src, dst = reg.corr_query, reg.corr_cand
-    grid = search_grid(cand_xyz, search) if search is not None else None
+    if search is None:
+        grid = None
+    elif grid is None:
+        grid = search_grid(cand_xyz, search)
     starts = [reg.T_cand_query]
     if grid is not None:
         starts = [search_pose(reg.T_cand_query, query_xyz, grid, search)[0]]
