@@ -607,3 +607,24 @@ def test_candidate_tree_and_fitness_grid_are_built_once_per_cached_entry():
     uncached, _ = make(candidate_cache=0)
     assert uncached._cand_geometry(levels, db, 2, search)[0] is not \
         uncached._cand_geometry(levels, db, 2, search)[0]
+
+
+def test_evaluation_localises_with_the_default_reranker_first():
+    """`hotfloc evaluate --reranker all` times the default re-ranker as the node runs it: first
+    on each query, before the others reuse what it prepared; records keep the asked order."""
+    from hotfloc_core.eval.runner import run_evaluation
+
+    loc, _ = make()
+    loc.default_reranker = 'rev'
+    order = []
+    inner = loc.localise_encoded
+
+    def spy(query, name=None, **kw):
+        order.append(name)
+        return inner(query, name, **kw)
+
+    loc.localise_encoded = spy
+    queries = [(submap(float(x), stamp=x), np.eye(4)) for x in (1, 2)]
+    run = run_evaluation(loc, queries, ['none', 'rev'], progress=False)
+    assert order == ['rev', 'none', 'rev', 'none']
+    assert list(run.records) == ['none', 'rev'] and len(run.records['none']) == 2

@@ -183,7 +183,9 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
 
     Peers need ``map_clouds`` ({map entry: (N, 3) preprocessed body-frame points}); the
     registration peers use the ranking of 'msgv' when evaluated, else of the first re-ranker.
-    A query that cannot be preprocessed counts as a failure for every method.
+    A query that cannot be preprocessed counts as a failure for every method. The localiser's
+    default re-ranker localises each query first, so its timings are what the node pays; the
+    others reuse the query's registration preparation and the candidates it prepared.
     """
     db = localiser.database
     peers = list(peers)
@@ -199,6 +201,7 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
                   gate_thresholds={m: float(localiser.min_inliers) for m in rerankers},
                   confidence_names={**{m: OURS_CONFIDENCE for m in rerankers},
                                     **{p: PEER_CONFIDENCE[p] for p in peers}})
+    timing_order = sorted(rerankers, key=lambda r: r != localiser.default_reranker)
     bar = tqdm(queries, total=limit or total, desc='evaluate', unit='query',
                disable=not progress)
     for n, (submap, T_gt) in enumerate(bar):
@@ -214,7 +217,7 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
             for m in methods:
                 records[m].append(_failed_record(submap.stamp_ns, T_gt))
             continue
-        for name in rerankers:
+        for name in timing_order:
             res = localiser.localise_encoded(query, name, database=db)
             reg = res.registration
             records[name].append(QueryRecord(
