@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from _speed_probe import probe_text
 
 from hotfloc_ros.replay_ros import stop_process
 
@@ -62,6 +63,7 @@ class LoadReport:
     node_alive: bool
     stage_ms_p50: dict[str, float] = field(default_factory=dict)  # from the diagnostics
     load_avg_1min: float = field(default_factory=lambda: os.getloadavg()[0])
+    speed_probe: str = field(default_factory=lambda: probe_text())
     cpu_count: int = field(default_factory=lambda: os.cpu_count() or 0)
 
     def text(self) -> str:
@@ -80,7 +82,7 @@ class LoadReport:
             f'(best effort); errors {self.errors}',
             'node stage ms p50: ' + '  '.join(f'{k} {v:.0f}' for k, v in
                                              self.stage_ms_p50.items()),
-            f'1-min load average at the end: {self.load_avg_1min:.1f}',
+            f'1-min load average at the end: {self.load_avg_1min:.1f}; {self.speed_probe}',
             f'node RSS MB: start {self.rss_start_mb:.0f}  end {self.rss_end_mb:.0f}  max '
             f'{self.rss_max_mb:.0f}  growth {self.rss_growth_mb:+.1f}  slope '
             f'{self.rss_slope_mb_per_min:+.2f} MB/min; alive {self.node_alive}',

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -30,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _foreign_world as fw  # noqa: E402
+from _speed_probe import probe_text  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 HOTFLOC = [sys.executable, '-m', 'hotfloc_ros.cli']
@@ -501,6 +503,7 @@ def main() -> None:
               f"{r['localised']:.1f} | {r['wrong']:.1f} | {r['r1_none']:.1f} | "
               f"{r['r1_msgv']:.1f} | {r['r5_msgv']:.1f} | {r['sr_all']:.1f} | {peer} | "
               f"{r['ms']:.0f} |")
+    print(f'\nload average {os.getloadavg()[0]:.1f}; {probe_text()}')
 
 
 if __name__ == '__main__':

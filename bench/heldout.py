@@ -31,6 +31,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / 'bench'))
+
+from _speed_probe import probe_text  # noqa: E402
+
 BEGIN, END = '<!-- heldout:begin (bench/heldout.py) -->', '<!-- heldout:end -->'
 
 
@@ -170,7 +174,7 @@ def write_docs(path: Path, done: list[tuple[Benchmark, dict]], args, seconds: fl
         f"- hotfloc {first['hotfloc_version']}, "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {seconds / 60:.0f} min on "
         f"{os.cpu_count()} CPUs ({platform.processor() or 'cpu'}), "
-        f'load average at the end {os.getloadavg()[0]:.1f}',
+        f'load average at the end {os.getloadavg()[0]:.1f}, {probe_text()}',
         f'- {args.submaps} submaps per session'
         + (f', every {args.every}-th query' if args.every > 1 else '')
         + (f', first {args.limit} queries per benchmark' if args.limit else ''), '',

@@ -44,6 +44,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _speed_probe import probe_text  # noqa: E402
 
 from hotfloc_core.config import HotflocConfig  # noqa: E402
 from hotfloc_core.io.folders import iter_folder  # noqa: E402
@@ -215,7 +218,8 @@ def main() -> None:
 
     load = os.getloadavg()
     print(f'\nCPU ms per stage (median of {args.repeats} repeats per item, mean over items; '
-          f'{args.threads} thread(s); load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f})')
+          f'{args.threads} thread(s); load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; '
+          f'{probe_text()})')
     print(f'{"stage":<16}{"mean":>9}{"p50":>9}{"max":>9}{"n":>5}')
     for s in STAGES:
         v = np.asarray(rows[s])
