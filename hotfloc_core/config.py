@@ -312,11 +312,11 @@ class AcceptConfig:
                                   doc='adaptive: head inliers (before ICP) that make an attempt '
                                       'worth refining (bench/policy.py: below 40 none of 261 '
                                       'validation attempts passed after ICP)')
-    continue_inliers: int = spec(50, lo=0, hi=100_000, unit='correspondences',
+    continue_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
                                  doc='adaptive: registering goes on past free_registrations '
                                      'only while some attempt reached this many inliers (head '
-                                     'or after ICP); 50 instead of 40: 2.10 -> 1.86 '
-                                     'registrations per held-out query, -10 % time, 3 of 1091 '
+                                     'or after ICP); 50: 2.10 -> 1.86 registrations per '
+                                     'held-out query and ~10 % less time there, but 4 of 1116 '
                                      'benchmark queries less localised (docs/evaluation.md)')
     min_inliers: int = spec(70, lo=3, hi=100_000, unit='correspondences')
     agree_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
