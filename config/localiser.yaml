@@ -19,7 +19,7 @@
     retrieval.ivf_nprobe: 16  # retrieval.ivf_nprobe; unit lists; range [1, 4096]
     accept.max_registrations: 5  # re-ranked candidates registered per submap (bench/policy.py: 5 localise as many as all 20 at a third of the time); unit candidates; range [1, 100]
     accept.selection: adaptive  # adaptive: register in re-ranked order, ICP-refine the promising attempts, stop at the first that passes; after free_registrations attempts go on only while one was promising (bench/policy.py); most_inliers: register all max_registrations candidates, keep the passing one with most inliers; first_passing: refine every attempt, stop at the first passing; one of adaptive|most_inliers|first_passing
-    accept.free_registrations: 2  # adaptive: attempts made before a query without a promising attempt is given up; unit candidates; range [1, 100]
+    accept.free_registrations: 2  # adaptive: attempts made before a query without an attempt of continue_inliers is given up; unit candidates; range [1, 100]
     accept.promising_inliers: 40  # adaptive: head inliers (before ICP) that make an attempt worth refining (bench/policy.py: below 40 none of 261 validation attempts passed after ICP); unit correspondences; range [0, 100000]
     accept.continue_inliers: 40  # adaptive: registering goes on past free_registrations only while some attempt reached this many inliers (head or after ICP); 50: 2.10 -> 1.86 registrations per held-out query and ~10 % less time there, but 4 of 1116 benchmark queries less localised (docs/evaluation.md); unit correspondences; range [0, 100000]
     accept.min_inliers: 70  # accept.min_inliers; unit correspondences; range [3, 100000]

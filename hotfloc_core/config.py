@@ -306,8 +306,8 @@ class AcceptConfig:
                               'candidates, keep the passing one with most inliers; '
                               'first_passing: refine every attempt, stop at the first passing')
     free_registrations: int = spec(2, lo=1, hi=100, unit='candidates',
-                                   doc='adaptive: attempts made before a query without a '
-                                       'promising attempt is given up')
+                                   doc='adaptive: attempts made before a query without an '
+                                       'attempt of continue_inliers is given up')
     promising_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
                                   doc='adaptive: head inliers (before ICP) that make an attempt '
                                       'worth refining (bench/policy.py: below 40 none of 261 '
