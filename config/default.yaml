@@ -122,7 +122,7 @@ accept:  # Gates a registration must pass for the pose to be published.
     max_gap_s: 120.0  # s, range [0.0, 86400.0]
     confirm_first: false
     near_miss_m: 1.0  # m, range [0.0, 100.0]
-    near_miss_deg: 2.0  # deg, range [0.0, 180.0]
+    near_miss_deg: 3.0  # deg, range [0.0, 180.0]
     max_speed_mps: 0.0  # m/s, range [0.0, 100.0]
 refine:  # ICP refinement of the best registrations on the fine-level octant centroids.
   candidates: 3  # registrations, range [0, 100]

@@ -277,9 +277,12 @@ class OdometryGateConfig:
                                   'other gate passed) is published when it lies within this '
                                   '(+ translation_per_m of drift) of the last published fix '
                                   'carried forward by odometry (needs odometry); 0 = never')
-    near_miss_deg: float = spec(2.0, lo=0.0, hi=180.0, unit='deg',
+    near_miss_deg: float = spec(3.0, lo=0.0, hi=180.0, unit='deg',
                                 doc='and within this rotation (all three axes; + '
-                                    'yaw_per_m_deg of drift)')
+                                    "yaw_per_m_deg of drift): the last fix's own rotation "
+                                    "error and the near miss's add up (2 refused 8 right "
+                                    'near misses of 1579 benchmark queries, 3 promotes them '
+                                    'and no wrong one; docs/evaluation.md)')
     max_speed_mps: float = spec(0.0, lo=0.0, hi=100.0, unit='m/s',
                                 doc="without odometry at a fix's stamp: the fix must lie "
                                     'within max_translation_m + this x the seconds since the '
