@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
@@ -30,6 +29,7 @@ from hotfloc_core.geometry import rre_deg, rte_m
 from hotfloc_core.model.fitness_search import FitnessSearch, search_grid
 from hotfloc_core.model.icp import refine_registration
 from hotfloc_core.model.polar import polar_yaw_start
+from hotfloc_core.model.registration import fine_tree
 from hotfloc_core.model.yaw_flatness import yaw_flatness
 from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
 
@@ -636,15 +636,15 @@ class Localiser:
         prep = None
         if index is not None and self.candidate_cache.size and hasattr(head, 'prepare'):
             prep = self.candidate_cache.prepared(db, index, levels, head)
-        xyz = levels[getattr(head, 'fine_level', 0)].xyz.detach().cpu().numpy()
+        xyz = levels[getattr(head, 'fine_level', 0)].xyz
         prep = {} if prep is None else prep
         if prep.get('fine_tree') is None:
-            prep['fine_tree'] = cKDTree(xyz.astype(np.float64))
+            prep['fine_tree'] = fine_tree(xyz)
         if search is None:
             return prep['fine_tree'], None
         key = ('fitness_grid', search)
         if prep.get(key) is None:
-            prep[key] = search_grid(xyz, search)
+            prep[key] = search_grid(xyz.detach().cpu().numpy(), search)
         return prep['fine_tree'], prep[key]
 
     def _polar_refined(self, query: EncodedQuery, levels, reg, db, index, out):

@@ -70,8 +70,9 @@ class Matching:
     lgr: LGRResult
 
 
-def _fine_tree(xyz: torch.Tensor) -> cKDTree:
-    """cKDTree of (n, 3) fine octant centroids (float64), for the registration fitness."""
+def fine_tree(xyz: torch.Tensor) -> cKDTree:
+    """cKDTree of (n, 3) fine octant centroids (float64): the registration fitness, ICP and the
+    yaw-flatness check search it (kept as ``'fine_tree'`` in a ``prepare`` dict)."""
     return cKDTree(xyz.detach().cpu().numpy().astype(np.float64))
 
 
@@ -340,7 +341,7 @@ class RegistrationHead(nn.Module):
         if cand_prepared is not None:     # built once per prepared candidate, then reused
             tree = cand_prepared.get('fine_tree')
             if tree is None:
-                tree = cand_prepared['fine_tree'] = _fine_tree(cand_levels[self.fine_level].xyz)
+                tree = cand_prepared['fine_tree'] = fine_tree(cand_levels[self.fine_level].xyz)
         inl = lgr.inliers.cpu().numpy()
         src, dst = lgr.src.cpu().numpy(), lgr.dst.cpu().numpy()
         cov = registration_covariance(src[inl], dst[inl], T)
@@ -390,7 +391,7 @@ class RegistrationHead(nn.Module):
         ``tree``: ``prepare(cand_levels)['fine_tree']`` (built from xyz_p when None). The
         search stops at tau_a (farther neighbours count as misses either way)."""
         moved = transform_points(T, xyz_q).cpu().numpy()
-        tree = _fine_tree(xyz_p) if tree is None else tree
+        tree = fine_tree(xyz_p) if tree is None else tree
         dist, _ = tree.query(moved, k=1, distance_upper_bound=self.acceptance_radius_m)
         return float(np.mean(dist < self.acceptance_radius_m))
 
