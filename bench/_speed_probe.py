@@ -10,6 +10,7 @@ VM): x1.25 means the machine ran 25 % slower than then.
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -43,6 +44,11 @@ def probe() -> tuple[float, float]:
         return min(mm), min(kd)
     finally:
         torch.set_num_threads(threads)
+
+
+def load_and_probe_text() -> str:
+    """'load average L; speed probe: ...': the line the benches print beside their timings."""
+    return f'load average {os.getloadavg()[0]:.1f}; {probe_text()}'
 
 
 def probe_text(times: tuple[float, float] | None = None) -> str:

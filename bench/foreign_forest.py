@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -31,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _foreign_world as fw  # noqa: E402
-from _speed_probe import probe_text  # noqa: E402
+from _speed_probe import load_and_probe_text  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 HOTFLOC = [sys.executable, '-m', 'hotfloc_ros.cli']
@@ -503,7 +502,7 @@ def main() -> None:
               f"{r['localised']:.1f} | {r['wrong']:.1f} | {r['r1_none']:.1f} | "
               f"{r['r1_msgv']:.1f} | {r['r5_msgv']:.1f} | {r['sr_all']:.1f} | {peer} | "
               f"{r['ms']:.0f} |")
-    print(f'\nload average {os.getloadavg()[0]:.1f}; {probe_text()}')
+    print(f'\n{load_and_probe_text()}')
 
 
 if __name__ == '__main__':

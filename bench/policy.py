@@ -16,7 +16,6 @@ re-rank + register stages.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
@@ -28,7 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / 'bench'))
 
-from _speed_probe import probe_text  # noqa: E402
+from _speed_probe import load_and_probe_text  # noqa: E402
 
 # name -> (selection, max_registrations, confident_inliers); adaptive uses the config's
 # accept.free_registrations / promising_inliers / agree_* (agreement off where named)
@@ -146,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f'{len(next(iter(rows.values()))["success"])} queries, reranker {reranker}, '
           f'head settings {args.head or "as shipped"}, '
           f'{args.threads} thread(s); SR all = settled pose within 2 m / 5 deg (gates ignored)')
-    print(f'load average {os.getloadavg()[0]:.1f}; {probe_text()}')
+    print(load_and_probe_text())
     print(f"{'policy':<30} SR all  localised  wrong  silent  registrations  ICP  "
           'ms (rerank+reg)')
     for name, r in rows.items():

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / 'bench'))
 
-from _speed_probe import probe_text  # noqa: E402
+from _speed_probe import load_and_probe_text  # noqa: E402
 
 DEFAULT_PAIRS = ('pine_plantation:hdl32,pine_plantation:vlp16,open_woodland:vlp16,'
                  'open_woodland:os0_128,eucalypt_dense:vlp16,eucalypt_dense:vls128')
@@ -111,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(row(preset, sensor, runs))
     print('\n'.join(lines))
     print(f'\nseed {args.seed}, {args.submaps} submaps per session, '
-          f'{(time.time() - t0) / 60:.1f} min, load average {os.getloadavg()[0]:.1f}; '
-          f'{probe_text()}')
+          f'{(time.time() - t0) / 60:.1f} min, {load_and_probe_text()}')
     if args.json:
         Path(args.json).write_text(json.dumps(payload, indent=1))
     return 0

@@ -7,7 +7,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'bench'))
 
-from _speed_probe import REFERENCE_MS, probe, probe_text  # noqa: E402
+from _speed_probe import REFERENCE_MS, load_and_probe_text, probe, probe_text  # noqa: E402
 
 
 def test_probe_text_reports_both_times_as_ratios_to_the_reference():
@@ -22,3 +22,8 @@ def test_probe_times_are_positive_and_leave_the_thread_setting_alone():
     before = torch.get_num_threads()
     mm, kd = probe()
     assert mm > 0 and kd > 0 and torch.get_num_threads() == before
+
+
+def test_the_benches_line_gives_the_load_then_the_probe():
+    line = load_and_probe_text()
+    assert line.startswith('load average ') and '; speed probe: matmul ' in line
