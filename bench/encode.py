@@ -6,7 +6,7 @@ and 60k-point submaps, the parameter count and the peak resident memory, plus th
 
     .venv/bin/python bench/encode.py [--threads 2] [--repeats 30] [--sizes 5000 20000 60000]
         [--config config/model_paper.yaml] [--weights W] [--train-batch 4] [--sim]
-        [--omp-wait passive|active]
+        [--omp-wait passive|active] [--precision fp32 bf16]
 
 ``--omp-wait`` sets OMP_WAIT_POLICY before torch starts (run the script directly, not through
 ``hotfloc bench``, where torch is already loaded): on a machine shared with other busy
@@ -36,6 +36,7 @@ from _forest_cloud import forest_submap  # noqa: E402
 
 from hotfloc_core.config import load_config  # noqa: E402
 from hotfloc_core.model.network import HOTFLoc, load_network  # noqa: E402
+from hotfloc_core.precision import PRECISIONS, describe, encode_dtype  # noqa: E402
 
 
 def peak_rss_mb() -> float:
@@ -57,15 +58,16 @@ def sim_submaps(count: int) -> list[np.ndarray]:
     return [pre(s) for s in res.sessions[0].submaps]
 
 
-def time_encode(net: HOTFLoc, clouds: list[np.ndarray], repeats: int) -> dict:
+def time_encode(net: HOTFLoc, clouds: list[np.ndarray], repeats: int,
+                autocast: torch.dtype | None = None) -> dict:
     tensors = [torch.from_numpy(c) for c in clouds]
     for c in tensors[:3]:
-        net.encode([c])
+        net.encode([c], autocast)
     wall, cpu = [], []
     for i in range(repeats):
         c = tensors[i % len(tensors)]
         t0, c0 = time.perf_counter(), time.process_time()
-        net.encode([c])
+        net.encode([c], autocast)
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     enc = net.encode([tensors[0]])
@@ -101,6 +103,9 @@ def main() -> int:
     ap.add_argument('--train-batch', type=int, default=0,
                     help='also time forward+backward of this many 20k-point clouds')
     ap.add_argument('--sim', action='store_true', help='also time simulator submaps')
+    ap.add_argument('--precision', nargs='+', default=['fp32'], choices=PRECISIONS,
+                    help='runtime.precision values to time, interleaved per size (auto = what '
+                         'this CPU gets); e.g. --precision fp32 bf16')
     ap.add_argument('--omp-wait', choices=('passive', 'active'), default=None,
                     help='OMP_WAIT_POLICY for this run (default: the environment)')
     args = ap.parse_args()
@@ -112,28 +117,29 @@ def main() -> int:
     else:
         cfg = load_config(args.config)
         net = HOTFLoc.from_config(cfg.model, heads=False).eval()
+    head = net.pooling if net.pooling is not None else net.polar   # the descriptor's module
     count = sum(p.numel() for p in net.backbone.parameters())
-    count += sum(p.numel() for p in net.pooling.parameters())
+    count += sum(p.numel() for p in head.parameters())
     print(f'model {net.model_cfg.name}: channels {net.level_dims}, '
-          f'blocks {net.model_cfg.backbone.num_blocks}, backbone+pooling {count / 1e6:.2f} M '
+          f'blocks {net.model_cfg.backbone.num_blocks}, backbone+descriptor {count / 1e6:.2f} M '
           f'parameters; torch {torch.__version__}, {args.threads} threads, '
           f"{os.cpu_count()} CPUs, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '-')}")
     print(f'load average before: {os.getloadavg()[0]:.2f}; RSS after model build '
           f'{peak_rss_mb():.0f} MB')
-    print('| points | octants per level | mean ms | p95 ms | min ms | CPU ms | peak RSS MB |')
-    print('|---|---|---|---|---|---|---|')
-    for n in args.sizes:
-        clouds = [forest_submap(n, seed=s) for s in range(5)]
-        r = time_encode(net, clouds, args.repeats)
-        print(f"| {n} | {'/'.join(map(str, r['octants']))} | {r['mean_ms']:.1f} | "
-              f"{r['p95_ms']:.1f} | {r['min_ms']:.1f} | {r['cpu_ms']:.1f} | "
-              f"{r['peak_rss_mb']:.0f} |", flush=True)
+    dtypes = [(p, encode_dtype(p, 'cpu')) for p in args.precision]
+    print('| points | precision | octants per level | mean ms | p95 ms | min ms | CPU ms | '
+          'peak RSS MB |')
+    print('|---|---|---|---|---|---|---|---|')
+    sets = [(str(n), [forest_submap(n, seed=s) for s in range(5)]) for n in args.sizes]
     if args.sim:
         clouds = sim_submaps(5)
-        r = time_encode(net, clouds, args.repeats)
-        print(f"| sim {clouds[0].shape[0]} | {'/'.join(map(str, r['octants']))} | "
-              f"{r['mean_ms']:.1f} | {r['p95_ms']:.1f} | {r['min_ms']:.1f} | "
-              f"{r['cpu_ms']:.1f} | {r['peak_rss_mb']:.0f} |", flush=True)
+        sets.append((f'sim {clouds[0].shape[0]}', clouds))
+    for label, clouds in sets:
+        for name, dtype in dtypes:
+            r = time_encode(net, clouds, args.repeats, dtype)
+            print(f"| {label} | {name} ({describe(dtype)}) | {'/'.join(map(str, r['octants']))} "
+                  f"| {r['mean_ms']:.1f} | {r['p95_ms']:.1f} | {r['min_ms']:.1f} | "
+                  f"{r['cpu_ms']:.1f} | {r['peak_rss_mb']:.0f} |", flush=True)
     if args.train_batch:
         clouds = [forest_submap(20000, seed=s) for s in range(args.train_batch)]
         sec = time_train_step(net, clouds, 3)

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hotfloc_core import precision
 from hotfloc_core.candidate_cache import CandidateCache
 from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
 from hotfloc_core.database import is_aerial_map
@@ -143,6 +144,8 @@ class Localiser:
     rerankers: {name: Reranker} with ``rerank(q_levels, cand_levels_list, scores) -> (order,
         scores)``; the names accepted by ``localise(..., reranker=name)``.
     preprocessor: callable (N, 3) float32 -> (M, 3) float32 (hotfloc_core.preprocess).
+    encode_dtype: autocast dtype of the query encoder (``runtime.precision``, resolved by
+        ``precision.encode_dtype``), None = float32.
     """
 
     def __init__(self, network, database, rerankers: dict, preprocessor, *,
@@ -166,7 +169,8 @@ class Localiser:
                  flatness_radius_m: float = _DEFAULTS.accept.flatness_radius_m,
                  refine: RefineSettings | None = None,
                  aerial_reranker: str | None = None,
-                 device: str | torch.device = 'cpu') -> None:
+                 device: str | torch.device = 'cpu',
+                 encode_dtype: torch.dtype | None = None) -> None:
         if default_reranker not in rerankers:
             raise InputError(f"reranker '{default_reranker}' is not one of {sorted(rerankers)}")
         if selection not in POSE_SELECTIONS:
@@ -198,6 +202,7 @@ class Localiser:
         self.min_inlier_ratio = float(min_inlier_ratio)
         self.min_rerank_score = float(min_rerank_score)
         self.device = torch.device(device)
+        self.encode_dtype = encode_dtype
         self._db_lock = threading.Lock()
         self._database = database
 
@@ -236,6 +241,9 @@ class Localiser:
         if swap and is_aerial_map(database):
             log.info('%s: a map of aerial tiles; the default re-ranker %s runs as %s',
                      map_path, cfg.reranker, swap)
+        dtype = precision.encode_dtype(cfg.runtime.precision, dev)
+        log.info('encoder precision: %s (runtime.precision: %s)', precision.describe(dtype),
+                 cfg.runtime.precision)
         a = cfg.accept
         return cls(network, database, built, Preprocessor.from_config(cfg.preprocess),
                    top_k=cfg.retrieval.top_k, default_reranker=cfg.reranker,
@@ -250,7 +258,8 @@ class Localiser:
                    agree_m=a.agree_m, agree_deg=a.agree_deg,
                    max_yaw_flatness=a.max_yaw_flatness, flatness_yaw_deg=a.flatness_yaw_deg,
                    flatness_radius_m=a.flatness_radius_m,
-                   refine=RefineSettings.from_config(cfg.refine), device=dev)
+                   refine=RefineSettings.from_config(cfg.refine), device=dev,
+                   encode_dtype=dtype)
 
     # ------------------------------------------------------------------ database
     @property
@@ -276,7 +285,8 @@ class Localiser:
         t1 = time.perf_counter()
         with torch.inference_mode():
             cloud = torch.as_tensor(points, dtype=torch.float32, device=self.device)
-            enc = self.network.encode([cloud])
+            enc = self.network.encode([cloud], self.encode_dtype) if self.encode_dtype \
+                else self.network.encode([cloud])
             levels = enc.cloud(0)
             desc = enc.global_desc[0].detach().float().cpu().numpy()
             polar_map = None if enc.polar_maps is None else enc.polar_maps[0].float().cpu()

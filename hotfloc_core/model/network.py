@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hotfloc_core.config import REGISTRATION_INFERENCE_KEYS, ModelConfig, model_config_from_dict
@@ -102,10 +103,21 @@ class HOTFLoc(nn.Module):
             levels.append(LevelFeatures(lv.centroid_m, f, parent, lv.batch))
         return Encoding(levels, global_desc, polar_maps)
 
-    def encode(self, clouds: list[Tensor | np.ndarray]) -> Encoding:
-        """Batched inference (eval mode, no autograd) -> Encoding (B = len(clouds))."""
+    def encode(self, clouds: list[Tensor | np.ndarray],
+               autocast: torch.dtype | None = None) -> Encoding:
+        """Batched inference (eval mode, no autograd) -> Encoding (B = len(clouds)).
+
+        ``autocast``: run the forward pass under ``torch.autocast`` with that dtype (bf16 on a
+        CPU with native bf16, ``hotfloc_core.precision``); the outputs are float32 either way
+        (the descriptors re-normalised after the cast)."""
         with eval_mode(self), torch.inference_mode():
-            return self.forward(clouds)
+            if autocast is None:
+                return self.forward(clouds)
+            with torch.autocast(self.device.type, dtype=autocast):
+                enc = self.forward(clouds)
+            levels = [dataclasses.replace(lv, feats=lv.feats.float()) for lv in enc.levels]
+            polar = None if enc.polar_maps is None else enc.polar_maps.float()
+            return Encoding(levels, F.normalize(enc.global_desc.float(), dim=1), polar)
 
     def config_json(self) -> str:
         return json.dumps(dataclasses.asdict(self.model_cfg), sort_keys=True)
