@@ -137,11 +137,11 @@ refine:  # ICP refinement of the best registrations on the fine-level octant cen
   search_xy_m: 4.0  # m, range [0.0, 50.0]
   search_xy_step_m: 1.0  # m, range [0.05, 10.0]
   polar_yaw: true
-runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32, precision: 'str' = 'auto')
+runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32, precision: 'str' = 'fp32')
   device: cpu
   num_threads: 1  # threads, range [1, 256]
   candidate_cache: 32  # map entries, range [0, 100000]
-  precision: auto  # one of auto|fp32|bf16
+  precision: fp32  # one of auto|fp32|bf16
 build:  # `hotfloc build-map` options.
   keyframe_spacing_m: 0.0  # m, range [0.0, 1000.0]
   batch_size: 4  # clouds, range [1, 256]

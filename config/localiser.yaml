@@ -57,7 +57,7 @@
     runtime.device: cpu  # runtime.device; read-only at run time
     runtime.num_threads: 1  # torch CPU threads; 1 is the robust choice (docs/performance.md: 2 threads only pay on an otherwise idle machine with OMP_WAIT_POLICY unset); unit threads; range [1, 256]; read-only at run time
     runtime.candidate_cache: 32  # LRU of map entries (features + registration preparation) reused by consecutive queries; 0 = off; ~6 MB per entry; unit map entries; range [0, 100000]; read-only at run time
-    runtime.precision: auto  # encoder arithmetic: bf16 autocast (outputs float32) or fp32; auto = bf16 on a CPU with native bf16 (avx512_bf16 / amx_bf16), else fp32 (docs/performance.md "Encoder"); one of auto|fp32|bf16; read-only at run time
+    runtime.precision: fp32  # query encoder arithmetic: fp32, or bf16 autocast (outputs float32; 15-24 % faster encodes on an avx512_bf16 CPU, 4 fewer of 1579 benchmark queries localised); auto = bf16 on a CPU with native bf16 (avx512_bf16 / amx_bf16), else fp32 (docs/performance.md "Encoder"); one of auto|fp32|bf16; read-only at run time
     map_path: ''  # map database directory (hotfloc build-map); reload_map re-reads it
     weights: ''  # network weights (.safetensors); empty = shipped default; read-only at run time
     cloud_topic: cloud  # PointCloud2 input (submaps, or raw scans); read-only at run time

@@ -410,10 +410,12 @@ class RuntimeConfig:
     candidate_cache: int = spec(32, lo=0, hi=100_000, unit='map entries',
                                 doc='LRU of map entries (features + registration preparation) '
                                     'reused by consecutive queries; 0 = off; ~6 MB per entry')
-    precision: str = spec('auto', choices=('auto', 'fp32', 'bf16'),
-                          doc='encoder arithmetic: bf16 autocast (outputs float32) or fp32; '
-                              'auto = bf16 on a CPU with native bf16 (avx512_bf16 / amx_bf16), '
-                              'else fp32 (docs/performance.md "Encoder")')
+    precision: str = spec('fp32', choices=('auto', 'fp32', 'bf16'),
+                          doc='query encoder arithmetic: fp32, or bf16 autocast (outputs '
+                              'float32; 15-24 % faster encodes on an avx512_bf16 CPU, 4 fewer '
+                              'of 1579 benchmark queries localised); auto = bf16 on a CPU with '
+                              'native bf16 (avx512_bf16 / amx_bf16), else fp32 '
+                              '(docs/performance.md "Encoder")')
 
     def validate(self, path: str) -> None:
         if not (self.device == 'cpu' or self.device.startswith('cuda')
