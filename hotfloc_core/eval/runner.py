@@ -57,7 +57,8 @@ class EvalRun:
 OURS_CONFIDENCE = 'inliers of the settled registration'
 PEER_CONFIDENCE = {'fpfh_ransac': 'RANSAC inlier correspondences',
                    'scan_context': 'RANSAC inlier correspondences',
-                   'kiss_matcher': 'KISS-Matcher final inliers'}
+                   'kiss_matcher': 'KISS-Matcher final inliers',
+                   'bbs': 'BBS score (share of slice points on occupied cells)'}
 
 
 def _ms(t0: float) -> float:
@@ -82,6 +83,11 @@ class _Peers:
             self.sc_ids = np.array(ids, np.int64)
             self.sc_index = ScanContextIndex(np.stack([self._sc(map_clouds[i]) for i in ids]),
                                              opts.sc_candidates, opts.sc_exhaustive_max)
+        self.bbs = None
+        if 'bbs' in self.names:
+            from hotfloc_core.eval.peers.bbs import BbsMap
+
+            self.bbs = BbsMap(map_clouds, {i: database.pose(i) for i in map_clouds})
 
     def settings(self) -> dict[str, str]:
         """{peer: one line of its settings} for the report."""
@@ -89,6 +95,8 @@ class _Peers:
         out = {'fpfh_ransac': f'FPFH + RANSAC, voxel {o.fpfh_voxel_m:g} m, '
                               f'{o.fpfh_iterations} iterations',
                'kiss_matcher': f'KISS-Matcher, voxel {o.kiss_voxel_m:g} m'}
+        if self.bbs is not None:
+            out['bbs'] = self.bbs.describe()
         if self.sc_index is not None:
             out['scan_context'] = self.sc_index.settings() + \
                 ', FPFH + RANSAC on its top-1'
@@ -122,6 +130,23 @@ class _Peers:
             return None, None
         return np.asarray(self.db.pose(cand), dtype=np.float64) @ T, float(conf)
 
+    def _bbs(self, query_pts: np.ndarray) -> tuple:
+        """(T_map_query or None, BBS score or None, map entries by distance from the estimate,
+        timings): the search covers the whole map, so its 'ranking' is by position."""
+        t = time.perf_counter()
+        try:
+            est, conf = self.bbs.localise(query_pts)
+        except InputError as exc:
+            log.debug('bbs: %s', exc)
+            est, conf = None, None
+        ms = _ms(t)
+        ids = np.array(sorted(self.clouds), np.int64)
+        ranked = ids[:0]
+        if est is not None:
+            xy = np.array([np.asarray(self.db.pose(int(i)))[:2, 3] for i in ids])
+            ranked = ids[np.argsort(np.hypot(*(xy - est[:2, 3]).T), kind='stable')]
+        return est, conf, ranked, {'register': ms}
+
     def run(self, stamp: int, T_gt: np.ndarray, query_pts: np.ndarray, ours: QueryRecord,
             k: int) -> dict[str, QueryRecord]:
         out = {}
@@ -138,6 +163,8 @@ class _Peers:
                 est, conf = self._register('fpfh_ransac', query_pts, int(ranked[0])) if len(
                     ranked) else (None, None)
                 timings = {'encode': t_desc, 'retrieve': t_ret, 'register': _ms(t)}
+            elif name == 'bbs':
+                est, conf, ranked, timings = self._bbs(query_pts)
             else:
                 # Exactly the pair our registration settled on (the re-ranked top-1 unless the
                 # localiser's most-inliers selection picked another of the top candidates).

@@ -30,8 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--report', default=None,
                    help='write report.md, metrics.json and PNG plots into this directory')
     p.add_argument('--peers', nargs='?', const='all', default=None,
-                   help='also run peers: all or a comma list of scan_context,fpfh_ransac,'
-                        'kiss_matcher (needs the map source, see --map-source)')
+                   help='also run peers: all (= scan_context,fpfh_ransac,kiss_matcher) or a '
+                        "comma list of those and bbs (hdl_global_localization's branch-and-"
+                        'bound scan matching, ~5-15 s per query); needs the map source, see '
+                        '--map-source')
     p.add_argument('--map-source', default=None,
                    help='bag/folder the map was built from (peers; default: the manifest source)')
     p.add_argument('--weights', default=None, help='weights file (default: shipped weights)')
@@ -69,11 +71,11 @@ def parse_radii(text: str | None, default: list[float]) -> list[float]:
 
 def parse_peers(text: str | None) -> list[str]:
     from hotfloc_core.errors import InputError
-    from hotfloc_core.eval.peers import PEER_NAMES
+    from hotfloc_core.eval.peers import ALL_PEERS, PEER_NAMES
 
     if not text:
         return []
-    names = list(PEER_NAMES) if text == 'all' else [t.strip() for t in text.split(',') if t]
+    names = list(ALL_PEERS) if text == 'all' else [t.strip() for t in text.split(',') if t]
     bad = [n for n in names if n not in PEER_NAMES]
     if bad:
         raise InputError(f'--peers: unknown {bad}; choose from {list(PEER_NAMES)} or all')
