@@ -118,11 +118,12 @@ accept:  # Gates a registration must pass for the pose to be published.
     max_translation_m: 4.0  # m, range [0.0, 1000.0]
     max_yaw_deg: 5.0  # deg, range [0.0, 180.0]
     translation_per_m: 0.05  # m per m travelled, range [0.0, 10.0]
-    yaw_per_m_deg: 0.1  # deg per m travelled, range [0.0, 180.0]
+    yaw_per_m_deg: 0.5  # deg per m travelled, range [0.0, 180.0]
     max_gap_s: 120.0  # s, range [0.0, 86400.0]
     confirm_first: false
     near_miss_m: 1.0  # m, range [0.0, 100.0]
     near_miss_deg: 3.0  # deg, range [0.0, 180.0]
+    near_miss_yaw_per_m_deg: 0.1  # deg per m travelled, range [0.0, 180.0]
     max_speed_mps: 0.0  # m/s, range [0.0, 100.0]
 refine:  # ICP refinement of the best registrations on the fine-level octant centroids.
   candidates: 3  # registrations, range [0, 100]

@@ -262,8 +262,10 @@ class OdometryGateConfig:
     translation_per_m: float = spec(0.05, lo=0.0, hi=10.0, unit='m per m travelled',
                                     doc='odometry drift: tolerance added per metre of odometry '
                                         'path since the reference fix')
-    yaw_per_m_deg: float = spec(0.1, lo=0.0, hi=180.0, unit='deg per m travelled',
-                                doc='odometry yaw drift: tolerance added per metre travelled')
+    yaw_per_m_deg: float = spec(0.5, lo=0.0, hi=180.0, unit='deg per m travelled',
+                                doc='odometry yaw drift: tolerance added per metre travelled '
+                                    '(0.1 until 2026-12-24 held right fixes of odometry that '
+                                    'drifts ~0.6 deg/m; docs/architecture.md "Odometry gate")')
     max_gap_s: float = spec(120.0, lo=0.0, hi=86400.0, unit='s',
                             doc='a reference (or held) fix older than this is not trusted: the '
                                 'next fix is published unchecked and becomes the reference')
@@ -283,6 +285,12 @@ class OdometryGateConfig:
                                     "error and the near miss's add up (2 refused 8 right "
                                     'near misses of 1579 benchmark queries, 3 promotes them '
                                     'and no wrong one; docs/evaluation.md)')
+    near_miss_yaw_per_m_deg: float = spec(0.1, lo=0.0, hi=180.0, unit='deg per m travelled',
+                                          doc='the near-miss rotation tolerance grows by this '
+                                              'per metre travelled (a near miss is weaker '
+                                              'evidence than an accepted fix: with '
+                                              'yaw_per_m_deg 0.5 a 6.2 deg near miss was '
+                                              'published)')
     max_speed_mps: float = spec(0.0, lo=0.0, hi=100.0, unit='m/s',
                                 doc="without odometry at a fix's stamp: the fix must lie "
                                     'within max_translation_m + this x the seconds since the '

@@ -355,7 +355,8 @@ class OdometryGate:
     def _promote(self, result: LocalisationResult) -> LocalisationResult | None:
         """The near miss of ``result`` as an accepted fix when the odometry since the (fresh)
         reference (with ``confirm_first`` and no reference: the held first fix) puts it
-        within ``near_miss_m`` / ``near_miss_deg`` (+ drift), else None."""
+        within ``near_miss_m`` / ``near_miss_deg`` (+ drift: ``translation_per_m`` and
+        ``near_miss_yaw_per_m_deg``), else None."""
         c = self.cfg
         if result.near_miss is None or not c.enabled or c.near_miss_m <= 0 or \
                 self.track is None:
@@ -377,7 +378,7 @@ class OdometryGate:
         # the whole rotation, not only the yaw: a near miss may be tilted
         dt, dyaw = pose_difference(pred, T)[0], rre_deg(pred, T)
         tol_t = c.near_miss_m + c.translation_per_m * travelled
-        tol_yaw = c.near_miss_deg + c.yaw_per_m_deg * travelled
+        tol_yaw = c.near_miss_deg + c.near_miss_yaw_per_m_deg * travelled
         if dt > tol_t or dyaw > tol_yaw:
             return None
         self.reference, self.pending = Fix(int(result.stamp_ns), np.asarray(T), T_odom), None

@@ -484,3 +484,25 @@ def test_confirm_first_lets_an_agreeing_near_miss_confirm_the_held_first_fix():
     out = gate.apply(near(60, _noisy(gt[60], rng, 0.1, 0.3)))
     assert out.accepted and gate.last.status == 'promoted'
     assert gate.reference.stamp_ns == int(stamps[60]) and gate.pending is None
+
+
+def test_fixes_behind_odometry_that_drifts_in_yaw_are_published_near_misses_keep_tight():
+    """Odometry drifting 0.6 deg/m in yaw (as the independent generator's does): right fixes
+    12 m apart disagree with its prediction by ~7 deg. With the old 0.1 deg/m tolerance they
+    are all held (and cannot confirm one another); with the default 0.5 they are published.
+    A near miss 12 m on keeps the tighter near_miss_yaw_per_m_deg: the same disagreement is
+    not promoted."""
+    import dataclasses
+
+    stamps, gt, odom = _trajectory(800, speed=2.0, scale_err=0.0, yaw_bias_deg_per_m=0.6)
+    every = list(range(0, 740, 60))                      # fixes 12 m apart
+    old, new = _gate(stamps, odom, yaw_per_m_deg=0.1), _gate(stamps, odom)
+    assert new.cfg.yaw_per_m_deg == 0.5 and new.cfg.near_miss_yaw_per_m_deg == 0.1
+    pub_old = [old.check(int(stamps[i]), gt[i]).published for i in every]
+    pub_new = [new.check(int(stamps[i]), gt[i]).published for i in every]
+    assert pub_new == [True] * len(every)
+    assert sum(pub_old[1:]) <= 2                          # the reference, then held
+    assert old.last.status == 'held' and 'deg from the odometry prediction' in old.last.reason
+    near = dataclasses.replace(_result(int(stamps[every[-1] + 60]), None),
+                               near_miss=(gt[every[-1] + 60], np.eye(6)))
+    assert not new.apply(near).accepted                   # ~7 deg > 3 + 0.1 x 12 deg
