@@ -12,14 +12,11 @@ features within cosine 0.99999 of float32, 4 fewer of 1579 benchmark queries loc
 from __future__ import annotations
 
 import functools
-import logging
 from pathlib import Path
 
 import torch
 
 from hotfloc_core.errors import ConfigError
-
-log = logging.getLogger(__name__)
 
 PRECISIONS = ('auto', 'fp32', 'bf16')
 NATIVE_BF16_FLAGS = ('avx512_bf16', 'amx_bf16')

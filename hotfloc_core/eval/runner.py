@@ -88,6 +88,9 @@ class _Peers:
             from hotfloc_core.eval.peers.bbs import BbsMap
 
             self.bbs = BbsMap(map_clouds, {i: database.pose(i) for i in map_clouds})
+            self.bbs_ids = np.array(sorted(map_clouds), np.int64)     # ranked by position
+            self.bbs_xy = np.array([np.asarray(database.pose(int(i)))[:2, 3]
+                                    for i in self.bbs_ids]).reshape(-1, 2)
 
     def settings(self) -> dict[str, str]:
         """{peer: one line of its settings} for the report."""
@@ -140,11 +143,10 @@ class _Peers:
             log.debug('bbs: %s', exc)
             est, conf = None, None
         ms = _ms(t)
-        ids = np.array(sorted(self.clouds), np.int64)
-        ranked = ids[:0]
+        ranked = self.bbs_ids[:0]
         if est is not None:
-            xy = np.array([np.asarray(self.db.pose(int(i)))[:2, 3] for i in ids])
-            ranked = ids[np.argsort(np.hypot(*(xy - est[:2, 3]).T), kind='stable')]
+            gap = np.hypot(*(self.bbs_xy - est[:2, 3]).T)
+            ranked = self.bbs_ids[np.argsort(gap, kind='stable')]
         return est, conf, ranked, {'register': ms}
 
     def run(self, stamp: int, T_gt: np.ndarray, query_pts: np.ndarray, ours: QueryRecord,

@@ -22,10 +22,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter, maximum_filter
+from scipy.ndimage import maximum_filter
 from scipy.spatial import cKDTree
 
 from hotfloc_core.errors import InputError
+from hotfloc_core.geometry import apply
+from hotfloc_core.model.icp import icp_point_to_point
 
 BATCH = 256     # open nodes expanded per vectorised step of the branch and bound
 
@@ -43,7 +45,6 @@ class BbsSettings:
     ground_cell_m: float = 2.0
     max_query_points: int = 200
     icp_radius_m: float = 1.0
-    blur_cells: float = 0.0
 
 
 def _ground(xy: np.ndarray, z: np.ndarray, cell: float) -> np.ndarray:
@@ -69,10 +70,6 @@ def trunk_slice(points: np.ndarray, s: BbsSettings) -> np.ndarray:
     return pts[keep, :2]
 
 
-def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return pts @ T[:3, :3].T + T[:3, 3]
-
-
 class BbsMap:
     """The whole map as a 2D likelihood grid with its branch-and-bound pyramid.
 
@@ -87,9 +84,9 @@ class BbsMap:
         for i, pts in clouds.items():
             T = np.asarray(poses[i], dtype=np.float64)
             sl = trunk_slice(pts, s)
-            slices.append(_apply(T, np.c_[sl, np.zeros(len(sl))])[:, :2] if len(sl) else sl)
+            slices.append(apply(T, np.c_[sl, np.zeros(len(sl))])[:, :2] if len(sl) else sl)
             p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
-            full.append(_apply(T, p[:: max(1, len(p) // 20000)]))
+            full.append(apply(T, p[:: max(1, len(p) // 20000)]))
         xy = np.concatenate(slices)
         if len(xy) == 0:
             raise InputError('bbs: no map points in the trunk band')
@@ -102,10 +99,6 @@ class BbsMap:
         cells = np.floor((xy - self.origin) / s.resolution_m).astype(np.int64)
         grid = np.zeros(shape, np.float32)
         grid[cells[:, 0], cells[:, 1]] = 1.0
-        if s.blur_cells > 0:        # a near hit scores a little (Cartographer blurs likewise)
-            grid = np.maximum(grid, gaussian_filter(grid, s.blur_cells)
-                              / gaussian_filter(np.pad([[1.0]], 4), s.blur_cells).max())
-            grid = grid.clip(0.0, 1.0)
         # level h: max over the 2^h x 2^h window starting at each cell (an upper bound of every
         # offset of that window, which is what makes the bound admissible)
         self.levels = [grid]
@@ -206,8 +199,6 @@ class BbsMap:
         if near and len(qz):
             mz = self.map_points[near, 2]
             T[2, 3] = float(np.percentile(mz, 2) - np.percentile(qz, 2))
-        from hotfloc_core.model.icp import icp_point_to_point
-
         sub = q[:: max(1, len(q) // 4000)]
         T = icp_point_to_point(sub, self.map_points, T, (2.0, s.icp_radius_m), 20,
                                dst_tree=self.map_tree).T_dst_src
