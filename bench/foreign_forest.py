@@ -12,6 +12,10 @@ as the CLI contract says, and prints what the node would publish.
 
     .venv/bin/python bench/foreign_forest.py [--only NAME,...] [--no-peers] [--fresh]
         [--out bench_out/foreign] [--submaps 36] [--margin 45] [--seed-offset 0] [--reuse]
+        [--every N] [--weights W]
+
+``--every 3`` evaluates every 3rd query only, the sparse input a robot that publishes submaps
+12 m apart gives the odometry gate (use another --out; the worlds can be links to a full run's).
 """
 
 from __future__ import annotations
@@ -452,6 +456,7 @@ def main() -> None:
                          '(use another --out)')
     ap.add_argument('--margin', type=float, default=45.0, help='m of forest beside the path')
     ap.add_argument('--weights', default=None)
+    ap.add_argument('--every', type=int, default=1, help='evaluate every N-th query')
     args = ap.parse_args()
     rows = []
     for sc in SCENARIOS:
@@ -486,7 +491,8 @@ def main() -> None:
              *weights], log)
         peers = [] if args.no_peers else ['--peers', 'scan_context']
         run([*HOTFLOC, 'evaluate', str(bags[1]), '--map', str(mp), '--reranker', 'all',
-             '--json', str(js), '--no-progress', *peers, *weights], log)
+             '--json', str(js), '--no-progress', '--every', str(args.every), *peers, *weights],
+            log)
         row = summarise(sc.name, sc, json.loads(js.read_text()))
         row['seconds'] = {'simulate': round(t_sim, 1), 'total': round(time.perf_counter() - t0, 1)}
         rows.append(row)

@@ -9,6 +9,8 @@ is on held-out worlds.
     .venv/bin/python bench/make_training_data.py data/train --train-seeds 1000-1003 --submaps 20
     .venv/bin/python bench/make_training_data.py data/fusion --train-seeds 3000-3011 \
         --val-seeds ''      # held-out worlds for the MSGV polar fusion fit
+    .venv/bin/python bench/make_training_data.py data/varied --preset varied   # later sessions
+        # may carry another LiDAR and accumulation window (config/train_polar_varied.yaml)
 """
 
 from __future__ import annotations
@@ -30,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--val-seeds', default=VAL_SEEDS)
     ap.add_argument('--sessions', type=int, default=2)
     ap.add_argument('--submaps', type=int, default=50, help='submaps per session')
+    ap.add_argument('--preset', default='mixed', choices=('mixed', 'varied'),
+                    help='world family (varied: mixed worlds whose later sessions may carry '
+                         'another LiDAR)')
     args = ap.parse_args(argv)
 
     from hotfloc_core.train.worlds import WorldJob, seed_range, write_worlds
@@ -37,12 +42,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(format='%(message)s')
     logging.getLogger('hotfloc_core.train.worlds').setLevel(logging.INFO)   # a line per world
     out = Path(args.out)
-    write_worlds([WorldJob(out / split / f'mixed_{seed}', 'mixed', seed)
+    write_worlds([WorldJob(out / split / f'{args.preset}_{seed}', args.preset, seed)
                   for split, seeds in (('train', args.train_seeds), ('val', args.val_seeds))
                   for seed in seed_range(seeds)], args.sessions, args.submaps)
     (out / 'MANIFEST.json').write_text(json.dumps({
         'train_seeds': seed_range(args.train_seeds), 'val_seeds': seed_range(args.val_seeds),
-        'sessions': args.sessions, 'submaps_per_session': args.submaps, 'preset': 'mixed'},
+        'sessions': args.sessions, 'submaps_per_session': args.submaps,
+        'preset': args.preset},
         indent=1))
     return 0
 

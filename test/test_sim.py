@@ -216,8 +216,33 @@ def test_mixed_presets_vary_by_seed():
     assert len(names) >= 2
 
 
+def test_varied_worlds_change_the_lidar_of_later_sessions_only():
+    from hotfloc_core.sim.presets import varied_preset
+
+    seeds = range(2000, 2012)
+    changed = [s for s in seeds
+               if varied_preset(s).sensor_for(1) != varied_preset(s).sensor_for(0)]
+    assert 3 <= len(changed) <= 10          # about VARIED_SENSOR_PROB of the worlds
+    for s in seeds:   # the first session is the mixed world's, a later window never longer
+        v, m = varied_preset(s), get_preset('mixed', s)
+        assert v.sensor_for(0) == m.sensor and v.trajectory_for(0) == m.trajectory
+        assert v.trajectory_for(1).window_m <= m.trajectory.window_m
+    seed = next(s for s in changed                 # same window: submaps at the same places
+                if varied_preset(s).trajectory_for(1).window_m ==
+                varied_preset(s).trajectory_for(0).window_m)
+    a = simulate('mixed', seed, num_sessions=2, num_submaps=2, aerial=False)
+    b = simulate(f'varied_{seed}', seed, num_sessions=2, num_submaps=2, aerial=False)
+    for x, y in zip(a.sessions[0].submaps, b.sessions[0].submaps):
+        np.testing.assert_array_equal(x, y)
+    # another LiDAR sees the same world differently: other points, same place
+    assert not np.array_equal(a.sessions[1].submaps[0], b.sessions[1].submaps[0])
+    assert len(b.sessions[1].submaps[0]) > 2000
+    np.testing.assert_allclose(a.sessions[1].T_map_body[:, :2, 3],
+                               b.sessions[1].T_map_body[:, :2, 3], atol=1.0)
+
+
 @pytest.mark.parametrize('name', ['eucalypt_dense', 'pine_plantation', 'open_woodland', 'urban',
-                                  'mixed'])
+                                  'mixed', 'varied'])
 def test_every_preset_yields_lidar_submaps(name):
     res = simulate(name, seed=2, num_sessions=1, num_submaps=1, aerial=False)
     pts = res.sessions[0].submaps[0]

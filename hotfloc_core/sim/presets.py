@@ -2,7 +2,9 @@
 
 Every length is metres, every angle degrees unless the name says otherwise. ``get_preset(name,
 seed)`` returns a fresh ``SimPreset``; the ``mixed`` family draws a different forest from the
-seed (preset parameters randomised per seed) for training variety.
+seed (preset parameters randomised per seed) for training variety; the ``varied`` family is the
+``mixed`` world of the same seed whose later sessions may carry another LiDAR (model, mount,
+noise) and accumulate over another window, as a robot revisiting with other hardware does.
 """
 
 from __future__ import annotations
@@ -159,9 +161,22 @@ class SimPreset:
     trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)
     aerial: AerialSpec = field(default_factory=AerialSpec)
     num_submaps: int = 150                     # per session (default)
+    # per-session sensor / trajectory (index = session); sessions beyond a list use the above
+    session_sensors: list[SensorSpec] = field(default_factory=list)
+    session_trajectories: list[TrajectorySpec] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def sensor_for(self, session: int) -> SensorSpec:
+        """The LiDAR of ``session``."""
+        return self.session_sensors[session] if session < len(self.session_sensors) \
+            else self.sensor
+
+    def trajectory_for(self, session: int) -> TrajectorySpec:
+        """The trajectory settings of ``session``."""
+        return self.session_trajectories[session] \
+            if session < len(self.session_trajectories) else self.trajectory
 
 
 def _eucalypt_dense() -> SimPreset:
@@ -240,11 +255,16 @@ PRESETS = {
     'urban': _urban,
     'tiny': _tiny,
 }
-PRESET_NAMES = tuple(PRESETS) + ('mixed',)
+PRESET_NAMES = tuple(PRESETS) + ('mixed', 'varied')
+# share of ``varied`` worlds whose later sessions change the LiDAR / accumulation window
+VARIED_SENSOR_PROB = 0.6
+VARIED_WINDOW_PROB = 0.4
 
 
 def get_preset(name: str, seed: int = 0) -> SimPreset:
     """A fresh preset by name; ``mixed`` (or ``mixed_<n>``) randomises a forest from ``seed``."""
+    if name == 'varied' or name.startswith('varied_'):
+        return varied_preset(seed)
     if name == 'mixed' or name.startswith('mixed_'):
         return mixed_preset(seed)
     if name not in PRESETS:
@@ -285,13 +305,7 @@ def mixed_preset(seed: int) -> SimPreset:
     c.p_shed = float(rng.uniform(0.0, 0.4))
     c.deciduous_fraction = float(rng.choice([0.0, rng.uniform(0.0, 1.0)]))
     w.terrain_roughness_m = float(rng.uniform(0.01, 0.08))
-    sensor = SENSORS[str(rng.choice(sorted(SENSORS)))]
-    p.sensor = dataclasses.replace(
-        sensor, mount_height_m=float(rng.uniform(1.2, 2.4)),
-        mount_tilt_deg=float(rng.choice([0.0, 0.0, rng.uniform(-20.0, 20.0), 45.0])),
-        mount_spin=bool(rng.uniform() < 0.25),
-        range_noise_m=float(rng.uniform(0.005, 0.04)), dropout=float(rng.uniform(0.0, 0.3)),
-        beam_gamma=float(rng.choice([sensor.beam_gamma, rng.uniform(1.0, 2.0)])))
+    p.sensor = _random_sensor(rng)
     t = p.trajectory
     t.turn_sigma = float(rng.uniform(0.02, 0.09))
     t.lateral_offset_m = (float(rng.uniform(0.0, 1.0)), float(rng.uniform(1.0, 3.0)))
@@ -299,10 +313,42 @@ def mixed_preset(seed: int) -> SimPreset:
     t.window_m = float(rng.uniform(8.0, 20.0))
     t.scan_jitter_m = float(rng.uniform(0.0, 0.05))
     t.scan_jitter_deg = float(rng.uniform(0.0, 0.3))
-    # Keep the ray budget per metre of travel bounded: dense sensors sweep less often.
-    rays = p.sensor.beams * p.sensor.azimuth_steps
-    t.scan_spacing_m = float(np.clip(rays / 40000.0, 1.0, 2.5))
+    t.scan_spacing_m = _scan_spacing_m(p.sensor)
     t.drift_scale_std = float(rng.uniform(0.0, 0.02))
     t.drift_yaw_deg_per_100m = float(rng.uniform(0.0, 3.0))
     p.name = f'mixed_{seed}'
     return p
+
+
+def varied_preset(seed: int, sessions: int = 4) -> SimPreset:
+    """``mixed_preset(seed)`` (same world, same first session) whose sessions after the first
+    each carry, with ``VARIED_SENSOR_PROB``, another randomly drawn LiDAR and, with
+    ``VARIED_WINDOW_PROB``, another accumulation window (draws from their own stream)."""
+    p = mixed_preset(seed)
+    rng = np.random.default_rng([seed, 7178])
+    p.session_sensors, p.session_trajectories = [p.sensor], [p.trajectory]
+    for _ in range(1, sessions):
+        sensor = _random_sensor(rng) if rng.uniform() < VARIED_SENSOR_PROB else p.sensor
+        t = dataclasses.replace(p.trajectory, scan_spacing_m=_scan_spacing_m(sensor))
+        if rng.uniform() < VARIED_WINDOW_PROB:     # never longer: the track fits the first
+            t.window_m = float(rng.uniform(min(4.0, t.window_m), t.window_m))
+        p.session_sensors.append(sensor)
+        p.session_trajectories.append(t)
+    p.name = f'varied_{seed}'
+    return p
+
+
+def _random_sensor(rng: np.random.Generator) -> SensorSpec:
+    """A LiDAR model of ``SENSORS`` with a random mount, noise, dropout and beam packing."""
+    sensor = SENSORS[str(rng.choice(sorted(SENSORS)))]
+    return dataclasses.replace(
+        sensor, mount_height_m=float(rng.uniform(1.2, 2.4)),
+        mount_tilt_deg=float(rng.choice([0.0, 0.0, rng.uniform(-20.0, 20.0), 45.0])),
+        mount_spin=bool(rng.uniform() < 0.25),
+        range_noise_m=float(rng.uniform(0.005, 0.04)), dropout=float(rng.uniform(0.0, 0.3)),
+        beam_gamma=float(rng.choice([sensor.beam_gamma, rng.uniform(1.0, 2.0)])))
+
+
+def _scan_spacing_m(sensor: SensorSpec) -> float:
+    """Travel between sweeps: dense sensors sweep less often (bounded ray budget per metre)."""
+    return float(np.clip(sensor.beams * sensor.azimuth_steps / 40000.0, 1.0, 2.5))

@@ -83,19 +83,20 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
     """Simulate one session (``scene``: a prebuilt ``session_scene`` result to reuse)."""
     t0 = time.perf_counter()
     preset = world.preset
-    spec = preset.trajectory
+    spec = preset.trajectory_for(session)
+    sensor = preset.sensor_for(session)
     rng = np.random.default_rng([world.seed, 1000 + session])
     scene, num_triangles = scene if scene is not None else session_scene(world, session)
     t_mesh = time.perf_counter() - t0
     start_ns = EPOCH_NS + session * SESSION_GAP_NS + int(rng.integers(0, 8 * 3600)) * 10 ** 9
-    traj = make_trajectory(world.tracks[0], world.terrain, spec, preset.sensor.mount_height_m,
+    traj = make_trajectory(world.tracks[0], world.terrain, spec, sensor.mount_height_m,
                            num_submaps, session, start_ns, rng)
     odom = drift_odometry(traj, spec, rng)
     centres_m = spec.window_m / 2 + 1.0 + spec.submap_spacing_m * np.arange(num_submaps)
     centre_idx = np.minimum(np.searchsorted(traj.travel_m, centres_m), len(traj.travel_m) - 1)
     scan_bins = np.floor(traj.travel_m / spec.scan_spacing_m)
     scan_idx = np.flatnonzero(np.diff(np.concatenate([[-1.0], scan_bins])) > 0)
-    lidar = SpinningLidar(preset.sensor, world.seed)
+    lidar = SpinningLidar(sensor, world.seed)
     scans: dict[int, np.ndarray] = {}
     jitter: dict[int, np.ndarray] = {}
     half = spec.window_m / 2
@@ -112,8 +113,8 @@ def simulate_session(world: World, session: int, num_submaps: int, progress: boo
         for i in sel:
             if i not in scans:
                 # A spinning mount turns the tilted head by the golden angle between sweeps.
-                spin = (2.399963 * int(i)) % (2 * np.pi) if preset.sensor.mount_spin else 0.0
-                T_body_sensor = sensor_extrinsic(preset.sensor.mount_tilt_deg, spin)
+                spin = (2.399963 * int(i)) % (2 * np.pi) if sensor.mount_spin else 0.0
+                T_body_sensor = sensor_extrinsic(sensor.mount_tilt_deg, spin)
                 T_map_sensor = traj.T_map_body[i] @ T_body_sensor
                 pts = lidar.scan(scene, T_map_sensor, np.random.default_rng(
                     [world.seed, 2000 + session, int(i)]))
