@@ -92,11 +92,12 @@ def test_every_shipped_recipe_loads():
             continue
         load_config(path)
     release = load_config(configs[0].parent / 'train_release.yaml').train
-    # the release recipe runs both stages of the separate recipes, on the same worlds
-    polar = load_config(configs[0].parent / 'train_polar.yaml').train
+    # the release recipe runs both stages of the separate recipes, on the shipped polar
+    # recipe's worlds (varied: the mixed worlds whose later sessions may change the LiDAR)
+    polar = load_config(configs[0].parent / 'train_polar_varied.yaml').train
     local = load_config(configs[0].parent / 'train_local_context.yaml').train
     assert release.polar == polar.polar and release.generate == polar.generate
     assert release.local_context.steps == local.local_context.steps
     assert release.local_context.pairs == local.local_context.pairs
     assert [p.rsplit('/', 1)[1] for p in release.local_context.data] == \
-        [f'mixed_{s}' for s in range(1020, 1068)]
+        [f'varied_{s}' for s in range(1020, 1068)]

@@ -170,8 +170,10 @@ def _run_polar(cfg, out: Path, args: argparse.Namespace):
     trainer = PolarTrainer(cfg, out, net, train, val, fusion, cross_val)
     if args.resume:
         trainer.resume()
-    if trainer.step >= cfg.train.polar.steps:
-        return trainer.net, (out / 'polar_final.safetensors').is_file()
+    if trainer.step >= cfg.train.polar.steps and (out / 'polar_final.safetensors').is_file():
+        return trainer.net, True
+    # (at the last step without polar_final: interrupted before the fusion fit and export, or
+    # its file removed to refit the fusion; fit runs no step then, only those two)
     if args.max_minutes is None or args.max_minutes > 0:
         stop = {'now': False}
         for sig in (signal.SIGINT, signal.SIGTERM):
