@@ -340,6 +340,14 @@ def test_hotfloc_train_polar_stage_end_to_end(tmp_path):
     assert not torch.equal(init_state['polar.head.weight'], state['polar.head.weight'])
     log = (tmp_path / 'out' / 'polar_log.csv').read_text().splitlines()
     assert len(log) == 7 and 'samples_per_s' in log[0]
+    # stopped after the last step but before the fusion fit and export (or its final file
+    # removed): --resume runs no step, refits the fusion and exports the same polar branch
+    (tmp_path / 'out' / 'polar_final.safetensors').unlink()
+    weights.unlink()
+    assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
+    again = load_network(weights).state_dict()
+    assert all(torch.equal(state[k], again[k]) for k in state if k.startswith('polar.'))
+    assert len((tmp_path / 'out' / 'polar_log.csv').read_text().splitlines()) == 7
 
 
 def test_hotfloc_train_polar_then_local_context_keeps_both_records(tmp_path):
