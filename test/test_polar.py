@@ -344,6 +344,9 @@ def test_hotfloc_train_polar_stage_end_to_end(tmp_path):
     # removed): --resume runs no step, refits the fusion and exports the same polar branch
     (tmp_path / 'out' / 'polar_final.safetensors').unlink()
     weights.unlink()
+    assert cli_main(['train', str(path), '--resume', '--max-minutes', '0', '--export',
+                     str(weights)]) == 0       # not finished yet: nothing to export
+    assert not weights.exists()
     assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
     again = load_network(weights).state_dict()
     assert all(torch.equal(state[k], again[k]) for k in state if k.startswith('polar.'))

@@ -170,16 +170,18 @@ def _run_polar(cfg, out: Path, args: argparse.Namespace):
     trainer = PolarTrainer(cfg, out, net, train, val, fusion, cross_val)
     if args.resume:
         trainer.resume()
-    if trainer.step >= cfg.train.polar.steps and (out / 'polar_final.safetensors').is_file():
+    # finished = every step taken and polar_final exported; at the last step without it
+    # (interrupted before the fusion fit and export, or the file removed to refit the fusion)
+    # fit runs no step, only those two
+    final = out / 'polar_final.safetensors'
+    if trainer.step >= cfg.train.polar.steps and final.is_file():
         return trainer.net, True
-    # (at the last step without polar_final: interrupted before the fusion fit and export, or
-    # its file removed to refit the fusion; fit runs no step then, only those two)
     if args.max_minutes is None or args.max_minutes > 0:
         stop = {'now': False}
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.update(now=True))
         trainer.fit(args.max_minutes, stop=lambda: stop['now'])
-    return trainer.net, trainer.step >= cfg.train.polar.steps
+    return trainer.net, trainer.step >= cfg.train.polar.steps and final.is_file()
 
 
 def polar_start_network(cfg):
