@@ -87,10 +87,10 @@ class _Peers:
         if 'bbs' in self.names:
             from hotfloc_core.eval.peers.bbs import BbsMap
 
-            self.bbs = BbsMap(map_clouds, {i: database.pose(i) for i in map_clouds})
+            poses = {i: np.asarray(database.pose(i), dtype=np.float64) for i in map_clouds}
+            self.bbs = BbsMap(map_clouds, poses)
             self.bbs_ids = np.array(sorted(map_clouds), np.int64)     # ranked by position
-            self.bbs_xy = np.array([np.asarray(database.pose(int(i)))[:2, 3]
-                                    for i in self.bbs_ids]).reshape(-1, 2)
+            self.bbs_xy = np.array([poses[int(i)][:2, 3] for i in self.bbs_ids]).reshape(-1, 2)
 
     def settings(self) -> dict[str, str]:
         """{peer: one line of its settings} for the report."""
