@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from hotfloc_core.errors import InputError
+from hotfloc_core.geometry import apply
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.fitness_search import (
     SWITCH_RATIO,
@@ -44,11 +45,6 @@ class IcpResult:
     T_dst_src: np.ndarray
     iterations: int
     pairs: int
-
-
-def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """(4, 4) T applied to (N, 3) points (numpy, float64)."""
-    return pts @ T[:3, :3].T + T[:3, 3]
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -90,7 +86,7 @@ def icp_point_to_point(src: np.ndarray, dst: np.ndarray, T_init: np.ndarray,
     steps, pairs = 0, 0
     for radius in radii_m:
         for _ in range(iterations):
-            moved = _apply(T, src)
+            moved = apply(T, src)
             dist, j = tree.query(moved, k=1, distance_upper_bound=radius)
             ok = np.isfinite(dist)
             pairs = int(ok.sum())
@@ -108,7 +104,7 @@ def icp_point_to_point(src: np.ndarray, dst: np.ndarray, T_init: np.ndarray,
 
 def _inlier_mask(T: np.ndarray, src: np.ndarray, dst: np.ndarray, radius_m: float) -> np.ndarray:
     """(M,) bool: correspondence pairs within ``radius_m`` under T_dst_src."""
-    return ((_apply(T, src) - dst) ** 2).sum(1) < radius_m ** 2
+    return ((apply(T, np.asarray(src, dtype=np.float64)) - dst) ** 2).sum(1) < radius_m ** 2
 
 
 def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz: np.ndarray,
@@ -175,7 +171,7 @@ def refine_registration(reg: RegistrationResult, query_xyz: np.ndarray, cand_xyz
                                    inlier_ratio=n_in / max(reg.correspondences, 1),
                                    fitness=0.0, covariance=np.eye(6) * FAILED_COVARIANCE,
                                    refined=True)
-    dist, _ = tree.query(_apply(T, np.asarray(query_xyz, dtype=np.float64)), k=1,
+    dist, _ = tree.query(apply(T, np.asarray(query_xyz, dtype=np.float64)), k=1,
                          distance_upper_bound=acceptance_radius_m)
     return dataclasses.replace(
         reg, T_cand_query=T, inlier_count=n_in, inlier_ratio=n_in / max(reg.correspondences, 1),
