@@ -69,6 +69,22 @@ def test_recall_of_the_selected_entry_follows_matched_index():
     assert m['recall_at_1'] == {'3': 0.5, '10': 0.5}   # the ranking's own top-1
 
 
+def test_recall_after_registration_takes_the_candidate_nearest_the_published_pose():
+    records = [
+        # ranked top-1 8 m off; the accepted pose (1 m off the truth) is nearest entry 1 -> hit
+        rec(11.0, [2, 1, 0], pose(12.0), True),
+        # the same, but not accepted: the ranked top-1 stands -> miss
+        rec(11.0, [2, 1, 0], pose(12.0), False),
+        # accepted but wrong (at 29 m): its nearest candidate, entry 3, is a miss
+        rec(11.0, [1, 3], pose(29.0), True),
+        # the right entry is not in the list: nearest of the candidates (entry 2) -> miss
+        rec(0.0, [2, 3], pose(0.0), True),
+    ]
+    m = compute_metrics(records, DB_XY, [3.0, 10.0])
+    assert m['recall_at_1_registered'] == {'3': 0.25, '10': 0.5}
+    assert m['recall_at_1'] == {'3': 0.25, '10': 0.75}   # the ranked top-1s: 9, 9, 1, 20 m
+
+
 def test_success_thresholds_are_strict_and_configurable():
     near = [rec(0.0, [0], pose(1.9, yaw_deg=4.9)), rec(0.0, [0], pose(2.1))]
     m = compute_metrics(near, DB_XY, [3.0])

@@ -86,6 +86,22 @@ class PerQuery:
     gt_xy: np.ndarray              # (Q, 2) float64 metres
     selected_dist_m: np.ndarray | None = None  # (Q,) 2-D distance of the matched entry (inf:
     #                                              none); None when no record names one
+    place_dist_m: np.ndarray | None = None     # (Q,) 2-D distance of the place after
+    #                                              registration (``registered_place``)
+
+
+def registered_place(rec: QueryRecord, db_xy: np.ndarray) -> int | None:
+    """The map entry a query's published pose puts it at: of the ranked candidates, the one
+    nearest (2-D) to the accepted estimate; the ranked top-1 when no pose was accepted; None
+    for an empty list. Registration is a metric position estimate, so it tells apart
+    neighbouring entries (~3 m apart along a path) that no descriptor or re-ranking score
+    separates (docs/training.md)."""
+    idx = np.asarray(rec.ranked_indices, dtype=np.int64)
+    if len(idx) == 0:
+        return None
+    if not rec.accepted or rec.T_map_est is None:
+        return int(idx[0])
+    return int(idx[np.argmin(planar_distances(rec.T_map_est[:2, 3], db_xy[idx]))])
 
 
 def per_query(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list[float],
@@ -102,10 +118,14 @@ def per_query(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list[float
     rte = np.full(len(records), np.inf)
     rre = np.full(len(records), np.inf)
     selected = np.full(len(records), np.inf)
+    place = np.full(len(records), np.inf)
     for q, rec in enumerate(records):
         d = planar_distances(rec.T_map_gt[:2, 3], db_xy)
         if rec.matched_index is not None:
             selected[q] = d[int(rec.matched_index)]
+        at = registered_place(rec, db_xy)
+        if at is not None:
+            place[q] = d[at]
         evaluated[q] = bool((d <= min(radii_m)).any())
         idx = np.asarray(rec.ranked_indices, dtype=np.int64)
         top[q, :len(idx)] = d[idx]
@@ -115,7 +135,7 @@ def per_query(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list[float
     return PerQuery(evaluated, top, rte, rre, reg_ok,
                     np.array([r.accepted for r in records], bool),
                     np.array([r.T_map_gt[:2, 3] for r in records], np.float64),
-                    selected if any_selected else None)
+                    selected if any_selected else None, place)
 
 
 def recall_curve(top_dist_m: np.ndarray, radius_m: float, max_n: int | None = None) -> np.ndarray:
@@ -165,6 +185,8 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
     rte_median_m, rre_median_deg, num_estimates, accepted_rate, accepted_precision,
     recall_at_1_selected ({radius_key: share of evaluated queries whose selected map entry, the
     one the pose was registered against, lies within r}; None without matched indices),
+    recall_at_1_registered ({radius_key: share of evaluated queries whose ``registered_place``,
+    the ranked candidate nearest to the published pose, else the ranked top-1, lies within r}),
     published ({localised, wrong, silent}: shares of evaluated queries whose pose the gates
     published and that is within the success thresholds / published and outside them / not
     published: what a robot running the node gets).
@@ -212,4 +234,7 @@ def compute_metrics(records: list[QueryRecord], db_xy: np.ndarray, radii_m: list
         'recall_at_1_selected': {
             radius_key(r): float((pq.selected_dist_m[ev] <= r).mean())
             if n_eval and pq.selected_dist_m is not None else None for r in radii},
+        'recall_at_1_registered': {
+            radius_key(r): float((pq.place_dist_m[ev] <= r).mean()) if n_eval else None
+            for r in radii},
     }

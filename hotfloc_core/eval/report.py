@@ -186,14 +186,15 @@ def results_table(payload: dict) -> str:
     """Markdown table of every method (percentages for recalls and success rates)."""
     radii = [radius_key(r) for r in payload['protocol']['recall_radii_m']]
     head = (['method'] + [f'R@1 {r} m' for r in radii] + [f'R@5 {r} m' for r in radii]
-            + [f'selected {radii[0]} m', 'SR succ', 'SR all', 'RTE m', 'RRE deg', 'total ms',
+            + [f'selected {radii[0]} m', f'R@1 after reg {radii[0]} m', 'SR succ', 'SR all', 'RTE m', 'RRE deg', 'total ms',
                'queries'])
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for label, m in method_rows(payload):
         total = m.get('runtime_ms', {}).get('total', {}).get('mean')
         cells = ([label] + [_pct(m['recall_at_1'].get(r)) for r in radii]
                  + [_pct(m['recall_at_5'].get(r)) for r in radii]
-                 + [_pct(m.get('recall_at_1_selected', {}).get(radii[0]))]
+                 + [_pct(m.get('recall_at_1_selected', {}).get(radii[0])),
+                    _pct(m.get('recall_at_1_registered', {}).get(radii[0]))]
                  + [_pct(m['success_rate_succ']), _pct(m['success_rate_all']),
                     _num(m['rte_m']), _num(m['rre_deg']), _num(total, '.0f'),
                     str(m['num_queries'])])
