@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                 up = up_from_trunks(ground.points[q]) if needs_up else None
                 for name, rr in rerankers.items():
                     extra = {} if not getattr(rr, 'needs_polar', False) else \
-                        {'polar': PolarMaps(enc.polar_maps[0], w.tile_polar_maps[top])}
+                        {'polar': PolarMaps(enc.polar_maps[0], w.tile_polar_maps[top],
+                                            net.polar_weighted)}
                     if getattr(rr, 'needs_up', False):
                         extra['up'] = up      # as the localiser's encode gives it
                     order, _ = rr.rerank(enc.cloud(0), [w.tile_levels[c] for c in top],

@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         def polar(q, rr=rr):
             if not getattr(rr, 'needs_polar', False):
                 return {}
-            return {'polar': PolarMaps(m_q[q], torch.stack([m_db[c] for c in top[q]]))}
+            return {'polar': PolarMaps(m_q[q], torch.stack([m_db[c] for c in top[q]]),
+                                       net.polar_weighted)}
 
         t0 = time.perf_counter()
         ranked, probs = [], []

@@ -84,7 +84,8 @@ def make_lists(args) -> dict:
                 cands = [enc[int(c)][2] for c in top]
                 logit = net.msgv.logits(enc[int(q)][2], cands)
                 polar, _ = aligned_similarity(enc[int(q)][1],
-                                              torch.stack([enc[int(c)][1] for c in top]))
+                                              torch.stack([enc[int(c)][1] for c in top]),
+                                              net.polar_weighted)
                 fitness = sgv.scores(enc[int(q)][2], cands)
                 feats.append(torch.stack([logit, polar, best.values, fitness], 1).float()
                              .numpy())

@@ -100,7 +100,8 @@ def polar_extra(loc, reranker, query, indices, db) -> dict:
     from hotfloc_core.rerank.polar import PolarMaps
 
     maps = db.polar_maps(indices)
-    return {'polar': PolarMaps(query.polar_map, torch.from_numpy(maps))}
+    return {'polar': PolarMaps(query.polar_map, torch.from_numpy(maps),
+                               loc.network.polar_weighted)}
 
 
 def cpu_ms(repeats: int, fn, *args, **kwargs) -> tuple[float, object]:

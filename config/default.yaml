@@ -36,6 +36,8 @@ model:  # The whole network; ``name`` selects the shipped preset (cpu-small or p
     harmonics: 2  # range [0, 64]
     global_dim: 256  # range [16, 4096]
     align_stages: 2  # range [1, 16]
+    coverage_scale: 0.75  # range [0.01, 10.0]
+    coverage_power: 6.0  # range [0.0, 32.0]
   local_context:  # Learned yaw-invariant keypoint features that SpectralGV matches (model/local_context.py).
     enabled: true
     radius_m: 12.0  # m, range [1.0, 100.0]

@@ -96,6 +96,12 @@ class PolarConfig:
     global_dim: int = spec(256, lo=16, hi=4096)
     align_stages: int = spec(2, lo=1, hi=16, doc='CNN stages before the feature map that map '
                                                  'entries store for the polar re-ranker')
+    coverage_scale: float = spec(0.75, lo=0.01, hi=10.0,
+                                 doc='a sector column counts fully in the aligned comparison '
+                                     'from this multiple of the mean points per column')
+    coverage_power: float = spec(6.0, lo=0.0, hi=32.0,
+                                 doc='exponent of the coverage weight; 0 = every non-empty '
+                                     'column counts the same (weights files before 2026-12-25)')
 
 
 @dataclass

@@ -388,7 +388,8 @@ class Localiser:
 
             maps = db.polar_maps(indices) if hasattr(db, 'polar_maps') else None
             extra['polar'] = None if maps is None or query.polar_map is None else \
-                PolarMaps(query.polar_map, torch.from_numpy(maps))
+                PolarMaps(query.polar_map, torch.from_numpy(maps),
+                          getattr(self.network, 'polar_weighted', False))
         if getattr(reranker, 'needs_up', False):
             extra['up'] = query.up
         order, rr_scores = reranker.rerank(query.levels, cand_levels, scores, **extra)
@@ -678,7 +679,8 @@ class Localiser:
         maps = db.polar_maps(np.array([int(index)]))
         if maps is None:
             return None
-        return polar_yaw_start(query.polar_map, torch.from_numpy(np.asarray(maps))[0])
+        return polar_yaw_start(query.polar_map, torch.from_numpy(np.asarray(maps))[0],
+                               getattr(self.network, 'polar_weighted', False))
 
     def _register_pair(self, q_levels, levels, db, index: int):
         """One registration; the map entry's preparation comes from the candidate cache."""

@@ -186,8 +186,8 @@ def results_table(payload: dict) -> str:
     """Markdown table of every method (percentages for recalls and success rates)."""
     radii = [radius_key(r) for r in payload['protocol']['recall_radii_m']]
     head = (['method'] + [f'R@1 {r} m' for r in radii] + [f'R@5 {r} m' for r in radii]
-            + [f'selected {radii[0]} m', f'R@1 after reg {radii[0]} m', 'SR succ', 'SR all', 'RTE m', 'RRE deg', 'total ms',
-               'queries'])
+            + [f'selected {radii[0]} m', f'R@1 after reg {radii[0]} m', 'SR succ', 'SR all',
+               'RTE m', 'RRE deg', 'total ms', 'queries'])
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for label, m in method_rows(payload):
         total = m.get('runtime_ms', {}).get('total', {}).get('mean')

@@ -83,6 +83,12 @@ class HOTFLoc(nn.Module):
         return cls(backbone, pooling, msgv, registration, model_cfg, polar, local_context)
 
     @property
+    def polar_weighted(self) -> bool:
+        """Whether the polar alignment maps carry coverage weights (compare them with
+        ``aligned_similarity(..., weighted=True)``, ``PolarMaps.weighted``)."""
+        return self.polar is not None and self.polar.coverage_weighted
+
+    @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
@@ -135,6 +141,9 @@ class HOTFLoc(nn.Module):
         if not cfg['polar']['enabled']:     # no tensor depends on them: pooling models keep
             cfg.pop('polar')                # the fingerprint they had before the branch
             cfg['msgv'].pop('polar_fusion', None)
+        elif not cfg['polar'].get('coverage_power'):    # files from before the coverage weights
+            cfg['polar'].pop('coverage_power', None)    # keep their fingerprints
+            cfg['polar'].pop('coverage_scale', None)
         cfg.pop('local_context')
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for name, t in sorted(self.state_dict().items()):
@@ -205,6 +214,7 @@ def load_network(path: str | Path | None = None, device: str | torch.device = 'c
         stored = json.loads(meta['model_config'])
         # Weights saved before the polar branch existed make their descriptor by pooling.
         stored.setdefault('polar', {'enabled': False})
+        stored['polar'].setdefault('coverage_power', 0.0)        # saved before coverage weights
         stored.setdefault('local_context', {'enabled': False})     # saved before the head
         cfg = model_config_from_dict(stored)
     except (json.JSONDecodeError, ConfigError) as exc:

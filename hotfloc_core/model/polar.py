@@ -13,7 +13,12 @@ invariant to yaw by construction rather than by augmentation.
 ``forward_bev(bev)`` split the fixed binning from the learned part (training caches the
 binning). ``maps_and_descriptors(bev)`` also returns the CNN's feature map after
 ``align_stages`` stages, (B, C_a, R_a, S_a): map databases store it per entry, and the ``polar``
-re-ranker compares it yaw-aligned (``aligned_similarity``).
+re-ranker compares it yaw-aligned (``aligned_similarity``). With ``coverage_power`` > 0 each
+sector column of that map is stored as a unit vector times how well the sensor observed it
+(``sector_weights``), and the comparison weights every aligned column pair by the product of
+their coverages: a tilted or occluded sensor leaves sectors nearly empty, and a pass in the
+opposite direction sees the other half of the world, so only columns both clouds observed
+should decide the similarity (Scan Context skips empty columns for the same reason).
 """
 
 from __future__ import annotations
@@ -97,8 +102,10 @@ class PolarDescriptor(nn.Module):
 
     def __init__(self, rings: int = 32, sectors: int = 64, max_radius_m: float = 30.0,
                  channels: tuple[int, ...] = (16, 32, 64, 128), harmonics: int = 2,
-                 global_dim: int = 256, align_stages: int = 2) -> None:
+                 global_dim: int = 256, align_stages: int = 2, coverage_scale: float = 0.75,
+                 coverage_power: float = 0.0) -> None:
         super().__init__()
+        self.coverage_scale, self.coverage_power = float(coverage_scale), float(coverage_power)
         down = 2 ** (len(channels) - 1)
         if rings % down or sectors % down:
             raise ConfigError(f'model.polar: rings ({rings}) and sectors ({sectors}) must be '
@@ -129,7 +136,14 @@ class PolarDescriptor(nn.Module):
     @classmethod
     def from_config(cls, cfg) -> PolarDescriptor:
         return cls(cfg.rings, cfg.sectors, cfg.max_radius_m, tuple(cfg.channels),
-                   cfg.harmonics, cfg.global_dim, cfg.align_stages)
+                   cfg.harmonics, cfg.global_dim, cfg.align_stages, cfg.coverage_scale,
+                   cfg.coverage_power)
+
+    @property
+    def coverage_weighted(self) -> bool:
+        """Whether the alignment maps carry coverage weights (``aligned_similarity(...,
+        weighted=True)`` compares them)."""
+        return self.coverage_power > 0
 
     def bev(self, clouds: list[Tensor]) -> Tensor:
         """Clouds ((N_i, 3) float32 metres, body frame) -> (B, BEV_CHANNELS, rings, sectors)."""
@@ -154,43 +168,65 @@ class PolarDescriptor(nn.Module):
         cut = 3 * self.align_stages - 1     # stage s = [pool] + 2 convs; no pool before stage 1
         maps = self.cnn[:cut](bev)
         desc = F.normalize(self.head(self.pooled(self.cnn[cut:](maps))), dim=1)
+        if self.coverage_weighted:
+            w = sector_weights(bev, maps.shape[-1], self.coverage_scale, self.coverage_power)
+            maps = F.normalize(maps.float(), dim=(1, 2)).to(maps.dtype) * w[:, None, None]
         return maps, desc
 
     def forward(self, clouds: list[Tensor]) -> Tensor:
         return self.forward_bev(self.bev(clouds))
 
 
-def aligned_similarity(query: Tensor, cands: Tensor) -> tuple[Tensor, Tensor]:
+def sector_weights(bev: Tensor, sectors: int, scale: float, power: float) -> Tensor:
+    """(B, C, R, S_bev) BEV -> (B, sectors) float32 in [0, 1]: how well the sensor observed
+    each alignment-map sector column, min(1, n / (scale * mean n)) ** power, where n = the
+    cloud's points in the column's BEV sectors (all rings, from the log-count channel) and
+    mean n = their mean over the columns; relative to the cloud's own density, so a sparse
+    sensor's well-seen sectors count fully too."""
+    counts = torch.expm1(bev[:, 0].float()).sum(1)                 # (B, S_bev)
+    counts = counts.view(counts.shape[0], sectors, -1).sum(-1)     # (B, sectors)
+    rel = counts / (scale * counts.mean(1, keepdim=True)).clamp_min(1e-9)
+    return rel.clamp(max=1.0) ** power
+
+
+def aligned_similarity(query: Tensor, cands: Tensor,
+                       weighted: bool = False) -> tuple[Tensor, Tensor]:
     """Yaw-aligned comparison of polar maps (Scan Context's column-shift distance, any channels).
 
     query (C, R, S), cands (K, C, R, S) float32. Every sector column (C x R values) is
     L2-normalised; the similarity at shift t is the mean over the query's and candidate's
     non-empty columns of the cosine between candidate column j and query column (j + t) mod S.
-    Returns (similarity (K,) in [-1, 1] at the best shift, best shift (K,) int64 in sectors: a
-    query yaw of about -shift * 2 pi / S aligns it to the candidate). FFT over sectors.
+    ``weighted`` (maps of a branch with ``coverage_power`` > 0, columns = unit vector x
+    coverage): the mean is weighted by the product of the two columns' norms (coverages)
+    instead. Returns (similarity (K,) in [-1, 1] at the best shift, best shift (K,) int64 in
+    sectors: a query yaw of about -shift * 2 pi / S aligns it to the candidate). FFT over
+    sectors.
     """
     S = query.shape[-1]
     q = query.flatten(0, 1)                                        # (CR, S)
     c = cands.flatten(1, 2)                                        # (K, CR, S)
     qn, cn = q.norm(dim=0), c.norm(dim=1)                          # (S,), (K, S)
-    q = q / qn.clamp_min(1e-9)
-    c = c / cn[:, None].clamp_min(1e-9)
+    if weighted:
+        qv, cv = qn, cn                       # sum_j q[j+t].c[j] is already coverage-weighted
+    else:
+        q = q / qn.clamp_min(1e-9)
+        c = c / cn[:, None].clamp_min(1e-9)
+        qv, cv = (qn > 0).float(), (cn > 0).float()
     spec = torch.fft.rfft(q, dim=-1)[None] * torch.fft.rfft(c, dim=-1).conj()
     corr = torch.fft.irfft(spec.sum(1), n=S, dim=-1)               # (K, S): sum_j q[j+t].c[j]
-    qv, cv = (qn > 0).float(), (cn > 0).float()
     both = torch.fft.irfft(torch.fft.rfft(qv)[None] * torch.fft.rfft(cv, dim=-1).conj(), n=S,
-                           dim=-1).round()                          # (K, S) columns both valid
-    sim = corr / both.clamp_min(1.0)
+                           dim=-1)                                  # (K, S) weight of shift t
+    sim = corr / (both.clamp_min(1e-6) if weighted else both.round().clamp_min(1.0))
     best = sim.max(dim=1)
     return best.values, best.indices
 
 
-def polar_yaw_start(query: Tensor, cand: Tensor) -> np.ndarray:
+def polar_yaw_start(query: Tensor, cand: Tensor, weighted: bool = False) -> np.ndarray:
     """T_cand_query (4, 4) float64: the rotation about z by the yaw that aligns the query's
     polar map (C, R, S) to the candidate's (``aligned_similarity``'s best shift, -shift * 2 pi
     / S rad, so one sector of resolution), no translation. A start for ICP where the two clouds
     were taken within a few metres of each other."""
-    _, shift = aligned_similarity(query.float(), cand.float()[None])
+    _, shift = aligned_similarity(query.float(), cand.float()[None], weighted)
     yaw = -2.0 * math.pi * float(shift[0]) / int(query.shape[-1])
     T = np.eye(4)
     T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]

@@ -23,10 +23,12 @@ from hotfloc_core.types import LevelFeatures
 
 @dataclass
 class PolarMaps:
-    """query (C, R, S) and candidates (k, C, R, S) float32 polar feature maps."""
+    """query (C, R, S) and candidates (k, C, R, S) float32 polar feature maps; ``weighted``:
+    their columns carry coverage weights (``HOTFLoc.polar_weighted``)."""
 
     query: torch.Tensor
     candidates: torch.Tensor
+    weighted: bool = False
 
 
 def polar_scores(polar: PolarMaps | None, name: str) -> np.ndarray:
@@ -37,7 +39,8 @@ def polar_scores(polar: PolarMaps | None, name: str) -> np.ndarray:
     if len(polar.candidates) == 0:
         return np.zeros(0)
     with torch.no_grad():
-        sim, _ = aligned_similarity(polar.query.float(), polar.candidates.float())
+        sim, _ = aligned_similarity(polar.query.float(), polar.candidates.float(),
+                                    polar.weighted)
     return finite_scores(sim.double().cpu().numpy(), name)
 
 

@@ -51,7 +51,7 @@ def fusion_lists(net, data: SubmapSet, top_k: int = 20, radius_m: float = 3.0,
             best = (desc[db] @ desc[q]).topk(min(top_k, len(db)))
             top = db[best.indices.numpy()]
             logit = net.msgv.logits(levels[q], [levels[c] for c in top])
-            polar, _ = aligned_similarity(maps[q], maps[top])
+            polar, _ = aligned_similarity(maps[q], maps[top], net.polar_weighted)
             feats.append(torch.stack([logit, polar, best.values], 1).float().cpu())
             labels.append(torch.from_numpy(data.distance(np.full(len(top), q), top) <= radius_m))
     if not feats:
