@@ -60,6 +60,29 @@ def summary_rows(payload: dict, radius: str) -> list[tuple[str, dict]]:
     return rows
 
 
+def per_world(payload: dict, out: Path, shift_m: float, radius: float) -> dict[str, list]:
+    """{re-ranker: [(world, queries, top-1 hits, localised)]} of the evaluated queries (a map
+    entry within ``radius``), the world told by the shifted x of the ground truth."""
+    import numpy as np
+
+    db_xy = np.load(out / 'map' / 'poses.npy')[:, :2, 3]
+    with open(out / 'query_session' / 'poses.csv', newline='') as f:
+        gt = {int(r['stamp_ns']): (float(r['x']), float(r['y'])) for r in csv.DictReader(f)}
+    table = {}
+    for name, queries in payload.get('per_query', {}).items():
+        counts: dict[int, list[int]] = {}
+        for q in queries:
+            d = np.linalg.norm(db_xy - np.array(gt[int(q['stamp_ns'])]), axis=1)
+            if d.min() > radius:
+                continue
+            c = counts.setdefault(int(round(gt[int(q['stamp_ns'])][0] / shift_m)), [0, 0, 0])
+            c[0] += 1
+            c[1] += bool(q['top5']) and bool(d[q['top5'][0]] <= radius)
+            c[2] += bool(q['accepted'] and q['success'])
+        table[name] = [(w, *c) for w, c in sorted(counts.items())]
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('worlds', nargs='+', type=Path, help='validation worlds (simulator runs)')
@@ -98,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:<10} {m['recall_at_1'][radius]:6.3f} {m['recall_at_5'][radius]:6.3f} "
               f"{m['recall_at_1_registered'][radius]:14.3f} {m['success_rate_all']:7.3f} "
               f"{pub.get('localised', 0):10.3f} {pub.get('wrong', 0):6.3f}")
+    print('\nper world (queries / top-1 within the radius / localised):')
+    for name, rows_ in per_world(payload, out, args.shift_m, args.radius).items():
+        cells = '  '.join(f'{args.worlds[w].name} {n} / {hit} / {loc}' for w, n, hit, loc in rows_)
+        print(f'{name:<10} {cells}')
     return 0
 
 
