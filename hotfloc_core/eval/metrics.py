@@ -94,8 +94,8 @@ def registered_place(rec: QueryRecord, db_xy: np.ndarray) -> int | None:
     """The map entry a query's published pose puts it at: of the ranked candidates, the one
     nearest (2-D) to the accepted estimate; the ranked top-1 when no pose was accepted; None
     for an empty list. Registration is a metric position estimate, so it tells apart
-    neighbouring entries (~3 m apart along a path) that no descriptor or re-ranking score
-    separates (docs/training.md)."""
+    neighbouring entries (~3 m apart along a path) that look alike to every re-ranking
+    score."""
     idx = np.asarray(rec.ranked_indices, dtype=np.int64)
     if len(idx) == 0:
         return None
