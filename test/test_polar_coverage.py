@@ -76,9 +76,9 @@ def test_a_partly_seen_place_matches_itself_only_when_unseen_columns_do_not_coun
 
 def test_branch_stores_unit_columns_times_coverage_and_keeps_its_descriptor():
     torch.manual_seed(0)
-    plain = PolarDescriptor(32, 64, 30.0, (8, 16, 32), 1, 32, align_stages=2).eval()
-    cov = PolarDescriptor(32, 64, 30.0, (8, 16, 32), 1, 32, align_stages=2,
-                          coverage_power=6.0).eval()
+    plain = PolarDescriptor(32, 64, 30.0, (8, 16, 32), 1, 32, align_stages=2,
+                            coverage_power=0.0).eval()
+    cov = PolarDescriptor(32, 64, 30.0, (8, 16, 32), 1, 32, align_stages=2).eval()
     cov.load_state_dict(plain.state_dict())
     bev = polar_bev(torch.from_numpy(_half_disc(1)), 32, 64, 30.0)[None]
     with torch.no_grad():

@@ -103,7 +103,7 @@ class PolarDescriptor(nn.Module):
     def __init__(self, rings: int = 32, sectors: int = 64, max_radius_m: float = 30.0,
                  channels: tuple[int, ...] = (16, 32, 64, 128), harmonics: int = 2,
                  global_dim: int = 256, align_stages: int = 2, coverage_scale: float = 0.75,
-                 coverage_power: float = 0.0) -> None:
+                 coverage_power: float = 6.0) -> None:
         super().__init__()
         self.coverage_scale, self.coverage_power = float(coverage_scale), float(coverage_power)
         down = 2 ** (len(channels) - 1)
