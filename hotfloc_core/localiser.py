@@ -164,6 +164,7 @@ class Localiser:
                  agree_inliers: int = _DEFAULTS.accept.agree_inliers,
                  agree_m: float = _DEFAULTS.accept.agree_m,
                  agree_deg: float = _DEFAULTS.accept.agree_deg,
+                 confirm_neighbour: bool = _DEFAULTS.accept.confirm_neighbour,
                  max_yaw_flatness: float = _DEFAULTS.accept.max_yaw_flatness,
                  flatness_yaw_deg: float = _DEFAULTS.accept.flatness_yaw_deg,
                  flatness_radius_m: float = _DEFAULTS.accept.flatness_radius_m,
@@ -182,6 +183,7 @@ class Localiser:
         self.continue_inliers = int(continue_inliers)
         self.agree_inliers = int(agree_inliers)
         self.agree_m, self.agree_deg = float(agree_m), float(agree_deg)
+        self.confirm_neighbour = bool(confirm_neighbour)
         self.max_yaw_flatness = float(max_yaw_flatness)
         self.flatness_yaw_deg = float(flatness_yaw_deg)
         self.flatness_radius_m = float(flatness_radius_m)
@@ -256,6 +258,7 @@ class Localiser:
                    continue_inliers=a.continue_inliers, agree_inliers=a.agree_inliers,
                    aerial_reranker=swap,
                    agree_m=a.agree_m, agree_deg=a.agree_deg,
+                   confirm_neighbour=a.confirm_neighbour,
                    max_yaw_flatness=a.max_yaw_flatness, flatness_yaw_deg=a.flatness_yaw_deg,
                    flatness_radius_m=a.flatness_radius_m,
                    refine=RefineSettings.from_config(cfg.refine), device=dev,
@@ -482,14 +485,18 @@ class Localiser:
         be next, a query whose first attempts found little is given up. Two attempts against
         different map entries that each have ``agree_inliers`` (and pass the other gates) and
         put the query at the same map pose (within ``agree_m`` / ``agree_deg``) confirm each
-        other: the one with more inliers is accepted. Not accepted: the result carries the
-        attempt with most inliers (refined ones counted after refinement).
+        other: the one with more inliers is accepted. With ``confirm_neighbour`` the map entry
+        nearest a near miss's pose is registered next (``_neighbour_first``). Not accepted: the
+        result carries the attempt with most inliers (refined ones counted after refinement).
         """
         attempts, reasons = [], []          # attempts: (rank, candidate, registration)
         near = []                           # (candidate, registration, T_map_query) for agreement
         best = 0                            # most inliers of an attempt so far (head or refined)
-        for rank, (cand, levels) in enumerate(zip(candidates[:self.max_registrations],
-                                                  cand_levels)):
+        queue = list(zip(candidates, cand_levels))
+        rank = -1
+        while queue and rank + 1 < self.max_registrations:
+            rank += 1
+            cand, levels = queue.pop(0)
             if rank >= self.free_registrations and best < self.continue_inliers:
                 reasons.append(f'stopped after {rank} attempts: none had '
                                f'{self.continue_inliers} inliers')
@@ -508,11 +515,14 @@ class Localiser:
             if not why:
                 return self._accepted(query, candidates, cand, reg)
             reasons.append(f'#{rank} (map {cand.index}): {why}')
+            n_near = len(near)
             pair = self._agreeing(near, cand, reg)
             if pair is not None:
                 log.debug('map entries %d and %d agree on the pose', *(c.index for c, _ in pair))
                 best = max(pair, key=lambda a: int(a[1].inlier_count))
                 return self._accepted(query, candidates, *best)
+            if self.confirm_neighbour and len(near) > n_near:
+                queue = self._neighbour_first(queue, near[-1][2], attempts, db)
         if not candidates:
             reasons.append('map returned no candidates')
         settled = max(attempts, key=lambda a: (int(a[2].inlier_count), -a[0]), default=None)
@@ -527,6 +537,27 @@ class Localiser:
             query.stamp_ns, False, None, None, candidates,
             settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted', near_miss=near_miss)
+
+    def _neighbour_first(self, queue: list, T_map_query: np.ndarray, attempts: list,
+                         db) -> list:
+        """``queue`` ((candidate, levels) still to register) with the map entry nearest (2-D)
+        ``T_map_query`` that no attempt has tried moved (or added) to its front."""
+        tried = {a[1].index for a in attempts}
+        poses = getattr(db, 'poses', None)
+        if poses is None:
+            poses = np.stack([np.asarray(db.pose(i)) for i in range(len(db))])
+        xy = np.asarray(poses, dtype=np.float64)[:, :2, 3]
+        order = np.argsort(np.linalg.norm(xy - T_map_query[:2, 3], axis=1), kind='stable')
+        j = next((int(i) for i in order[:len(tried) + 1] if int(i) not in tried), None)
+        if j is None:
+            return queue
+        rest = [qc for qc in queue if qc[0].index != j]
+        found = [qc for qc in queue if qc[0].index == j]
+        if not found:
+            found = [(Candidate(index=j, T_map_cand=np.asarray(db.pose(j), dtype=np.float64),
+                                retrieval_score=float('nan'), stamp_ns=int(db.stamp(j))),
+                      self.candidate_cache.levels(db, j, self.device))]
+        return found + rest
 
     def _agreeing(self, near: list, cand: Candidate, reg) -> tuple | None:
         """((cand, reg), (cand, reg)) when ``reg`` agrees with an earlier near miss in

@@ -137,11 +137,12 @@ def test_constructor_defaults_are_the_config_defaults():
     assert (loc.max_registrations, loc.selection, loc.min_inliers, loc.min_inlier_ratio,
             loc.min_rerank_score, loc.confident_inliers, loc.free_registrations,
             loc.promising_inliers, loc.continue_inliers, loc.agree_inliers, loc.agree_m,
-            loc.agree_deg, loc.max_yaw_flatness, loc.flatness_yaw_deg, loc.flatness_radius_m) == (
+            loc.agree_deg, loc.max_yaw_flatness, loc.flatness_yaw_deg, loc.flatness_radius_m,
+            loc.confirm_neighbour) == (
         a.max_registrations, a.selection, a.min_inliers, a.min_inlier_ratio,
         a.min_rerank_score, a.confident_inliers, a.free_registrations, a.promising_inliers,
         a.continue_inliers, a.agree_inliers, a.agree_m, a.agree_deg, a.max_yaw_flatness,
-        a.flatness_yaw_deg, a.flatness_radius_m)
+        a.flatness_yaw_deg, a.flatness_radius_m, a.confirm_neighbour)
     assert loc.refine == RefineSettings.from_config(cfg.refine)
     assert loc.candidate_cache.size == cfg.runtime.candidate_cache
 
@@ -628,3 +629,24 @@ def test_evaluation_localises_with_the_default_reranker_first():
     run = run_evaluation(loc, queries, ['none', 'rev'], progress=False)
     assert order == ['rev', 'none', 'rev', 'none']
     assert list(run.records) == ['none', 'rev'] and len(run.records['none']) == 2
+
+
+def test_adaptive_registers_the_neighbour_of_a_near_miss_next_when_asked():
+    """confirm_neighbour: a near miss puts the query at x = 41; the map entry nearest that
+    (entry 4, x = 40, not among the 4 retrieved) is registered next and confirms it."""
+    loc, net = make(max_registrations=4, selection='adaptive', free_registrations=2,
+                    promising_inliers=40, agree_inliers=40, agree_m=1.0, agree_deg=2.0,
+                    confirm_neighbour=True)
+    loc.min_inliers = 70
+    at = {i: make_transform(np.eye(3), [41.0 - 10.0 * i, 0.0, 0.0]) for i in range(6)}
+    far = make_transform(np.eye(3), [100.0, 0.0, 0.0])
+    net.registration.table = {2: (at[2], 50, 0.5), 4: (at[4], 45, 0.5), 0: (far, 42, 0.5),
+                              1: (far, 41, 0.5), 3: (far, 43, 0.5)}
+    res = loc.localise(submap(2.0))                  # re-ranked order 2, 0, 1, 3
+    assert net.registration.calls == [2, 4]
+    assert res.accepted and res.matched_index == 2
+    np.testing.assert_allclose(res.T_map_query[:3, 3], [41.0, 0.0, 0.0])
+    net.registration.calls.clear()
+    loc.confirm_neighbour = False                    # off: the retrieved order only
+    res = loc.localise(submap(2.0))
+    assert net.registration.calls == [2, 0, 1, 3] and not res.accepted
