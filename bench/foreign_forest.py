@@ -456,6 +456,7 @@ def main() -> None:
                          '(use another --out)')
     ap.add_argument('--margin', type=float, default=45.0, help='m of forest beside the path')
     ap.add_argument('--weights', default=None)
+    ap.add_argument('--config', default=None, help='YAML config for build-map and evaluate')
     ap.add_argument('--every', type=int, default=1, help='evaluate every N-th query')
     args = ap.parse_args()
     rows = []
@@ -485,7 +486,8 @@ def main() -> None:
                 print(f'{sc.name} session {s}: {len(clouds)} submaps, '
                       f'{np.mean([len(c[0]) for c in clouds]):.0f} points each', flush=True)
         t_sim = time.perf_counter() - t0
-        weights = ['--weights', args.weights] if args.weights else []
+        weights = (['--weights', args.weights] if args.weights else []) + \
+            (['--config', args.config] if args.config else [])
         mp, js = d / 'map', d / 'result.json'
         run([*HOTFLOC, 'build-map', str(bags[0]), '-o', str(mp), '--overwrite', '--no-progress',
              *weights], log)

@@ -344,10 +344,10 @@ class AcceptConfig:
                                   '(bench/policy.py)')
     agree_m: float = spec(1.0, lo=0.0, hi=100.0, unit='m')
     agree_deg: float = spec(2.0, lo=0.0, hi=180.0, unit='deg')
-    confirm_neighbour: bool = spec(False, doc='adaptive: after a near miss (agree_inliers, the '
-                                              'other gates passed) register next the map entry '
-                                              'nearest its pose, not yet tried, so that a '
-                                              'neighbour of the place can confirm it')
+    confirm_neighbour: bool = spec(False, doc='adaptive: after the free_registrations, register '
+                                              'next the untried map entry nearest the strongest '
+                                              'near miss (agree_inliers, other gates passed), '
+                                              'once, so that a neighbour can confirm it')
     confident_inliers: int = spec(0, lo=0, hi=100_000, unit='correspondences',
                                   doc='most_inliers: stop registering at a passing candidate '
                                       'with at least this many inliers; 0 = register all')

@@ -485,9 +485,10 @@ class Localiser:
         be next, a query whose first attempts found little is given up. Two attempts against
         different map entries that each have ``agree_inliers`` (and pass the other gates) and
         put the query at the same map pose (within ``agree_m`` / ``agree_deg``) confirm each
-        other: the one with more inliers is accepted. With ``confirm_neighbour`` the map entry
-        nearest a near miss's pose is registered next (``_neighbour_first``). Not accepted: the
-        result carries the attempt with most inliers (refined ones counted after refinement).
+        other: the one with more inliers is accepted. With ``confirm_neighbour``, after the
+        ``free_registrations`` attempts, the map entry nearest the strongest near miss's pose is
+        registered next, once (``_neighbour_first``). Not accepted: the result carries the
+        attempt with most inliers (refined ones counted after refinement).
         """
         attempts, reasons = [], []          # attempts: (rank, candidate, registration)
         near = []                           # (candidate, registration, T_map_query) for agreement
@@ -515,14 +516,14 @@ class Localiser:
             if not why:
                 return self._accepted(query, candidates, cand, reg)
             reasons.append(f'#{rank} (map {cand.index}): {why}')
-            n_near = len(near)
             pair = self._agreeing(near, cand, reg)
             if pair is not None:
                 log.debug('map entries %d and %d agree on the pose', *(c.index for c, _ in pair))
                 best = max(pair, key=lambda a: int(a[1].inlier_count))
                 return self._accepted(query, candidates, *best)
-            if self.confirm_neighbour and len(near) > n_near:
-                queue = self._neighbour_first(queue, near[-1][2], attempts, db)
+            if self.confirm_neighbour and rank + 1 == self.free_registrations and near:
+                strongest = max(near, key=lambda n: int(n[1].inlier_count))
+                queue = self._neighbour_first(queue, strongest[2], attempts, db)
         if not candidates:
             reasons.append('map returned no candidates')
         settled = max(attempts, key=lambda a: (int(a[2].inlier_count), -a[0]), default=None)

@@ -632,8 +632,9 @@ def test_evaluation_localises_with_the_default_reranker_first():
 
 
 def test_adaptive_registers_the_neighbour_of_a_near_miss_next_when_asked():
-    """confirm_neighbour: a near miss puts the query at x = 41; the map entry nearest that
-    (entry 4, x = 40, not among the 4 retrieved) is registered next and confirms it."""
+    """confirm_neighbour: the strongest near miss of the first two attempts puts the query at
+    x = 41; the map entry nearest that (entry 4, x = 40, not among the 4 retrieved) is
+    registered next and confirms it."""
     loc, net = make(max_registrations=4, selection='adaptive', free_registrations=2,
                     promising_inliers=40, agree_inliers=40, agree_m=1.0, agree_deg=2.0,
                     confirm_neighbour=True)
@@ -643,7 +644,7 @@ def test_adaptive_registers_the_neighbour_of_a_near_miss_next_when_asked():
     net.registration.table = {2: (at[2], 50, 0.5), 4: (at[4], 45, 0.5), 0: (far, 42, 0.5),
                               1: (far, 41, 0.5), 3: (far, 43, 0.5)}
     res = loc.localise(submap(2.0))                  # re-ranked order 2, 0, 1, 3
-    assert net.registration.calls == [2, 4]
+    assert net.registration.calls == [2, 0, 4]       # 0: a weaker near miss elsewhere
     assert res.accepted and res.matched_index == 2
     np.testing.assert_allclose(res.T_map_query[:3, 3], [41.0, 0.0, 0.0])
     net.registration.calls.clear()
