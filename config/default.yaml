@@ -109,7 +109,7 @@ accept:  # Gates a registration must pass for the pose to be published.
   agree_inliers: 40  # correspondences, range [0, 100000]
   agree_m: 1.0  # m, range [0.0, 100.0]
   agree_deg: 2.0  # deg, range [0.0, 180.0]
-  confirm_neighbour: false
+  confirm_neighbour: true
   confident_inliers: 0  # correspondences, range [0, 100000]
   min_inlier_ratio: 0.02  # range [0.0, 1.0]
   min_rerank_score: 0.0  # range [0.0, 1.0]

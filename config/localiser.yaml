@@ -26,7 +26,7 @@
     accept.agree_inliers: 40  # adaptive: two attempts against different map entries, each with at least this many inliers (and passing the other gates), whose map poses agree within agree_m / agree_deg are accepted (the one with more inliers); 0 = off (bench/policy.py); unit correspondences; range [0, 100000]
     accept.agree_m: 1.0  # accept.agree_m; unit m; range [0.0, 100.0]
     accept.agree_deg: 2.0  # accept.agree_deg; unit deg; range [0.0, 180.0]
-    accept.confirm_neighbour: false  # adaptive: after the free_registrations, register next the untried map entry nearest the strongest near miss (agree_inliers, other gates passed), once, so that a neighbour can confirm it
+    accept.confirm_neighbour: true  # adaptive: after the free_registrations, register next the untried map entry nearest the strongest near miss (agree_inliers, other gates passed), once, so that a neighbour can confirm it (docs/training.md "What we tried")
     accept.confident_inliers: 0  # most_inliers: stop registering at a passing candidate with at least this many inliers; 0 = register all; unit correspondences; range [0, 100000]
     accept.min_inlier_ratio: 0.02  # inliers / correspondences; correspondences grow with point density, so dense forests (plantations) have right poses at 0.03-0.05 (docs/evaluation.md); range [0.0, 1.0]
     accept.min_rerank_score: 0.0  # accept.min_rerank_score; range [0.0, 1.0]

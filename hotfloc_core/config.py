@@ -344,10 +344,11 @@ class AcceptConfig:
                                   '(bench/policy.py)')
     agree_m: float = spec(1.0, lo=0.0, hi=100.0, unit='m')
     agree_deg: float = spec(2.0, lo=0.0, hi=180.0, unit='deg')
-    confirm_neighbour: bool = spec(False, doc='adaptive: after the free_registrations, register '
+    confirm_neighbour: bool = spec(True, doc='adaptive: after the free_registrations, register '
                                               'next the untried map entry nearest the strongest '
                                               'near miss (agree_inliers, other gates passed), '
-                                              'once, so that a neighbour can confirm it')
+                                              'once, so that a neighbour can confirm it '
+                                              '(docs/training.md "What we tried")')
     confident_inliers: int = spec(0, lo=0, hi=100_000, unit='correspondences',
                                   doc='most_inliers: stop registering at a passing candidate '
                                       'with at least this many inliers; 0 = register all')
