@@ -486,14 +486,14 @@ def main() -> None:
                 print(f'{sc.name} session {s}: {len(clouds)} submaps, '
                       f'{np.mean([len(c[0]) for c in clouds]):.0f} points each', flush=True)
         t_sim = time.perf_counter() - t0
-        weights = (['--weights', args.weights] if args.weights else []) + \
+        common = (['--weights', args.weights] if args.weights else []) + \
             (['--config', args.config] if args.config else [])
         mp, js = d / 'map', d / 'result.json'
         run([*HOTFLOC, 'build-map', str(bags[0]), '-o', str(mp), '--overwrite', '--no-progress',
-             *weights], log)
+             *common], log)
         peers = [] if args.no_peers else ['--peers', 'scan_context']
         run([*HOTFLOC, 'evaluate', str(bags[1]), '--map', str(mp), '--reranker', 'all',
-             '--json', str(js), '--no-progress', '--every', str(args.every), *peers, *weights],
+             '--json', str(js), '--no-progress', '--every', str(args.every), *peers, *common],
             log)
         row = summarise(sc.name, sc, json.loads(js.read_text()))
         row['seconds'] = {'simulate': round(t_sim, 1), 'total': round(time.perf_counter() - t0, 1)}

@@ -51,13 +51,10 @@ def pooled_folder(worlds: list[Path], session: int, out: Path, shift_m: float) -
     return out
 
 
-def summary_rows(payload: dict, radius: str) -> list[tuple[str, dict]]:
-    rows = []
-    for name, m in payload['results'].items():
-        if name == 'peers' or 'recall_at_1' not in m:
-            continue
-        rows.append((name, m))
-    return rows
+def summary_rows(payload: dict) -> list[tuple[str, dict]]:
+    """(re-ranker, metrics) of every re-ranker in the evaluate JSON (peers left out)."""
+    return [(name, m) for name, m in payload['results'].items()
+            if name != 'peers' and 'recall_at_1' in m]
 
 
 def per_world(payload: dict, out: Path, shift_m: float, radius: float) -> dict[str, list]:
@@ -65,17 +62,21 @@ def per_world(payload: dict, out: Path, shift_m: float, radius: float) -> dict[s
     entry within ``radius``), the world told by the shifted x of the ground truth."""
     import numpy as np
 
+    from hotfloc_core.eval.metrics import planar_distances
+
     db_xy = np.load(out / 'map' / 'poses.npy')[:, :2, 3]
     with open(out / 'query_session' / 'poses.csv', newline='') as f:
-        gt = {int(r['stamp_ns']): (float(r['x']), float(r['y'])) for r in csv.DictReader(f)}
+        gt = {int(r['stamp_ns']): np.array([float(r['x']), float(r['y'])])
+              for r in csv.DictReader(f)}
     table = {}
     for name, queries in payload.get('per_query', {}).items():
         counts: dict[int, list[int]] = {}
         for q in queries:
-            d = np.linalg.norm(db_xy - np.array(gt[int(q['stamp_ns'])]), axis=1)
+            xy = gt[int(q['stamp_ns'])]
+            d = planar_distances(xy, db_xy)
             if d.min() > radius:
                 continue
-            c = counts.setdefault(int(round(gt[int(q['stamp_ns'])][0] / shift_m)), [0, 0, 0])
+            c = counts.setdefault(int(round(xy[0] / shift_m)), [0, 0, 0])
             c[0] += 1
             c[1] += bool(q['top5']) and bool(d[q['top5'][0]] <= radius)
             c[2] += bool(q['accepted'] and q['success'])
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         if rc:
             raise SystemExit(f'hotfloc {argv_[0]} failed with exit {rc}')
     payload = json.loads(result.read_text())
-    rows = summary_rows(payload, radius)
+    rows = summary_rows(payload)
     n = rows[0][1]['num_queries'] if rows else 0
     print(f'\n{n} queries, {len(args.worlds)} worlds pooled, hit = within {radius} m '
           f'(weights {payload.get("weights")})')

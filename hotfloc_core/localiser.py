@@ -494,9 +494,9 @@ class Localiser:
         near = []                           # (candidate, registration, T_map_query) for agreement
         best = 0                            # most inliers of an attempt so far (head or refined)
         queue = list(zip(candidates, cand_levels))
-        rank = -1
-        while queue and rank + 1 < self.max_registrations:
-            rank += 1
+        for rank in range(self.max_registrations):
+            if not queue:
+                break
             cand, levels = queue.pop(0)
             if rank >= self.free_registrations and best < self.continue_inliers:
                 reasons.append(f'stopped after {rank} attempts: none had '
