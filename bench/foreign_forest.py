@@ -10,7 +10,8 @@ revisits offset sideways or driven the other way, and map / query sensors that d
 runs ``hotfloc build-map`` on session 0 and ``hotfloc evaluate --json`` on session 1, exactly
 as the CLI contract says, and prints what the node would publish.
 
-    .venv/bin/python bench/foreign_forest.py [--only NAME,...] [--no-peers] [--fresh]
+    .venv/bin/python bench/foreign_forest.py [--set default|solid_state|all] [--only NAME,...]
+        [--no-peers] [--fresh]
         [--out bench_out/foreign] [--submaps 36] [--margin 45] [--seed-offset 0] [--reuse]
         [--every N] [--weights W]
 
@@ -43,8 +44,12 @@ SUBMAPS = 36
 
 @dataclass(frozen=True)
 class Sensor:
-    """A spinning LiDAR: beam elevations (deg), azimuth steps per turn, range limits (m), range
-    noise (m), dropout and the PointCloud2 layout its driver publishes."""
+    """A LiDAR: beam elevations (deg), azimuth steps per turn, range limits (m), range noise (m),
+    dropout and the PointCloud2 layout its driver publishes. ``pattern`` 'grid' = a spinning
+    multi-beam head (beams x azimuth steps); 'random' = a non-repetitive solid-state scan
+    (Livox style): ``rays`` directions per sweep drawn anew each sweep within the horizontal
+    field of view ``hfov_deg`` (centred on x forward) and the elevation span of
+    ``elevations_deg``."""
 
     name: str
     elevations_deg: tuple
@@ -52,7 +57,10 @@ class Sensor:
     max_range_m: float
     noise_m: float
     dropout: float
-    layout: str              # velodyne | ouster
+    layout: str              # velodyne | ouster | livox
+    pattern: str = 'grid'
+    hfov_deg: float = 360.0
+    rays: int = 0
 
 
 def _uniform(lo, hi, n):
@@ -68,6 +76,12 @@ SENSORS = {
     'hdl32': Sensor('hdl32', _uniform(-30.67, 10.67, 32), 2170, 100.0, 0.02, 0.05, 'velodyne'),
     'os1_64': Sensor('os1_64', _uniform(-22.5, 22.5, 64), 1024, 120.0, 0.015, 0.02, 'ouster'),
     'os0_128': Sensor('os0_128', _uniform(-45, 45, 128), 1024, 50.0, 0.02, 0.02, 'ouster'),
+    # solid-state, non-repetitive: Livox Avia (70.4 x 77.2 deg, forward) and Mid-360 (360 x
+    # -7..52 deg), ~24k / 20k points per 0.1 s sweep
+    'avia': Sensor('avia', (-38.6, 38.6), 0, 190.0, 0.02, 0.02, 'livox', 'random', 70.4,
+                   24000),
+    'mid360': Sensor('mid360', (-7.0, 52.0), 0, 70.0, 0.02, 0.02, 'livox', 'random', 360.0,
+                     20000),
 }
 
 
@@ -110,6 +124,21 @@ SCENARIOS = [
              600, 'clustered', 'os1_64', 'vlp16', 4.0, query_season='winter', reverse=True,
              lateral_m=2.0, change=0.1, extra={'submaps': 90}),
 ]
+
+# Solid-state sensors (``--set solid_state``; not in the default six, whose table the docs
+# quote): a forward-looking 70 deg field of view and a 360 deg head that looks mostly up.
+SOLID_STATE = [
+    Scenario('conifer_avia', 107, {'spruce': 0.7, 'birch': 0.3}, 650, 'poisson', 'avia',
+             'avia', 8.0),
+    Scenario('mixed_mid360', 108, {'oak': 0.4, 'birch': 0.3, 'spruce': 0.3}, 450, 'clustered',
+             'mid360', 'mid360', 4.0, lateral_m=2.0),
+    Scenario('mid360_map_avia_query', 109, {'spruce': 0.5, 'oak': 0.3, 'snag': 0.2}, 550,
+             'poisson', 'mid360', 'avia', 8.0),
+    Scenario('os64_map_avia_query', 110, {'spruce': 0.4, 'birch': 0.4, 'snag': 0.2}, 600,
+             'clustered', 'os1_64', 'avia', 8.0),
+]
+SCENARIO_SETS = {'default': SCENARIOS, 'solid_state': SOLID_STATE,
+                 'all': SCENARIOS + SOLID_STATE}
 
 
 # ---------------------------------------------------------------- world and sessions
@@ -242,9 +271,17 @@ def scan(scene, sensor: Sensor, T_map_sensor: np.ndarray, rng) -> tuple[np.ndarr
     import open3d as o3d
 
     el = np.radians(np.asarray(sensor.elevations_deg))
-    az = np.arange(sensor.azimuth_steps) * 2 * np.pi / sensor.azimuth_steps + rng.uniform(0, 0.01)
-    e, a = np.meshgrid(el, az, indexing='ij')
-    ring = np.broadcast_to(np.arange(len(el))[:, None], e.shape).ravel()
+    if sensor.pattern == 'random':
+        half = np.radians(sensor.hfov_deg) / 2
+        a = rng.uniform(-half, half, sensor.rays)
+        # uniform over the sphere's band between the elevation limits
+        e = np.arcsin(rng.uniform(np.sin(el.min()), np.sin(el.max()), sensor.rays))
+        ring = rng.integers(0, 6, sensor.rays)           # Livox: 6 emitter lines
+    else:
+        az = np.arange(sensor.azimuth_steps) * 2 * np.pi / sensor.azimuth_steps + \
+            rng.uniform(0, 0.01)
+        e, a = np.meshgrid(el, az, indexing='ij')
+        ring = np.broadcast_to(np.arange(len(el))[:, None], e.shape).ravel()
     d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
     keep = rng.uniform(size=len(d)) >= sensor.dropout
     d, ring = d[keep], ring[keep]
@@ -326,7 +363,7 @@ def drift(T: np.ndarray, rng) -> np.ndarray:
 
 # ---------------------------------------------------------------- bags
 # PointField datatype of each numpy field format the layouts use
-POINTFIELD_TYPES = {'<u2': 4, '<u4': 6, '<f4': 7}
+POINTFIELD_TYPES = {'|u1': 2, '<u2': 4, '<u4': 6, '<f4': 7, '<f8': 8}
 # driver layouts: (numpy dtype of one point, frame_id)
 LAYOUTS = {
     # Velodyne: x y z intensity (float32), ring (uint16), time (float32), 22-byte points
@@ -340,6 +377,11 @@ LAYOUTS = {
                                      '<u4'],
                          'offsets': [0, 4, 8, 16, 20, 24, 26, 28, 32], 'itemsize': 48}),
                'os_sensor'),
+    # livox_ros_driver2 PointXYZRTLT: x y z reflectivity (float32), tag, line (uint8),
+    # timestamp (float64), 26-byte points
+    'livox': (np.dtype({'names': ['x', 'y', 'z', 'intensity', 'tag', 'line', 'timestamp'],
+                        'formats': ['<f4', '<f4', '<f4', '<f4', 'u1', 'u1', '<f8'],
+                        'offsets': [0, 4, 8, 12, 16, 17, 18], 'itemsize': 26}), 'livox_frame'),
 }
 
 
@@ -354,7 +396,8 @@ def _cloud_msg(ts, pts: np.ndarray, ring: np.ndarray, stamp: int, layout: str):
               for name in dt.names]
     rec = np.zeros(n, dt)
     rec['x'], rec['y'], rec['z'] = pts[:, 0], pts[:, 1], pts[:, 2]
-    rec['intensity'], rec['ring'] = intensity, ring
+    rec['intensity'] = intensity
+    rec['ring' if 'ring' in dt.names else 'line'] = ring
     header = t['std_msgs/msg/Header'](
         stamp=t['builtin_interfaces/msg/Time'](sec=stamp // 10 ** 9, nanosec=stamp % 10 ** 9),
         frame_id=frame)
@@ -444,6 +487,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--out', type=Path, default=REPO / 'bench_out' / 'foreign')
     ap.add_argument('--only', default='')
+    ap.add_argument('--set', default='default', choices=sorted(SCENARIO_SETS),
+                    help='scenario set: the default six, solid_state (Livox-style sensors) '
+                         'or all')
     ap.add_argument('--submaps', type=int, default=SUBMAPS,
                     help="per session (default: 36, or the scenario's own)")
     ap.add_argument('--spacing', type=float, default=4.0, help='m between submaps')
@@ -460,7 +506,7 @@ def main() -> None:
     ap.add_argument('--every', type=int, default=1, help='evaluate every N-th query')
     args = ap.parse_args()
     rows = []
-    for sc in SCENARIOS:
+    for sc in SCENARIO_SETS[args.set]:
         if args.only and not any(s in sc.name for s in args.only.split(',')):
             continue
         sc = replace(sc, seed=sc.seed + args.seed_offset)     # other worlds, same recipes

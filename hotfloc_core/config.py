@@ -413,6 +413,21 @@ class RefineConfig:
                                      "head's pose is off (sparse sensors), the polar yaw + ICP "
                                      'is often right (networks with the polar branch, ground '
                                      'maps)')
+    guided_coverage: float = spec(0.5, lo=0.0, hi=1.0,
+                                  doc="partial views: where the query's polar coverage (mean "
+                                      'over its sector columns, 1 = every azimuth well seen) is '
+                                      'below this (a limited field of view, e.g. a forward-'
+                                      'looking solid-state LiDAR against a map of spinning '
+                                      'scans), an attempt that fails its gates is registered '
+                                      'again with coarse matches restricted to node pairs '
+                                      'within guided_radius_m of each other under the polar yaw '
+                                      '+ ICP pose; such a pose-guided result only counts '
+                                      'towards the agreement of two map entries '
+                                      '(accept.agree_*) or an odometry-confirmed near miss, '
+                                      'never alone; 0 = off (networks with the polar branch)')
+    guided_radius_m: float = spec(6.0, lo=0.5, hi=50.0, unit='m',
+                                  doc='pose-guided matching: coarse node pairs at most this far '
+                                      'apart under the guiding pose')
 
     def validate(self, path: str) -> None:
         if not self.radii_m:

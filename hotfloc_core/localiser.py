@@ -108,6 +108,8 @@ class RefineSettings:
     search_xy_m: float = _REFINE_DEFAULTS.search_xy_m
     search_xy_step_m: float = _REFINE_DEFAULTS.search_xy_step_m
     polar_yaw: bool = _REFINE_DEFAULTS.polar_yaw
+    guided_coverage: float = _REFINE_DEFAULTS.guided_coverage
+    guided_radius_m: float = _REFINE_DEFAULTS.guided_radius_m
 
     @classmethod
     def from_config(cls, cfg) -> RefineSettings:
@@ -115,7 +117,8 @@ class RefineSettings:
                    int(cfg.iterations), float(cfg.tolerance_m), int(cfg.hypotheses),
                    int(cfg.screen_points), int(cfg.fine_points), float(cfg.search_yaw_deg),
                    float(cfg.search_yaw_step_deg), float(cfg.search_xy_m),
-                   float(cfg.search_xy_step_m), bool(cfg.polar_yaw))
+                   float(cfg.search_xy_step_m), bool(cfg.polar_yaw),
+                   float(cfg.guided_coverage), float(cfg.guided_radius_m))
 
     @property
     def search(self) -> FitnessSearch | None:
@@ -419,6 +422,8 @@ class Localiser:
             reasons.append('non-finite transform')
         if flatness and self._too_flat(reg):
             reasons.append(f'yaw flatness {reg.yaw_flatness:.2f} > {self.max_yaw_flatness:.2f}')
+        if need > 0 and getattr(reg, 'guided', False):
+            reasons.append('pose-guided (partial view): needs an agreeing second map entry')
         return ', '.join(reasons)
 
     def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,
@@ -605,6 +610,46 @@ class Localiser:
 
     def _refine_pair(self, query: EncodedQuery, levels, reg, db=None, index: int | None = None,
                      head: bool = True):
+        """``_refine_unguided``; for a partial view (``refine.guided_coverage``) whose result
+        fails the inlier or flatness gate, the pose-guided registration (``_guided``) replaces
+        it when that has more inliers (it then counts only towards an agreement)."""
+        out = self._refine_unguided(query, levels, reg, db, index, head)
+        if (out.inlier_count >= self.min_inliers and not self._too_flat(out)) or \
+                not self._partial_view(query):
+            return out
+        guided = self._guided(query, levels, reg, db, index, out)
+        return guided if guided is not None and guided.inlier_count > out.inlier_count else out
+
+    def _partial_view(self, query: EncodedQuery) -> bool:
+        """The query saw only part of the azimuths: its polar coverage (the mean norm of its
+        polar map's sector columns: 1 = every sector well seen, 0 = none) is below
+        ``refine.guided_coverage``."""
+        limit = self.refine.guided_coverage
+        if limit <= 0 or query.polar_map is None:
+            return False
+        coverage = float(query.polar_map.flatten(0, 1).norm(dim=0).mean())
+        return coverage < limit
+
+    def _guided(self, query: EncodedQuery, levels, reg, db, index: int | None, out):
+        """The candidate registered again with coarse matches restricted to node pairs near
+        each other under the polar yaw + ICP pose (``_polar_refined``; else ``out``'s pose),
+        then ICP-refined; marked ``guided``. None without a finite guiding pose or inliers."""
+        start = self._polar_refined(query, levels, reg, db, index, out) \
+            if self.refine.polar_yaw else None
+        T = np.asarray((start if start is not None and start.refined else out).T_cand_query,
+                       dtype=np.float64)
+        if index is None or not np.isfinite(T).all():
+            return None
+        guided = self._register_pair(query.levels, levels, db, index, guide=T)
+        if guided.inlier_count < 3:
+            return None
+        if self.refine.candidates:
+            guided = self._icp(query, levels, guided, self.refine.hypotheses, db, index)
+        return dataclasses.replace(self._with_flatness(query, levels, guided, db, index),
+                                   guided=True)
+
+    def _refine_unguided(self, query: EncodedQuery, levels, reg, db=None,
+                         index: int | None = None, head: bool = True):
         """``_refine_icp``, then the refined pose's yaw flatness (``_with_flatness``). A pose too
         flat to be accepted alone gets the polar yaw start (``refine.polar_yaw``) like one
         below the inlier gate: the start's ICP result replaces it when that passes the inlier
@@ -714,13 +759,16 @@ class Localiser:
         return polar_yaw_start(query.polar_map, torch.from_numpy(np.asarray(maps))[0],
                                getattr(self.network, 'polar_weighted', False))
 
-    def _register_pair(self, q_levels, levels, db, index: int):
-        """One registration; the map entry's preparation comes from the candidate cache."""
+    def _register_pair(self, q_levels, levels, db, index: int, guide: np.ndarray | None = None):
+        """One registration (pose-guided with ``guide``, T_cand_query (4, 4)); the map entry's
+        preparation comes from the candidate cache."""
         head = self.network.registration
+        kwargs = {} if guide is None else {'guide': guide,
+                                           'guide_radius_m': self.refine.guided_radius_m}
         if self.candidate_cache.size and hasattr(head, 'prepare'):
             prepared = self.candidate_cache.prepared(db, index, levels, head)
-            return head.register(q_levels, levels, cand_prepared=prepared)
-        return head.register(q_levels, levels)
+            return head.register(q_levels, levels, cand_prepared=prepared, **kwargs)
+        return head.register(q_levels, levels, **kwargs)
 
 
 def _most_inliers(attempt) -> tuple[int, int]:

@@ -123,6 +123,9 @@ class RegistrationResult:
         None; a refinement may start from them too.
     yaw_flatness: fine overlap after a small turn of the query over the overlap at the pose
         (``model.yaw_flatness``; near 1 = rotation not determined), or None when not computed.
+    guided: the coarse matches were restricted to node pairs near each other under a given
+        pose (``RegistrationHead.register(guide=...)``): its inliers confirm that pose rather
+        than find one, so the localiser accepts it only with independent evidence.
     """
 
     T_cand_query: np.ndarray
@@ -136,6 +139,7 @@ class RegistrationResult:
     refined: bool = False
     alternatives: np.ndarray | None = None
     yaw_flatness: float | None = None
+    guided: bool = False
 
 
 @dataclass

@@ -651,3 +651,72 @@ def test_adaptive_registers_the_neighbour_of_a_near_miss_next_when_asked():
     loc.confirm_neighbour = False                    # off: the retrieved order only
     res = loc.localise(submap(2.0))
     assert net.registration.calls == [2, 0, 1, 3] and not res.accepted
+
+
+class GuidedFakeRegistration(FakeRegistration):
+    """``register(guide=...)`` answers from ``guided_table`` (marked guided), else as its base."""
+
+    def __init__(self):
+        super().__init__()
+        self.guided_table: dict[int, tuple[np.ndarray, int]] = {}
+        self.guides: list[int] = []
+
+    def register(self, q_levels, c_levels, guide=None, guide_radius_m=6.0):
+        if guide is None:
+            return super().register(q_levels, c_levels)
+        tag = int(c_levels[0].feats[0, 0])
+        self.guides.append(tag)
+        T, inliers = self.guided_table[tag]
+        cov = np.diag([0.04, 0.01, 0.09, 1e-4, 2e-4, 3e-4])
+        return RegistrationResult(T, inliers, 0.5, 300, 0.5, cov, guided=True)
+
+
+class PolarFakeNetwork(FakeNetwork):
+    """A polar map whose sector columns are seen with ``coverage`` (norms 1 on that share)."""
+
+    def __init__(self, coverage: float):
+        super().__init__()
+        self.registration = GuidedFakeRegistration()
+        self.coverage = coverage
+
+    def encode(self, clouds):
+        enc = super().encode(clouds)
+        pm = torch.zeros(1, 2, 3, 20)
+        pm[0, 0, 0, :round(20 * self.coverage)] = 1.0
+        return Encoding(enc.levels, enc.global_desc, pm)
+
+
+def test_partial_views_get_pose_guided_attempts_that_count_only_towards_agreement():
+    loc, _ = make(max_registrations=4, selection='adaptive', free_registrations=2,
+                  promising_inliers=40, continue_inliers=40, agree_inliers=40, agree_m=1.0,
+                  agree_deg=2.0, confirm_neighbour=False)
+    loc.min_inliers = 70
+    at = {i: make_transform(np.eye(3), [5.0 - 10.0 * i, 0.0, 0.0]) for i in range(4)}
+    wrong = make_transform(rotation_z(1.0), [3.0, 4.0, 0.0])
+
+    def run(coverage, guided, head_inliers=20):
+        net = PolarFakeNetwork(coverage)
+        loc.network = net
+        net.registration.table = {i: (wrong, head_inliers, 0.5) for i in range(4)}
+        net.registration.guided_table = guided
+        return loc.localise(submap(2.0)), net.registration    # re-ranked order 2, 0, 1, 3
+
+    # a forward-looking sensor (a quarter of the azimuths): every failed attempt is registered
+    # again guided; two entries' guided poses agree -> accepted
+    res, reg = run(0.25, {i: (at[i], 150) for i in range(4)})
+    assert reg.guides == [2, 0] and res.accepted and res.registration.guided
+    np.testing.assert_allclose(res.T_map_query[:3, 3], [5.0, 0.0, 0.0])
+    # guided alone never passes, however many inliers: no agreement -> not accepted
+    res, reg = run(0.25, {2: (at[2], 400), 0: (wrong, 150), 1: (wrong, 90), 3: (wrong, 80)})
+    assert reg.guides == [2, 0, 1, 3] and not res.accepted
+    assert 'pose-guided' in res.reason and res.registration.inlier_count == 400
+    # a full view is never guided; nor a partial one with guided_coverage 0 (off)
+    res, reg = run(0.9, {i: (at[i], 150) for i in range(4)})
+    assert reg.guides == [] and not res.accepted
+    loc.refine = RefineSettings(candidates=0, guided_coverage=0.0)
+    res, reg = run(0.25, {i: (at[i], 150) for i in range(4)})
+    assert reg.guides == [] and not res.accepted
+    # an attempt that passes on its own is not guided
+    loc.refine = RefineSettings(candidates=0)
+    res, reg = run(0.25, {i: (at[i], 150) for i in range(4)}, head_inliers=90)
+    assert reg.guides == [] and res.accepted and not res.registration.guided

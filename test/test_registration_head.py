@@ -275,3 +275,38 @@ def test_diagnose_reports_high_match_quality_for_oracle_features_only():
     bad = head.diagnose(noisy, c, T, ideal=True)
     assert bad['inlier_ratio'] < 0.2
     assert bad['patch_inlier_ratio'] < 0.5 * good['patch_inlier_ratio']
+
+
+def test_coarse_matches_keep_to_the_allowed_pairs():
+    from hotfloc_core.model.registration_matching import coarse_matches
+
+    g = torch.Generator().manual_seed(0)
+    fq = torch.nn.functional.normalize(torch.randn(12, 8, generator=g), dim=1)
+    fp = torch.nn.functional.normalize(torch.randn(15, 8, generator=g), dim=1)
+    valid_q, valid_p = torch.ones(12, dtype=torch.bool), torch.ones(15, dtype=torch.bool)
+    mask = torch.rand(12, 15, generator=g) < 0.2
+    iq, ip, score = coarse_matches(fq, fp, valid_q, valid_p, 40, mask)
+    assert len(iq) == min(40, int(mask.sum())) and bool(mask[iq, ip].all())
+    assert (score > 0).all()
+    iq, ip, _ = coarse_matches(fq, fp, valid_q, valid_p, 1000, mask)     # n = allowed pairs
+    assert len(iq) == int(mask.sum())
+    assert len(coarse_matches(fq, fp, valid_q, valid_p, 40)[0]) == 40    # no mask: any pair
+
+
+def test_pose_guided_registration_confirms_the_true_pose_and_not_a_wrong_one():
+    from hotfloc_core.geometry import make_transform, rotation_z
+    from hotfloc_core.model.registration import guided_pairs
+
+    q, c, T = oracle_pair(2, noise_m=0.02, crop=0.3)
+    head = _head()
+    mask = guided_pairs(q[-1].xyz, c[-1].xyz, T, 6.0)
+    moved = q[-1].xyz.double() @ torch.from_numpy(T[:3, :3]).T + torch.from_numpy(T[:3, 3])
+    assert torch.equal(mask, torch.cdist(moved, c[-1].xyz.double()) < 6.0)
+    free = head.register(q, c, ideal=True)
+    right = head.register(q, c, ideal=True, guide=T)
+    wrong = head.register(q, c, ideal=True, guide=make_transform(rotation_z(2.0), [25.0, 0, 0])
+                          @ T)
+    assert right.guided and wrong.guided and not free.guided
+    assert rte_m(right.T_cand_query, T) < 0.1 and rre_deg(right.T_cand_query, T) < 0.5
+    assert right.inlier_count >= 0.8 * free.inlier_count
+    assert wrong.inlier_count < 0.5 * right.inlier_count

@@ -19,6 +19,7 @@ as they are (coarse L2-normalised), which tests the geometric back end with orac
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -68,6 +69,16 @@ class Matching:
     patches_q: Patches
     patches_p: Patches
     lgr: LGRResult
+
+
+def guided_pairs(xyz_q: torch.Tensor, xyz_p: torch.Tensor, T_cand_query: np.ndarray,
+                 radius_m: float) -> torch.Tensor:
+    """(Nq, Np) bool: coarse nodes xyz_q (Nq, 3) of the query and xyz_p (Np, 3) of the
+    candidate (body frames, metres) within ``radius_m`` of each other under T_cand_query
+    ((4, 4) float64)."""
+    T = torch.as_tensor(np.asarray(T_cand_query, dtype=np.float64), device=xyz_q.device)
+    moved = xyz_q.double() @ T[:3, :3].T + T[:3, 3]
+    return torch.cdist(moved, xyz_p.double()) < radius_m
 
 
 def fine_tree(xyz: torch.Tensor) -> cKDTree:
@@ -273,8 +284,12 @@ class RegistrationHead(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def match(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
-              ideal: bool = False, cand_prepared: dict | None = None) -> Matching:
-        """Coarse matches, patches and LGR for one pair (steps 1-7; see ``Matching``)."""
+              ideal: bool = False, cand_prepared: dict | None = None,
+              guide: np.ndarray | None = None, guide_radius_m: float = 6.0) -> Matching:
+        """Coarse matches, patches and LGR for one pair (steps 1-7; see ``Matching``).
+
+        ``guide``: (4, 4) float64 T_cand_query; only coarse node pairs within
+        ``guide_radius_m`` of each other under it may match (pose-guided matching)."""
         self._check_levels(query_levels, 'query')
         self._check_levels(cand_levels, 'candidate')
         if not ideal and cand_prepared is None:     # once: decode and the patches share it
@@ -287,8 +302,10 @@ class RegistrationHead(nn.Module):
             pq, pp = self.patches(query_levels), self.patches(cand_levels)
         else:
             pq, pp = ctx_q['patches'], cand_prepared['patches']
+        pair_mask = None if guide is None else guided_pairs(
+            query_levels[-1].xyz, cand_levels[-1].xyz, guide, guide_radius_m)
         idx_q, idx_p, _ = coarse_matches(coarse_q, coarse_p, pq.valid, pp.valid,
-                                         self.num_correspondences)
+                                         self.num_correspondences, pair_mask)
         fine_xyz_q = query_levels[self.fine_level].xyz
         fine_xyz_p = cand_levels[self.fine_level].xyz
         if idx_q.numel() == 0:
@@ -325,17 +342,21 @@ class RegistrationHead(nn.Module):
 
     @torch.no_grad()
     def register(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],
-                 ideal: bool = False, cand_prepared: dict | None = None) -> RegistrationResult:
+                 ideal: bool = False, cand_prepared: dict | None = None,
+                 guide: np.ndarray | None = None,
+                 guide_radius_m: float = 6.0) -> RegistrationResult:
         """Estimate T_cand_query for one pair (single clouds, batch index 0, any device).
 
-        Raises RegistrationError on degenerate input (too few octants), InputError on a wrong
-        level count or batched levels. If fewer than 3 inliers survive, returns inlier_count 0,
-        the identity and a 1e6 x I covariance.
+        ``guide`` (4, 4) float64 T_cand_query: pose-guided matching (``match``); the result is
+        marked ``guided``. Raises RegistrationError on degenerate input (too few octants),
+        InputError on a wrong level count or batched levels. If fewer than 3 inliers survive,
+        returns inlier_count 0, the identity and a 1e6 x I covariance.
         """
-        lgr = self.match(query_levels, cand_levels, ideal, cand_prepared).lgr
+        lgr = self.match(query_levels, cand_levels, ideal, cand_prepared, guide,
+                         guide_radius_m).lgr
         n_corr, n_in = int(lgr.weights.numel()), int(lgr.inliers.sum())
         if n_in < 3:
-            return self._failed(n_corr)
+            return dataclasses.replace(self._failed(n_corr), guided=guide is not None)
         T = lgr.T_dst_src.cpu().numpy()
         tree = None
         if cand_prepared is not None:     # built once per prepared candidate, then reused
@@ -352,7 +373,8 @@ class RegistrationHead(nn.Module):
                                                         lgr.T_dst_src, tree),
                                   covariance=cov, corr_query=src, corr_cand=dst,
                                   alternatives=None if lgr.alternatives is None
-                                  else lgr.alternatives.cpu().numpy())
+                                  else lgr.alternatives.cpu().numpy(),
+                                  guided=guide is not None)
 
     @torch.no_grad()
     def diagnose(self, query_levels: list[LevelFeatures], cand_levels: list[LevelFeatures],

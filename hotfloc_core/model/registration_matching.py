@@ -8,22 +8,28 @@ import torch
 
 
 def coarse_matches(feats_q: torch.Tensor, feats_p: torch.Tensor, valid_q: torch.Tensor,
-                   valid_p: torch.Tensor, num_correspondences: int
+                   valid_p: torch.Tensor, num_correspondences: int,
+                   pair_mask: torch.Tensor | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Top-N_c superpoint pairs by dual-normalised Gaussian correlation.
 
     feats_q: (Nq, C), feats_p: (Np, C) unit-norm coarse features; valid_q (Nq,), valid_p (Np,)
-    bool (nodes with fine members). G_ij = exp(-(2 - 2 f_i.f_j)), then
+    bool (nodes with fine members); pair_mask: (Nq, Np) bool, only these pairs may match
+    (pose-guided matching; None = all). G_ij = exp(-(2 - 2 f_i.f_j)), then
     G~_ij = (G_ij / sum_k G_ik)(G_ij / sum_k G_kj); the global top entries (not mutual).
-    Returns (idx_q (n,), idx_p (n,), score (n,)) with n = min(N_c, valid pairs).
+    Returns (idx_q (n,), idx_p (n,), score (n,)) with n = min(N_c, allowed valid pairs).
     """
     sim = feats_q @ feats_p.T
     g = torch.exp(-(2.0 - 2.0 * sim))
-    g = g * (valid_q[:, None] & valid_p[None, :])
+    allowed = valid_q[:, None] & valid_p[None, :]
+    if pair_mask is not None:
+        allowed = allowed & pair_mask
+    g = g * allowed
     row = g.sum(1, keepdim=True).clamp(min=1e-12)
     col = g.sum(0, keepdim=True).clamp(min=1e-12)
     g = (g / row) * (g / col)
-    n = min(int(num_correspondences), int(valid_q.sum()) * int(valid_p.sum()))
+    pairs = int(valid_q.sum()) * int(valid_p.sum()) if pair_mask is None else int(allowed.sum())
+    n = min(int(num_correspondences), pairs)
     if n == 0:
         empty = torch.zeros(0, dtype=torch.long, device=feats_q.device)
         return empty, empty, torch.zeros(0, dtype=g.dtype, device=g.device)
