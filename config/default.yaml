@@ -141,7 +141,7 @@ refine:  # ICP refinement of the best registrations on the fine-level octant cen
   search_xy_m: 4.0  # m, range [0.0, 50.0]
   search_xy_step_m: 1.0  # m, range [0.05, 10.0]
   polar_yaw: true
-  guided_coverage: 0.5  # range [0.0, 1.0]
+  guided_coverage: 0.6  # range [0.0, 1.0]
   guided_radius_m: 6.0  # m, range [0.5, 50.0]
 runtime:  # RuntimeConfig(device: 'str' = 'cpu', num_threads: 'int' = 1, candidate_cache: 'int' = 32, precision: 'str' = 'fp32')
   device: cpu

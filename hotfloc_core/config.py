@@ -413,10 +413,10 @@ class RefineConfig:
                                      "head's pose is off (sparse sensors), the polar yaw + ICP "
                                      'is often right (networks with the polar branch, ground '
                                      'maps)')
-    guided_coverage: float = spec(0.5, lo=0.0, hi=1.0,
-                                  doc="partial views: where the query's polar coverage (mean "
-                                      'over its sector columns, 1 = every azimuth well seen) is '
-                                      'below this (a limited field of view, e.g. a forward-'
+    guided_coverage: float = spec(0.6, lo=0.0, hi=1.0,
+                                  doc="partial views: where the share of the query's polar "
+                                      'sectors that saw anything is below this (a limited '
+                                      'field of view, e.g. a forward-'
                                       'looking solid-state LiDAR against a map of spinning '
                                       'scans), an attempt that fails its gates is registered '
                                       'again with coarse matches restricted to node pairs '

@@ -133,6 +133,8 @@ class RefineSettings:
 _DEFAULTS = HotflocConfig()
 # The polar yaw start is skipped when the refined pose's rotation is already this close to it.
 POLAR_YAW_SAME_DEG = 10.0
+# A polar map's sector column counts as seen above this norm (``Localiser._partial_view``).
+SEEN_COLUMN = 1e-3
 
 
 def _ms(t0: float) -> float:
@@ -621,14 +623,15 @@ class Localiser:
         return guided if guided is not None and guided.inlier_count > out.inlier_count else out
 
     def _partial_view(self, query: EncodedQuery) -> bool:
-        """The query saw only part of the azimuths: its polar coverage (the mean norm of its
-        polar map's sector columns: 1 = every sector well seen, 0 = none) is below
+        """The query saw only part of the azimuths: the share of its polar map's sector columns
+        that hold anything (norm > SEEN_COLUMN; a coverage-weighted column of a sector with
+        under ~1/5 of the cloud's mean count per sector is below it) is under
         ``refine.guided_coverage``."""
         limit = self.refine.guided_coverage
         if limit <= 0 or query.polar_map is None:
             return False
-        coverage = float(query.polar_map.flatten(0, 1).norm(dim=0).mean())
-        return coverage < limit
+        norms = query.polar_map.flatten(0, 1).norm(dim=0)
+        return float((norms > SEEN_COLUMN).float().mean()) < limit
 
     def _guided(self, query: EncodedQuery, levels, reg, db, index: int | None, out):
         """The candidate registered again with coarse matches restricted to node pairs near
