@@ -11,9 +11,11 @@ runs ``hotfloc build-map`` on session 0 and ``hotfloc evaluate --json`` on sessi
 as the CLI contract says, and prints what the node would publish.
 
     .venv/bin/python bench/foreign_forest.py [--set default|solid_state|all] [--only NAME,...]
-        [--no-peers] [--fresh]
-        [--out bench_out/foreign] [--submaps 36] [--margin 45] [--seed-offset 0] [--reuse]
-        [--every N] [--weights W]
+        [--no-peers] [--fresh] [--out bench_out/foreign] [--submaps 36] [--margin 45]
+        [--seed-offset 0] [--reuse] [--every N] [--weights W]
+
+``--set solid_state``: Livox-style non-repetitive scans (a 70-deg forward Avia, a 360-deg
+Mid-360 that looks mostly up; livox_ros_driver2 point layout) as map and / or query sensor.
 
 ``--every 3`` evaluates every 3rd query only, the sparse input a robot that publishes submaps
 12 m apart gives the odometry gate (use another --out; the worlds can be links to a full run's).

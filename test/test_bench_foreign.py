@@ -38,6 +38,34 @@ def test_the_bags_hold_what_was_simulated(tmp_path):
     assert odo is not None and odo.topic == '/odom'
 
 
+def test_a_forward_solid_state_sensor_sees_only_its_field_of_view_and_round_trips(tmp_path):
+    import foreign_forest as ff
+
+    from hotfloc_core.io import bags
+
+    sc = next(s for s in ff.SOLID_STATE if s.name == 'conifer_avia')
+    sensor = ff.SENSORS['avia']
+    world = ff.make_world(sc, 22.0, margin_m=15.0)
+    clouds, T_gt, stamps, odom, odom_stamps = ff.simulate(world, sc, 0, 1, 4.0)
+    pts = clouds[0][0]
+    assert len(pts) > 5000 and clouds[0][1].max() <= 5          # 6 emitter lines
+    # one sweep from the body origin: every ray within +-35.2 deg of x forward
+    import open3d as o3d
+
+    verts, faces = ff.session_mesh(world, sc, 0)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    T, _ = ff.session_trajectory(world, sc, 0)
+    sweep, _ = ff.scan(scene, sensor, T[len(T) // 2], np.random.default_rng(0))
+    azimuth = np.degrees(np.arctan2(sweep[:, 1], sweep[:, 0]))
+    assert len(sweep) > 1000 and np.abs(azimuth).max() <= sensor.hfov_deg / 2 + 1e-3
+    bag = tmp_path / 'session_00'
+    ff.write_bag(bag, sensor, clouds, T_gt, stamps, odom, odom_stamps)
+    read = list(bags.read_clouds(bag))           # livox layout: uint8 + float64 fields
+    np.testing.assert_array_equal(read[0][1], pts)
+
+
 @pytest.mark.skipif(not WEIGHTS.is_file(), reason='shipped weights missing')
 def test_the_cli_protocol_scores_a_tiny_foreign_world(tmp_path):
     out = tmp_path / 'out'
