@@ -15,7 +15,9 @@ as the CLI contract says, and prints what the node would publish.
         [--seed-offset 0] [--reuse] [--every N] [--weights W]
 
 ``--set solid_state``: Livox-style non-repetitive scans (a 70-deg forward Avia, a 360-deg
-Mid-360 that looks mostly up; livox_ros_driver2 point layout) as map and / or query sensor.
+Mid-360 that looks mostly up; livox_ros_driver2 point layout) as map and / or query sensor;
+``--set snow``: leaf-off queries over 0.4-0.5 m of snow (shrubs and logs buried);
+``--set handheld``: a walker's roll / pitch swing of 8-12 deg in both sessions.
 
 ``--every 3`` evaluates every 3rd query only, the sparse input a robot that publishes submaps
 12 m apart gives the odometry gate (use another --out; the worlds can be links to a full run's).
@@ -97,7 +99,7 @@ class Scenario:
     map_sensor: str
     query_sensor: str
     window_m: float                   # travel accumulated into one submap (0 = one sweep)
-    query_season: str = 'summer'      # winter = deciduous leaves off
+    query_season: str = 'summer'      # winter = deciduous leaves off; snow = also snow_m
     reverse: bool = False             # queries driven the other way
     lateral_m: float = 1.5            # query path offset sideways (max)
     odometry: bool = True
@@ -106,6 +108,8 @@ class Scenario:
     change: float = 0.05              # fraction of trees felled between sessions
     height_m: tuple = (1.2, 1.8)      # sensor height above ground, map / query
     extra: dict = field(default_factory=dict)
+    snow_m: float = 0.0               # query_season 'snow': mean snow depth over the ground
+    sway_deg: float = 0.0             # hand-held / backpack: roll and pitch swing (both sessions)
 
 
 SCENARIOS = [
@@ -139,8 +143,49 @@ SOLID_STATE = [
     Scenario('os64_map_avia_query', 110, {'spruce': 0.4, 'birch': 0.4, 'snag': 0.2}, 600,
              'clustered', 'os1_64', 'avia', 8.0),
 ]
-SCENARIO_SETS = {'default': SCENARIOS, 'solid_state': SOLID_STATE,
-                 'all': SCENARIOS + SOLID_STATE}
+# Snow (``--set snow``): leaf-off queries over a snow layer that raises the ground by
+# ``snow_m`` (drifts +-30 %) and buries shrubs and logs; the robot drives on the snow.
+SNOW = [
+    Scenario('boreal_snow_vlp16', 111, {'spruce': 0.6, 'birch': 0.3, 'snag': 0.1}, 700,
+             'poisson', 'vlp16', 'vlp16', 6.0, query_season='snow', snow_m=0.5),
+    Scenario('mixed_snow_os64_reverse', 112, {'oak': 0.4, 'birch': 0.3, 'spruce': 0.3}, 450,
+             'clustered', 'os1_64', 'os1_64', 4.0, query_season='snow', reverse=True,
+             snow_m=0.4),
+]
+# Hand-held / backpack scanning (``--set handheld``): a walker's roll and pitch swing of up to
+# ``sway_deg`` in both sessions, lower sensor, short accumulation.
+HANDHELD = [
+    Scenario('handheld_spruce_vlp16', 121, {'spruce': 0.7, 'birch': 0.2, 'snag': 0.1}, 800,
+             'poisson', 'vlp16', 'vlp16', 4.0, height_m=(1.3, 1.1), sway_deg=12.0),
+    Scenario('backpack_broadleaf_os64', 122, {'oak': 0.5, 'birch': 0.5}, 400, 'clustered',
+             'os1_64', 'os1_64', 6.0, height_m=(1.8, 1.7), sway_deg=8.0, lateral_m=2.0),
+]
+SCENARIO_SETS = {'default': SCENARIOS, 'solid_state': SOLID_STATE, 'snow': SNOW,
+                 'handheld': HANDHELD, 'all': SCENARIOS + SOLID_STATE + SNOW + HANDHELD}
+
+
+class SnowSurface:
+    """The ground under ``depth_m`` of snow with gentle drifts: z(x, y) = terrain + depth."""
+
+    mesh = fw.Terrain.mesh
+
+    def __init__(self, terrain: fw.Terrain, depth_m: float, seed: int) -> None:
+        rng = np.random.default_rng([seed, 31])
+        self.terrain, self.depth = terrain, depth_m
+        self.k = rng.normal(0, 2 * np.pi / 12.0, (3, 2))
+        self.phi = rng.uniform(0, 2 * np.pi, 3)
+
+    def z(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.atleast_2d(xy)
+        drift = np.sin(xy @ self.k.T + self.phi).mean(1)
+        return self.terrain.z(xy) + self.depth * (1.0 + 0.3 * drift)
+
+
+def ground(world, sc: Scenario, session: int):
+    """The surface the robot drives on and the scanner sees in ``session``."""
+    if session and sc.query_season == 'snow' and sc.snow_m > 0:
+        return SnowSurface(world.terrain, sc.snow_m, sc.seed)
+    return world.terrain
 
 
 # ---------------------------------------------------------------- world and sessions
@@ -209,9 +254,10 @@ def make_world(sc: Scenario, length_m: float, margin_m: float = 45.0) -> World:
 def session_mesh(world: World, sc: Scenario, session: int) -> tuple[np.ndarray, np.ndarray]:
     """The world as it is in ``session``: session 1 has felled trees, saplings, its season."""
     rng = np.random.default_rng([sc.seed, 77, session])
-    leaf_on = session == 0 or sc.query_season != 'winter'
+    leaf_on = session == 0 or sc.query_season not in ('winter', 'snow')
+    snow = session > 0 and sc.query_season == 'snow'
     mesh = fw.Mesh()
-    world.terrain.mesh(world.lo, world.hi, mesh)
+    ground(world, sc, session).mesh(world.lo, world.hi, mesh)
     felled = rng.uniform(size=len(world.stems)) < (sc.change if session else 0.0)
     for xy, kind, seed, gone in zip(world.stems, world.kinds, world.tree_seeds, felled):
         base = np.append(xy, world.terrain.z(xy)[0] - 0.2)
@@ -226,6 +272,8 @@ def session_mesh(world: World, sc: Scenario, session: int) -> tuple[np.ndarray, 
                 (world.hi - world.lo):
             fw.birch(mesh, np.append(xy, world.terrain.z(xy)[0]), rng, leaf_on, scale=0.35)
     for kind, xy, seed in world.clutter:
+        if snow and kind in ('shrub', 'log'):
+            continue                                     # buried
         crng = np.random.default_rng([seed, session])    # shrubs regrow a little differently
         base = np.append(xy, world.terrain.z(xy)[0])
         if kind == 'shrub':
@@ -257,6 +305,13 @@ def session_trajectory(world: World, sc: Scenario, session: int, step: float = 0
     yaw = np.arctan2(tangent[:, 1], tangent[:, 0])
     roll = np.convolve(rng.normal(0, 0.03, n), np.ones(30) / 30, 'same') * 4
     pitch = np.convolve(rng.normal(0, 0.03, n), np.ones(30) / 30, 'same') * 4
+    if sc.sway_deg:      # a walker's gait (~1.4 m per stride) plus a slow lean
+        s_m = np.arange(n) * step
+        for angle, stride in ((roll, 1.4), (pitch, 0.7)):
+            slow = np.convolve(rng.normal(0, 1.0, n), np.ones(40) / 40, 'same') * 6
+            angle += np.radians(sc.sway_deg) * (
+                0.6 * np.sin(2 * np.pi * s_m / stride + rng.uniform(0, 6.3)) +
+                0.4 * np.clip(slow, -1, 1))
     for i in range(n):
         cy, sy, cp, sp, cr, sr = (np.cos(yaw[i]), np.sin(yaw[i]), np.cos(pitch[i]),
                                   np.sin(pitch[i]), np.cos(roll[i]), np.sin(roll[i]))
@@ -264,7 +319,7 @@ def session_trajectory(world: World, sc: Scenario, session: int, step: float = 0
             np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ \
             np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     T[:, :2, 3] = xy
-    T[:, 2, 3] = world.terrain.z(xy) + height
+    T[:, 2, 3] = ground(world, sc, session).z(xy) + height
     return T, np.arange(n) * step
 
 
@@ -490,7 +545,8 @@ def main() -> None:
     ap.add_argument('--out', type=Path, default=REPO / 'bench_out' / 'foreign')
     ap.add_argument('--only', default='')
     ap.add_argument('--set', default='default', choices=sorted(SCENARIO_SETS),
-                    help='scenario set: the default six, solid_state (Livox-style sensors) '
+                    help='scenario set: the default six, solid_state (Livox-style sensors), '
+                         'snow (leaf-off queries over snow), handheld (roll / pitch swing) '
                          'or all')
     ap.add_argument('--submaps', type=int, default=SUBMAPS,
                     help="per session (default: 36, or the scenario's own)")
