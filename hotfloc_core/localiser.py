@@ -28,11 +28,17 @@ from hotfloc_core.database import is_aerial_map
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import rre_deg, rte_m
 from hotfloc_core.model.fitness_search import FitnessSearch, search_grid
-from hotfloc_core.model.icp import refine_registration
+from hotfloc_core.model.icp import FAILED_COVARIANCE, refine_registration
 from hotfloc_core.model.polar import polar_yaw_start
 from hotfloc_core.model.registration import fine_tree
 from hotfloc_core.model.yaw_flatness import yaw_flatness
-from hotfloc_core.types import Candidate, LevelFeatures, LocalisationResult, Submap
+from hotfloc_core.types import (
+    Candidate,
+    LevelFeatures,
+    LocalisationResult,
+    RegistrationResult,
+    Submap,
+)
 
 log = logging.getLogger(__name__)
 
@@ -510,10 +516,14 @@ class Localiser:
                                f'{self.continue_inliers} inliers')
                 break
             try:
-                reg = self._register_pair(query.levels, levels, db, cand.index)
-                head_inliers = int(reg.inlier_count)
-                reg = self._refine_pair(query, levels, reg, db, cand.index,
-                                        head=head_inliers >= self.promising_inliers)
+                reg = self._guided_first(query, levels, db, cand.index)
+                if reg is None:
+                    reg = self._register_pair(query.levels, levels, db, cand.index)
+                    head_inliers = int(reg.inlier_count)
+                    reg = self._refine_pair(query, levels, reg, db, cand.index,
+                                            head=head_inliers >= self.promising_inliers)
+                else:
+                    head_inliers = int(reg.inlier_count)
                 best = max(best, head_inliers, int(reg.inlier_count))
             except (RegistrationError, InputError) as exc:
                 reasons.append(f'#{rank} (map {cand.index}): {exc}')
@@ -632,6 +642,38 @@ class Localiser:
             return False
         norms = query.polar_map.flatten(0, 1).norm(dim=0)
         return float((norms > SEEN_COLUMN).float().mean()) < limit
+
+    def _guided_first(self, query: EncodedQuery, levels, db, index: int):
+        """A partial view against a full-view map entry (its stored polar map has at least
+        ``refine.guided_coverage`` of its sectors seen): the free registration would fail
+        (docs/evaluation.md "Solid-state sensors"), so the attempt is the guided registration
+        from the polar yaw start (translation 0) after ICP, ICP-refined, marked ``guided``
+        (guided from the yaw start itself with a wider radius localised fewer). None where that
+        does not apply (the attempt then runs the usual way)."""
+        if not self._partial_view(query) or self._partial_entry(db, index):
+            return None
+        T = self._polar_yaw_start(query, db, index)
+        if T is None:
+            return None
+        if self.refine.candidates:    # ICP from the yaw start: the guide (no inliers to count)
+            empty = np.zeros((0, 3))
+            start = RegistrationResult(T, 3, 0.0, 0, 0.0, np.eye(6) * FAILED_COVARIANCE,
+                                       empty, empty)
+            T = self._icp(query, levels, start, 0, db, index).T_cand_query
+        guided = self._register_pair(query.levels, levels, db, index, guide=T)
+        if guided.inlier_count >= 3 and self.refine.candidates:
+            guided = self._icp(query, levels, guided, self.refine.hypotheses, db, index)
+        return dataclasses.replace(self._with_flatness(query, levels, guided, db, index),
+                                   guided=True)
+
+    def _partial_entry(self, db, index: int) -> bool:
+        """Map entry ``index`` is a partial view too (or has no polar map to tell)."""
+        maps = db.polar_maps(np.array([int(index)])) if hasattr(db, 'polar_maps') else None
+        if maps is None:
+            return True
+        norms = np.linalg.norm(np.asarray(maps, dtype=np.float32)[0].reshape(-1, maps.shape[-1]),
+                               axis=0)
+        return float((norms > SEEN_COLUMN).mean()) < self.refine.guided_coverage
 
     def _guided(self, query: EncodedQuery, levels, reg, db, index: int | None, out):
         """The candidate registered again with coarse matches restricted to node pairs near

@@ -720,3 +720,48 @@ def test_partial_views_get_pose_guided_attempts_that_count_only_towards_agreemen
     loc.refine = RefineSettings(candidates=0)
     res, reg = run(0.25, {i: (at[i], 150) for i in range(4)}, head_inliers=90)
     assert reg.guides == [] and res.accepted and not res.registration.guided
+
+
+class PolarFakeDatabase(FakeDatabase):
+    """FakeDatabase whose entries store polar maps seen over ``coverage`` of their sectors."""
+
+    def __init__(self, coverage: float, m: int = 6):
+        super().__init__(m, yaw=0.1)            # not axis-aligned: not a map of aerial tiles
+        self.maps = np.zeros((m, 2, 3, 20), np.float32)
+        self.maps[:, 0, 0, :round(20 * coverage)] = 1.0
+
+    def polar_maps(self, indices):
+        return self.maps[np.asarray(indices)]
+
+
+def test_a_partial_view_against_full_view_entries_registers_guided_from_the_polar_yaw():
+    from hotfloc_core.geometry import invert
+
+    target = make_transform(np.eye(3), [5.0, 0.0, 0.0])      # the query's map pose
+    for entry_coverage, guided_first in ((1.0, True), (0.25, False)):
+        db = PolarFakeDatabase(entry_coverage)
+        at = {i: invert(db.pose(i)) @ target for i in range(4)}
+        loc, _ = make(db=db, max_registrations=4,
+                      selection='adaptive', free_registrations=2, promising_inliers=40,
+                      continue_inliers=40, agree_inliers=40, confirm_neighbour=False)
+        loc.min_inliers = 70
+        net = PolarFakeNetwork(0.25)
+        loc.network = net
+        reg = net.registration
+        reg.table = {i: (at[i], 20, 0.5) for i in range(4)}
+        reg.guided_table = {i: (at[i], 150) for i in range(4)}
+        radii = []
+        register = reg.register
+
+        def spy(q, c, guide=None, guide_radius_m=6.0, _register=register, _radii=radii):
+            if guide is not None:
+                _radii.append(guide_radius_m)
+            return _register(q, c, guide, guide_radius_m)
+
+        reg.register = spy
+        res = loc.localise(submap(2.0))
+        assert res.accepted and res.registration.guided      # two guided entries agree
+        if guided_first:      # no free registration: guided from the polar yaw start
+            assert reg.calls == [] and radii == [6.0, 6.0]
+        else:                 # a partial map entry: the free registration first, then guided
+            assert reg.calls == [2, 0] and radii == [6.0, 6.0]
