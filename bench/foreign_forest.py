@@ -17,7 +17,8 @@ as the CLI contract says, and prints what the node would publish.
 ``--set solid_state``: Livox-style non-repetitive scans (a 70-deg forward Avia, a 360-deg
 Mid-360 that looks mostly up; livox_ros_driver2 point layout) as map and / or query sensor;
 ``--set snow``: leaf-off queries over 0.4-0.5 m of snow (shrubs and logs buried);
-``--set handheld``: a walker's roll / pitch swing of 8-12 deg in both sessions.
+``--set handheld``: a walker's roll / pitch swing of 8-12 deg in both sessions;
+``--set steep``: 8-14 m of terrain relief.
 
 ``--every 3`` evaluates every 3rd query only, the sparse input a robot that publishes submaps
 12 m apart gives the odometry gate (use another --out; the worlds can be links to a full run's).
@@ -160,8 +161,17 @@ HANDHELD = [
     Scenario('backpack_broadleaf_os64', 122, {'oak': 0.5, 'birch': 0.5}, 400, 'clustered',
              'os1_64', 'os1_64', 6.0, height_m=(1.8, 1.7), sway_deg=8.0, lateral_m=2.0),
 ]
+# Steep ground (``--set steep``): 8-14 m of relief over 15-90 m wavelengths (hillsides,
+# gullies; the default scenarios have 2-4 m).
+STEEP = [
+    Scenario('steep_spruce_os64', 131, {'spruce': 0.8, 'snag': 0.2}, 600, 'poisson', 'os1_64',
+             'os1_64', 4.0, relief_m=8.0),
+    Scenario('gully_mixed_vlp16_reverse', 132, {'oak': 0.3, 'birch': 0.3, 'spruce': 0.4}, 500,
+             'clustered', 'vlp16', 'vlp16', 6.0, relief_m=14.0, reverse=True),
+]
 SCENARIO_SETS = {'default': SCENARIOS, 'solid_state': SOLID_STATE, 'snow': SNOW,
-                 'handheld': HANDHELD, 'all': SCENARIOS + SOLID_STATE + SNOW + HANDHELD}
+                 'handheld': HANDHELD, 'steep': STEEP,
+                 'all': SCENARIOS + SOLID_STATE + SNOW + HANDHELD + STEEP}
 
 
 class SnowSurface:
@@ -546,8 +556,8 @@ def main() -> None:
     ap.add_argument('--only', default='')
     ap.add_argument('--set', default='default', choices=sorted(SCENARIO_SETS),
                     help='scenario set: the default six, solid_state (Livox-style sensors), '
-                         'snow (leaf-off queries over snow), handheld (roll / pitch swing) '
-                         'or all')
+                         'snow (leaf-off queries over snow), handheld (roll / pitch swing), '
+                         'steep (8-14 m relief) or all')
     ap.add_argument('--submaps', type=int, default=SUBMAPS,
                     help="per session (default: 36, or the scenario's own)")
     ap.add_argument('--spacing', type=float, default=4.0, help='m between submaps')

@@ -633,15 +633,12 @@ class Localiser:
         return guided if guided is not None and guided.inlier_count > out.inlier_count else out
 
     def _partial_view(self, query: EncodedQuery) -> bool:
-        """The query saw only part of the azimuths: the share of its polar map's sector columns
-        that hold anything (norm > SEEN_COLUMN; a coverage-weighted column of a sector with
-        under ~1/5 of the cloud's mean count per sector is below it) is under
+        """The query saw only part of the azimuths: its polar map's ``seen_share`` is under
         ``refine.guided_coverage``."""
         limit = self.refine.guided_coverage
         if limit <= 0 or query.polar_map is None:
             return False
-        norms = query.polar_map.flatten(0, 1).norm(dim=0)
-        return float((norms > SEEN_COLUMN).float().mean()) < limit
+        return seen_share(query.polar_map) < limit
 
     def _guided_first(self, query: EncodedQuery, levels, db, index: int):
         """A partial view against a full-view map entry (its stored polar map has at least
@@ -660,20 +657,23 @@ class Localiser:
             start = RegistrationResult(T, 3, 0.0, 0, 0.0, np.eye(6) * FAILED_COVARIANCE,
                                        empty, empty)
             T = self._icp(query, levels, start, 0, db, index).T_cand_query
-        guided = self._register_pair(query.levels, levels, db, index, guide=T)
-        if guided.inlier_count >= 3 and self.refine.candidates:
-            guided = self._icp(query, levels, guided, self.refine.hypotheses, db, index)
-        return dataclasses.replace(self._with_flatness(query, levels, guided, db, index),
-                                   guided=True)
+        return self._guided_from(query, levels, db, index, T)
 
     def _partial_entry(self, db, index: int) -> bool:
         """Map entry ``index`` is a partial view too (or has no polar map to tell)."""
         maps = db.polar_maps(np.array([int(index)])) if hasattr(db, 'polar_maps') else None
         if maps is None:
             return True
-        norms = np.linalg.norm(np.asarray(maps, dtype=np.float32)[0].reshape(-1, maps.shape[-1]),
-                               axis=0)
-        return float((norms > SEEN_COLUMN).mean()) < self.refine.guided_coverage
+        return seen_share(torch.as_tensor(np.asarray(maps))[0]) < self.refine.guided_coverage
+
+    def _guided_from(self, query: EncodedQuery, levels, db, index: int, T: np.ndarray):
+        """The registration guided by T_cand_query ``T`` (4, 4), ICP-refined (when it found
+        inliers), its yaw flatness, marked ``guided``."""
+        guided = self._register_pair(query.levels, levels, db, index, guide=T)
+        if guided.inlier_count >= 3 and self.refine.candidates:
+            guided = self._icp(query, levels, guided, self.refine.hypotheses, db, index)
+        return dataclasses.replace(self._with_flatness(query, levels, guided, db, index),
+                                   guided=True)
 
     def _guided(self, query: EncodedQuery, levels, reg, db, index: int | None, out):
         """The candidate registered again with coarse matches restricted to node pairs near
@@ -685,13 +685,8 @@ class Localiser:
                        dtype=np.float64)
         if index is None or not np.isfinite(T).all():
             return None
-        guided = self._register_pair(query.levels, levels, db, index, guide=T)
-        if guided.inlier_count < 3:
-            return None
-        if self.refine.candidates:
-            guided = self._icp(query, levels, guided, self.refine.hypotheses, db, index)
-        return dataclasses.replace(self._with_flatness(query, levels, guided, db, index),
-                                   guided=True)
+        guided = self._guided_from(query, levels, db, index, T)
+        return guided if guided.inlier_count >= 3 else None
 
     def _refine_unguided(self, query: EncodedQuery, levels, reg, db=None,
                          index: int | None = None, head: bool = True):
@@ -814,6 +809,14 @@ class Localiser:
             prepared = self.candidate_cache.prepared(db, index, levels, head)
             return head.register(q_levels, levels, cand_prepared=prepared, **kwargs)
         return head.register(q_levels, levels, **kwargs)
+
+
+def seen_share(polar_map: torch.Tensor) -> float:
+    """Share of the sector columns of a polar map (C, R, S) that saw anything (column norm >
+    SEEN_COLUMN; with coverage weighting a sector with under ~1/5 of the cloud's mean count
+    per sector is below it): 1 = every azimuth, ~0.25 for a 70-deg field of view."""
+    norms = polar_map.float().flatten(0, 1).norm(dim=0)
+    return float((norms > SEEN_COLUMN).float().mean())
 
 
 def _most_inliers(attempt) -> tuple[int, int]:
