@@ -143,6 +143,9 @@ SOLID_STATE = [
              'poisson', 'mid360', 'avia', 8.0),
     Scenario('os64_map_avia_query', 110, {'spruce': 0.4, 'birch': 0.4, 'snag': 0.2}, 600,
              'clustered', 'os1_64', 'avia', 8.0),
+    # one 0.1-s sweep per submap, no accumulation (map and queries)
+    Scenario('avia_single_sweeps', 113, {'spruce': 0.5, 'birch': 0.3, 'oak': 0.2}, 600,
+             'poisson', 'avia', 'avia', 0.0),
 ]
 # Snow (``--set snow``): leaf-off queries over a snow layer that raises the ground by
 # ``snow_m`` (drifts +-30 %) and buries shrubs and logs; the robot drives on the snow.
