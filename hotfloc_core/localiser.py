@@ -626,8 +626,7 @@ class Localiser:
         fails the inlier or flatness gate, the pose-guided registration (``_guided``) replaces
         it when that has more inliers (it then counts only towards an agreement)."""
         out = self._refine_unguided(query, levels, reg, db, index, head)
-        if (out.inlier_count >= self.min_inliers and not self._too_flat(out)) or \
-                not self._partial_view(query):
+        if self._passes_alone(out) or not self._partial_view(query):
             return out
         guided = self._guided(query, levels, reg, db, index, out)
         return guided if guided is not None and guided.inlier_count > out.inlier_count else out
@@ -647,9 +646,12 @@ class Localiser:
         from the polar yaw start (translation 0) after ICP, ICP-refined, marked ``guided``
         (guided from the yaw start itself with a wider radius localised fewer). None where that
         does not apply (the attempt then runs the usual way)."""
-        if not self._partial_view(query) or self._partial_entry(db, index):
+        if not self._partial_view(query):
             return None
-        T = self._polar_yaw_start(query, db, index)
+        cand_map = self._entry_polar_map(db, index)
+        if cand_map is None or seen_share(cand_map) < self.refine.guided_coverage:
+            return None           # no polar map to tell, or a partial view too
+        T = self._polar_yaw_start(query, db, index, cand_map)
         if T is None:
             return None
         if self.refine.candidates:    # ICP from the yaw start: the guide (no inliers to count)
@@ -659,21 +661,14 @@ class Localiser:
             T = self._icp(query, levels, start, 0, db, index).T_cand_query
         return self._guided_from(query, levels, db, index, T)
 
-    def _partial_entry(self, db, index: int) -> bool:
-        """Map entry ``index`` is a partial view too (or has no polar map to tell)."""
-        maps = db.polar_maps(np.array([int(index)])) if hasattr(db, 'polar_maps') else None
-        if maps is None:
-            return True
-        return seen_share(torch.as_tensor(np.asarray(maps))[0]) < self.refine.guided_coverage
-
     def _guided_from(self, query: EncodedQuery, levels, db, index: int, T: np.ndarray):
-        """The registration guided by T_cand_query ``T`` (4, 4), ICP-refined (when it found
-        inliers), its yaw flatness, marked ``guided``."""
+        """The registration guided by T_cand_query ``T`` (4, 4) (the head marks it
+        ``guided``; ICP and the flatness keep the mark), ICP-refined when it found inliers,
+        with its yaw flatness."""
         guided = self._register_pair(query.levels, levels, db, index, guide=T)
         if guided.inlier_count >= 3 and self.refine.candidates:
             guided = self._icp(query, levels, guided, self.refine.hypotheses, db, index)
-        return dataclasses.replace(self._with_flatness(query, levels, guided, db, index),
-                                   guided=True)
+        return self._with_flatness(query, levels, guided, db, index)
 
     def _guided(self, query: EncodedQuery, levels, reg, db, index: int | None, out):
         """The candidate registered again with coarse matches restricted to node pairs near
@@ -704,7 +699,11 @@ class Localiser:
         if alt is None or not alt.refined:
             return out
         alt = self._with_flatness(query, levels, alt, db, index)
-        return alt if alt.inlier_count >= self.min_inliers and not self._too_flat(alt) else out
+        return alt if self._passes_alone(alt) else out
+
+    def _passes_alone(self, reg) -> bool:
+        """Enough inliers and a determined yaw: the gates that an agreement may waive."""
+        return reg.inlier_count >= self.min_inliers and not self._too_flat(reg)
 
     def _too_flat(self, reg) -> bool:
         flat = getattr(reg, 'yaw_flatness', None)
@@ -787,17 +786,26 @@ class Localiser:
                                     yaw_flatness=None)
         return self._icp(query, levels, start, 0, db, index)
 
-    def _polar_yaw_start(self, query: EncodedQuery, db, index: int | None):
+    def _polar_yaw_start(self, query: EncodedQuery, db, index: int | None,
+                         cand_map: torch.Tensor | None = None):
         """T_cand_query (4, 4) float64 of the polar yaw hypothesis, or None (no polar maps, a
-        map of aerial tiles)."""
-        if index is None or db is None or query.polar_map is None or \
-                not hasattr(db, 'polar_maps') or is_aerial_map(db):
+        map of aerial tiles). ``cand_map``: the entry's ``_entry_polar_map`` when read
+        already."""
+        if query.polar_map is None or db is None or is_aerial_map(db):
+            return None
+        cand_map = self._entry_polar_map(db, index) if cand_map is None else cand_map
+        if cand_map is None:
+            return None
+        return polar_yaw_start(query.polar_map, cand_map,
+                               getattr(self.network, 'polar_weighted', False))
+
+    @staticmethod
+    def _entry_polar_map(db, index: int | None) -> torch.Tensor | None:
+        """Map entry ``index``'s stored polar map (C, R, S) float32, or None (no polar maps)."""
+        if index is None or db is None or not hasattr(db, 'polar_maps'):
             return None
         maps = db.polar_maps(np.array([int(index)]))
-        if maps is None:
-            return None
-        return polar_yaw_start(query.polar_map, torch.from_numpy(np.asarray(maps))[0],
-                               getattr(self.network, 'polar_weighted', False))
+        return None if maps is None else torch.from_numpy(np.asarray(maps))[0]
 
     def _register_pair(self, q_levels, levels, db, index: int, guide: np.ndarray | None = None):
         """One registration (pose-guided with ``guide``, T_cand_query (4, 4)); the map entry's
