@@ -122,6 +122,8 @@ accept:  # Gates a registration must pass for the pose to be published.
     max_yaw_deg: 5.0  # deg, range [0.0, 180.0]
     translation_per_m: 0.05  # m per m travelled, range [0.0, 10.0]
     yaw_per_m_deg: 0.5  # deg per m travelled, range [0.0, 180.0]
+    yaw_bias: true
+    max_yaw_bias_per_m_deg: 3.0  # deg per m travelled, range [0.0, 180.0]
     max_gap_s: 120.0  # s, range [0.0, 86400.0]
     confirm_first: false
     near_miss_m: 1.0  # m, range [0.0, 100.0]

@@ -38,6 +38,8 @@
     accept.odometry.max_yaw_deg: 5.0  # allowed yaw difference to that prediction, before drift; unit deg; range [0.0, 180.0]
     accept.odometry.translation_per_m: 0.05  # odometry drift: tolerance added per metre of odometry path since the reference fix; unit m per m travelled; range [0.0, 10.0]
     accept.odometry.yaw_per_m_deg: 0.5  # odometry yaw drift: tolerance added per metre travelled (0.1 until 2026-12-24 held right fixes of odometry that drifts ~0.6 deg/m; docs/architecture.md "Odometry gate"); unit deg per m travelled; range [0.0, 180.0]
+    accept.odometry.yaw_bias: true  # estimate the odometry's yaw bias (heading error per metre, e.g. a wheel-odometry or gyro bias) from successive published fixes and take it out of the prediction (odometry_gate.YawBias); off = predict with the raw odometry
+    accept.odometry.max_yaw_bias_per_m_deg: 3.0  # the yaw bias estimate is clamped to +- this; unit deg per m travelled; range [0.0, 180.0]
     accept.odometry.max_gap_s: 120.0  # a reference (or held) fix older than this is not trusted: the next fix is published unchecked and becomes the reference; unit s; range [0.0, 86400.0]
     accept.odometry.confirm_first: false  # also hold a fix that has no fresh reference to be checked against (the first one, or the first after max_gap_s) until the next fix agrees with it by odometry (or the speed bound): one fix later, an isolated first alias is never published
     accept.odometry.near_miss_m: 1.0  # a near miss (not accepted, >= accept.agree_inliers, every other gate passed) is published when it lies within this (+ translation_per_m of drift) of the last published fix carried forward by odometry (needs odometry); 0 = never; unit m; range [0.0, 100.0]

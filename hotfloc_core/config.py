@@ -272,6 +272,13 @@ class OdometryGateConfig:
                                 doc='odometry yaw drift: tolerance added per metre travelled '
                                     '(0.1 until 2026-12-24 held right fixes of odometry that '
                                     'drifts ~0.6 deg/m; docs/architecture.md "Odometry gate")')
+    yaw_bias: bool = spec(True, doc="estimate the odometry's yaw bias (heading error per metre, "
+                                    'e.g. a wheel-odometry or gyro bias) from successive '
+                                    'published fixes and take it out of the prediction '
+                                    '(odometry_gate.YawBias); off = predict with the raw '
+                                    'odometry')
+    max_yaw_bias_per_m_deg: float = spec(3.0, lo=0.0, hi=180.0, unit='deg per m travelled',
+                                         doc='the yaw bias estimate is clamped to +- this')
     max_gap_s: float = spec(120.0, lo=0.0, hi=86400.0, unit='s',
                             doc='a reference (or held) fix older than this is not trusted: the '
                                 'next fix is published unchecked and becomes the reference')

@@ -9,10 +9,13 @@ stamps, the new fix at t2 is predicted as
 and published only when its translation and yaw lie within the tolerances of that prediction.
 The tolerances grow with the odometry path length since the reference (odometry drifts):
 ``max_translation_m + translation_per_m * travelled`` and ``max_yaw_deg + yaw_per_m_deg *
-travelled``. A fix that disagrees is held back (``accepted=False``, reason ``odometry_jump: ...``)
-and kept as *pending*; when the next fix agrees with the pending one carried forward by
-odometry, that next fix is published (``confirmed``) and becomes the reference: this is how a
-kidnapped robot (or a wrong first fix) recovers, one fix late. A next fix that agrees with the
+travelled``. The odometry's own yaw bias (a heading error that grows with the path, e.g. a
+wheel-odometry or gyro bias) is estimated from the published fixes and taken out of the
+prediction (``yaw_bias``, ``YawBias``). A fix that disagrees is held back (``accepted=False``,
+reason ``odometry_jump: ...``) and kept as *pending*; when the next fix agrees with the
+pending one carried forward by odometry, that next fix is published (``confirmed``) and
+becomes the reference: this is how a kidnapped robot (or a wrong first fix) recovers, one fix
+late. A next fix that agrees with the
 reference instead drops the pending one.
 
 Without odometry at the fix's stamp (no odometry topic, or none near that stamp) the robot is
@@ -150,6 +153,33 @@ class OdometryTrack:
         return None if a is None or b is None else abs(b - a)
 
 
+class YawBias:
+    """Running estimate of the odometry's yaw bias (degrees of heading error per metre).
+
+    Each pair of successive published fixes (odometry-checked, at least ``MIN_PAIR_M`` of path
+    apart) gives the signed yaw of the uncorrected prediction's error and the path between
+    them; the estimate is their exponentially forgotten ratio (``FORGETTING`` per pair: long
+    baselines weigh more, one odd pair moves it little), 0 until ``MIN_BASE_M`` of path has
+    been observed. The gate clamps it to +-``accept.odometry.max_yaw_bias_per_m_deg``."""
+
+    FORGETTING = 0.8
+    MIN_PAIR_M = 1.0
+    MIN_BASE_M = 5.0
+
+    def __init__(self) -> None:
+        self._err_deg = self._path_m = 0.0
+
+    @property
+    def deg_per_m(self) -> float:
+        return 0.0 if self._path_m < self.MIN_BASE_M else self._err_deg / self._path_m
+
+    def update(self, raw_yaw_error_deg: float, travelled_m: float) -> None:
+        if travelled_m < self.MIN_PAIR_M or not math.isfinite(raw_yaw_error_deg):
+            return
+        self._err_deg = self.FORGETTING * self._err_deg + raw_yaw_error_deg
+        self._path_m = self.FORGETTING * self._path_m + travelled_m
+
+
 @dataclass
 class Fix:
     """A fix the gate remembers: stamp, T_map_body and the odometry pose at that stamp (None:
@@ -177,6 +207,7 @@ class GateDecision:
     tolerance_m: float | None = None
     tolerance_deg: float | None = None
     travelled_m: float | None = None
+    yaw_bias_deg_per_m: float | None = None   # the estimate the prediction was corrected by
 
     def as_pairs(self) -> list[tuple[str, str]]:
         """Diagnostics key/value pairs (empty values where not measured)."""
@@ -187,7 +218,8 @@ class GateDecision:
                 ('odometry_yaw_error_deg', f(self.yaw_error_deg)),
                 ('odometry_tolerance_m', f(self.tolerance_m)),
                 ('odometry_tolerance_deg', f(self.tolerance_deg)),
-                ('odometry_travelled_m', f(self.travelled_m))]
+                ('odometry_travelled_m', f(self.travelled_m)),
+                ('odometry_yaw_bias_deg_per_m', f(self.yaw_bias_deg_per_m))]
 
 
 @dataclass
@@ -213,13 +245,24 @@ def yaw_deg(R: np.ndarray) -> float:
 def pose_difference(T_pred: np.ndarray, T_fix: np.ndarray) -> tuple[float, float]:
     """(translation metres, |yaw| degrees) between a predicted and an observed T_map_body."""
     dt = float(np.linalg.norm(T_fix[:3, 3] - T_pred[:3, 3]))
-    dyaw = abs(yaw_deg(T_pred[:3, :3].T @ T_fix[:3, :3]))
-    return dt, dyaw
+    return dt, abs(signed_yaw_error_deg(T_pred, T_fix))
 
 
-def predict(ref: Fix, T_odom_body: np.ndarray) -> np.ndarray:
-    """T_map_body now = T_map_body(ref) @ inv(T_odom_body(ref)) @ T_odom_body(now)."""
-    return ref.T_map_body @ invert(ref.T_odom_body) @ T_odom_body
+def signed_yaw_error_deg(T_pred: np.ndarray, T_fix: np.ndarray) -> float:
+    """Yaw (degrees, about the predicted body's z) that turns the prediction into the fix."""
+    return yaw_deg(T_pred[:3, :3].T @ T_fix[:3, :3])
+
+
+def predict(ref: Fix, T_odom_body: np.ndarray, yaw_correction_deg: float = 0.0) -> np.ndarray:
+    """T_map_body now = T_map_body(ref) @ inv(T_odom_body(ref)) @ T_odom_body(now), turned by
+    ``yaw_correction_deg`` about its own z (the odometry's estimated yaw bias x path)."""
+    T = ref.T_map_body @ invert(ref.T_odom_body) @ T_odom_body
+    if yaw_correction_deg:
+        a = math.radians(yaw_correction_deg)
+        c, s = math.cos(a), math.sin(a)
+        T = T.copy()
+        T[:3, :3] = T[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return T
 
 
 class OdometryGate:
@@ -237,6 +280,7 @@ class OdometryGate:
         self.reference: Fix | None = None
         self.pending: Fix | None = None
         self.last: GateDecision = GateDecision('off', True)
+        self.yaw_bias = YawBias()
 
     def reset(self) -> None:
         """Forget the reference and any pending fix (e.g. after a map swap)."""
@@ -247,6 +291,18 @@ class OdometryGate:
         return (c.max_translation_m + c.translation_per_m * travelled,
                 c.max_yaw_deg + c.yaw_per_m_deg * travelled)
 
+    def _bias(self) -> float:
+        """Yaw bias (deg per m) the predictions are corrected by (0 when not estimated)."""
+        limit = self.cfg.max_yaw_bias_per_m_deg
+        return float(np.clip(self.yaw_bias.deg_per_m, -limit, limit)) if self.cfg.yaw_bias \
+            else 0.0
+
+    def _travelled(self, ref: Fix, stamp_ns: int, T_odom: np.ndarray) -> float:
+        travelled = self.track.travelled(ref.stamp_ns, stamp_ns)
+        if travelled is None:   # odometry at ref's stamp was known; fall back to displacement
+            travelled = float(np.linalg.norm(T_odom[:3, 3] - ref.T_odom_body[:3, 3]))
+        return travelled
+
     def _against(self, ref: Fix, stamp_ns: int, T_map_body: np.ndarray,
                  T_odom: np.ndarray | None) -> tuple[bool, float, float, float, float, float]:
         if T_odom is None:      # the speed bound: at most max_speed_mps since the reference
@@ -254,12 +310,22 @@ class OdometryGate:
             dt, dyaw = pose_difference(ref.T_map_body, T_map_body)
             tol_t = self.cfg.max_translation_m + travelled
             return dt <= tol_t, dt, dyaw, tol_t, 180.0, travelled
-        travelled = self.track.travelled(ref.stamp_ns, stamp_ns)
-        if travelled is None:   # odometry at ref's stamp was known; fall back to displacement
-            travelled = float(np.linalg.norm(T_odom[:3, 3] - ref.T_odom_body[:3, 3]))
-        dt, dyaw = pose_difference(predict(ref, T_odom), T_map_body)
+        travelled = self._travelled(ref, stamp_ns, T_odom)
+        dt, dyaw = pose_difference(predict(ref, T_odom, self._bias() * travelled), T_map_body)
         tol_t, tol_yaw = self._tolerance(travelled)
         return dt <= tol_t and dyaw <= tol_yaw, dt, dyaw, tol_t, tol_yaw, travelled
+
+    def _bias_text(self) -> str:
+        b = self._bias()
+        return f'; odometry yaw bias {b:+.2f} deg/m taken out' if b else ''
+
+    def _learn_bias(self, ref: Fix, fix: Fix) -> None:
+        """Feed the yaw error of ``fix`` against ``ref``'s uncorrected odometry prediction
+        (both published, both with odometry) to the bias estimate."""
+        if ref.T_odom_body is None or fix.T_odom_body is None:
+            return
+        self.yaw_bias.update(signed_yaw_error_deg(predict(ref, fix.T_odom_body), fix.T_map_body),
+                             self._travelled(ref, fix.stamp_ns, fix.T_odom_body))
 
     def _fresh(self, fix: Fix | None, stamp_ns: int, odometry: bool) -> bool:
         return fix is not None and abs(stamp_ns - fix.stamp_ns) <= self.cfg.max_gap_s * 1e9 \
@@ -297,6 +363,7 @@ class OdometryGate:
         ok, dt, dyaw, tol_t, tol_yaw, travelled = self._against(self.reference, stamp_ns,
                                                                 T_map_body, T_odom)
         if ok:
+            self._learn_bias(self.reference, fix)
             self.reference, self.pending = fix, None
             self.stats.consistent += 1
             return self._set(GateDecision('consistent', True, '', dt, dyaw, tol_t, tol_yaw,
@@ -309,8 +376,8 @@ class OdometryGate:
         self.stats.held += 1
         if odometry:
             reason = (f'{REASON}: {dt:.1f} m / {dyaw:.1f} deg from the odometry prediction '
-                      f'(tolerance {tol_t:.1f} m / {tol_yaw:.1f} deg after {travelled:.1f} m); '
-                      'held until the next fix confirms it')
+                      f'(tolerance {tol_t:.1f} m / {tol_yaw:.1f} deg after {travelled:.1f} m'
+                      f'{self._bias_text()}); held until the next fix confirms it')
         else:
             seconds = abs(stamp_ns - self.reference.stamp_ns) * 1e-9
             reason = (f'{REASON}: {dt:.1f} m from the last published fix {seconds:.1f} s '
@@ -325,11 +392,14 @@ class OdometryGate:
         p_ok, *p_vals = self._against(self.pending, fix.stamp_ns, fix.T_map_body, T_odom)
         if not p_ok:
             return None
+        self._learn_bias(self.pending, fix)
         self.reference, self.pending = fix, None
         self.stats.confirmed += 1
         return self._set(GateDecision('confirmed', True, '', *p_vals))
 
     def _set(self, decision: GateDecision) -> GateDecision:
+        if decision.status not in ('off', 'not_accepted', 'no_odometry'):
+            decision = dataclasses.replace(decision, yaw_bias_deg_per_m=self._bias())
         self.last = decision
         if decision.status == 'held':
             log.info('fix held back: %s', decision.reason)
@@ -371,10 +441,8 @@ class OdometryGate:
                 return None
             ref = self.pending
         T, cov = result.near_miss
-        travelled = self.track.travelled(ref.stamp_ns, result.stamp_ns)
-        if travelled is None:
-            travelled = float(np.linalg.norm(T_odom[:3, 3] - ref.T_odom_body[:3, 3]))
-        pred = predict(ref, T_odom)
+        travelled = self._travelled(ref, result.stamp_ns, T_odom)
+        pred = predict(ref, T_odom, self._bias() * travelled)
         # the whole rotation, not only the yaw: a near miss may be tilted
         dt, dyaw = pose_difference(pred, T)[0], rre_deg(pred, T)
         tol_t = c.near_miss_m + c.translation_per_m * travelled

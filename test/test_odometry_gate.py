@@ -490,19 +490,55 @@ def test_fixes_behind_odometry_that_drifts_in_yaw_are_published_near_misses_keep
     """Odometry drifting 0.6 deg/m in yaw (as the independent generator's does): right fixes
     12 m apart disagree with its prediction by ~7 deg. With the old 0.1 deg/m tolerance they
     are all held (and cannot confirm one another); with the default 0.5 they are published.
-    A near miss 12 m on keeps the tighter near_miss_yaw_per_m_deg: the same disagreement is
-    not promoted."""
+    Without the yaw bias estimate a near miss 12 m on keeps the tighter
+    near_miss_yaw_per_m_deg: the same disagreement is not promoted; with it (the default) the
+    bias is taken out of the prediction and the right near miss is promoted."""
     import dataclasses
 
     stamps, gt, odom = _trajectory(800, speed=2.0, scale_err=0.0, yaw_bias_deg_per_m=0.6)
     every = list(range(0, 740, 60))                      # fixes 12 m apart
-    old, new = _gate(stamps, odom, yaw_per_m_deg=0.1), _gate(stamps, odom)
+    old = _gate(stamps, odom, yaw_per_m_deg=0.1, yaw_bias=False)
+    new, unbiased = _gate(stamps, odom), _gate(stamps, odom, yaw_bias=False)
     assert new.cfg.yaw_per_m_deg == 0.5 and new.cfg.near_miss_yaw_per_m_deg == 0.1
     pub_old = [old.check(int(stamps[i]), gt[i]).published for i in every]
-    pub_new = [new.check(int(stamps[i]), gt[i]).published for i in every]
-    assert pub_new == [True] * len(every)
+    for gate in (new, unbiased):
+        assert [gate.check(int(stamps[i]), gt[i]).published for i in every] == \
+            [True] * len(every)
     assert sum(pub_old[1:]) <= 2                          # the reference, then held
     assert old.last.status == 'held' and 'deg from the odometry prediction' in old.last.reason
     near = dataclasses.replace(_result(int(stamps[every[-1] + 60]), None),
                                near_miss=(gt[every[-1] + 60], np.eye(6)))
-    assert not new.apply(near).accepted                   # ~7 deg > 3 + 0.1 x 12 deg
+    assert not unbiased.apply(near).accepted              # ~7 deg > 3 + 0.1 x 12 deg
+    assert new.last.yaw_bias_deg_per_m == pytest.approx(-0.6, abs=0.05)
+    assert new.apply(near).accepted and new.last.status == 'promoted'
+
+
+def test_yaw_bias_is_learnt_from_published_fixes_and_a_kidnap_is_still_held():
+    """Odometry with a 1.4 deg/m yaw bias (a world of bench/foreign_forest.py --set steep drew
+    that): right fixes 4-8 m apart miss the raw prediction by 5.6-11 deg, beyond the 5 + 0.5 x
+    path tolerance for the longer gaps. The estimate (learnt from the pairs that do pass)
+    takes the bias out, every later right fix is published, and a fix 10 m off is still held;
+    a wrong fix that passed (at most the 5 + 0.5 x 5 deg tolerance off) moves it little."""
+    rng = np.random.default_rng(3)
+    stamps, gt, odom = _trajectory(2000, speed=2.0, scale_err=0.01, yaw_bias_deg_per_m=1.4)
+    every, i = [], 0
+    while i < 1950:
+        every.append(i)
+        i += int(rng.integers(20, 41))                   # 4-8 m apart
+    raw, est = _gate(stamps, odom, yaw_bias=False), _gate(stamps, odom)
+    fixes = [_noisy(gt[i], rng, 0.2, 0.5) for i in every]
+    pub_raw = [raw.check(int(stamps[i]), T).published for i, T in zip(every, fixes)]
+    pub_est = [est.check(int(stamps[i]), T).published for i, T in zip(every, fixes)]
+    assert sum(pub_raw) < 0.8 * len(every)              # the long gaps are held
+    assert all(pub_est[5:])                               # learnt after the first pairs
+    # the odometry turns 1.4 deg/m more to the left than the robot: the fixes lie to the right
+    assert est.last.yaw_bias_deg_per_m == pytest.approx(-1.4, abs=0.3)
+    pairs = dict(est.last.as_pairs())
+    assert pairs['odometry_yaw_bias_deg_per_m'] != ''
+    j = every[-1] + 25
+    kidnap = gt[j] @ make_transform(np.eye(3), [10.0, 0, 0])
+    d = est.check(int(stamps[j]), kidnap)
+    assert not d.published and 'yaw bias' in d.reason
+    before = est._bias()
+    est.yaw_bias.update(before * 5.0 + 7.5, 5.0)          # one odd pair, 7.5 deg off
+    assert abs(est._bias() - before) < 0.3
