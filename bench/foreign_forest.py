@@ -18,7 +18,8 @@ as the CLI contract says, and prints what the node would publish.
 Mid-360 that looks mostly up; livox_ros_driver2 point layout) as map and / or query sensor;
 ``--set snow``: leaf-off queries over 0.4-0.5 m of snow (shrubs and logs buried);
 ``--set handheld``: a walker's roll / pitch swing of 8-12 deg in both sessions;
-``--set steep``: 8-14 m of terrain relief.
+``--set steep``: 8-14 m of terrain relief;
+``--set offset``: revisits up to 6 / 10 m to either side of the mapped line.
 
 ``--every 3`` evaluates every 3rd query only, the sparse input a robot that publishes submaps
 12 m apart gives the odometry gate (use another --out; the worlds can be links to a full run's).
@@ -172,9 +173,18 @@ STEEP = [
     Scenario('gully_mixed_vlp16_reverse', 132, {'oak': 0.3, 'birch': 0.3, 'spruce': 0.4}, 500,
              'clustered', 'vlp16', 'vlp16', 6.0, relief_m=14.0, reverse=True),
 ]
+# Revisits far off the mapped line (``--set offset``): the query path swings up to
+# ``lateral_m`` to either side (a parallel trail, the other side of a stand; the default
+# scenarios stay within 1-2 m), so many queries have no map submap within 3 m.
+OFFSET = [
+    Scenario('offset6_boreal_vlp16', 141, {'spruce': 0.6, 'birch': 0.3, 'snag': 0.1}, 700,
+             'poisson', 'vlp16', 'vlp16', 6.0, lateral_m=6.0),
+    Scenario('offset10_broadleaf_os64_reverse', 142, {'oak': 0.5, 'birch': 0.3, 'spruce': 0.2},
+             450, 'clustered', 'os1_64', 'os1_64', 4.0, reverse=True, lateral_m=10.0),
+]
 SCENARIO_SETS = {'default': SCENARIOS, 'solid_state': SOLID_STATE, 'snow': SNOW,
-                 'handheld': HANDHELD, 'steep': STEEP,
-                 'all': SCENARIOS + SOLID_STATE + SNOW + HANDHELD + STEEP}
+                 'handheld': HANDHELD, 'steep': STEEP, 'offset': OFFSET,
+                 'all': SCENARIOS + SOLID_STATE + SNOW + HANDHELD + STEEP + OFFSET}
 
 
 class SnowSurface:
@@ -560,7 +570,8 @@ def main() -> None:
     ap.add_argument('--set', default='default', choices=sorted(SCENARIO_SETS),
                     help='scenario set: the default six, solid_state (Livox-style sensors), '
                          'snow (leaf-off queries over snow), handheld (roll / pitch swing), '
-                         'steep (8-14 m relief) or all')
+                         'steep (8-14 m relief), offset (revisits 6-10 m off the mapped '
+                         'line) or all')
     ap.add_argument('--submaps', type=int, default=SUBMAPS,
                     help="per session (default: 36, or the scenario's own)")
     ap.add_argument('--spacing', type=float, default=4.0, help='m between submaps')
