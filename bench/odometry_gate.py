@@ -72,8 +72,9 @@ def splice_kidnap(bag: Path, out: Path, part_a: slice, part_b: slice) -> dict:
     return {'kidnap_index': len(a), 'jump_m': jump, 'queries': len(a) + len(b)}
 
 
-def ensure_map(map_path: Path, world: Path, out: Path, fingerprint: str) -> Path:
-    """The held-out map when it was made with these weights, else one built here."""
+def ensure_map(map_path: Path, world: Path, out: Path, fingerprint: str,
+               weights: str | None = None) -> Path:
+    """The held-out map when it was made with these weights, else one built here with them."""
     import json
 
     manifest = map_path / 'manifest.json'
@@ -83,8 +84,9 @@ def ensure_map(map_path: Path, world: Path, out: Path, fingerprint: str) -> Path
 
     built = out / 'map'
     print(f'building a map of {world.name} session 0 (weights changed since {map_path})')
-    if main(['build-map', str(world / 'bags' / 'session_00'), '-o', str(built),
-             '--cloud-topic', '/submap', '--pose-topic', '/gt_pose']):
+    if main(['build-map', str(world / 'bags' / 'session_00'), '-o', str(built), '--overwrite',
+             '--cloud-topic', '/submap', '--pose-topic', '/gt_pose',
+             *(['--weights', weights] if weights else [])]):
         raise SystemExit('build-map failed')
     return built
 
@@ -162,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"kidnap bag {out / 'kidnap'}: {kid['queries']} queries, carried {kid['jump_m']:.1f} "
           f"m before query {kid['kidnap_index']}")
     fingerprint = load_network(args.weights, 'cpu').fingerprint()
-    map_path = ensure_map(Path(args.map), world, out, fingerprint)
+    map_path = ensure_map(Path(args.map), world, out, fingerprint, args.weights)
     cfg = load_config(None, {'accept': {'min_inliers': 3, 'min_inlier_ratio': 0.0}})
     shipped = load_config().accept
     loc = Localiser.from_config(cfg, map_path, args.weights, rerankers=(cfg.reranker,))

@@ -317,7 +317,7 @@ class OdometryGate:
 
     def _bias_text(self) -> str:
         b = self._bias()
-        return f'; odometry yaw bias {b:+.2f} deg/m taken out' if b else ''
+        return f'; odometry yaw bias {b:+.2f} deg/m taken out' if abs(b) >= 0.005 else ''
 
     def _learn_bias(self, ref: Fix, fix: Fix) -> None:
         """Feed the yaw error of ``fix`` against ``ref``'s uncorrected odometry prediction
