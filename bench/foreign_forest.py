@@ -204,9 +204,14 @@ class SnowSurface:
         return self.terrain.z(xy) + self.depth * (1.0 + 0.3 * drift)
 
 
+def snow_covered(sc: Scenario, session: int) -> bool:
+    """``session`` is the query session of a snow scenario."""
+    return bool(session) and sc.query_season == 'snow' and sc.snow_m > 0
+
+
 def ground(world, sc: Scenario, session: int):
     """The surface the robot drives on and the scanner sees in ``session``."""
-    if session and sc.query_season == 'snow' and sc.snow_m > 0:
+    if snow_covered(sc, session):
         return SnowSurface(world.terrain, sc.snow_m, sc.seed)
     return world.terrain
 
@@ -278,7 +283,7 @@ def session_mesh(world: World, sc: Scenario, session: int) -> tuple[np.ndarray, 
     """The world as it is in ``session``: session 1 has felled trees, saplings, its season."""
     rng = np.random.default_rng([sc.seed, 77, session])
     leaf_on = session == 0 or sc.query_season not in ('winter', 'snow')
-    snow = session > 0 and sc.query_season == 'snow'
+    snow = snow_covered(sc, session)
     mesh = fw.Mesh()
     ground(world, sc, session).mesh(world.lo, world.hi, mesh)
     felled = rng.uniform(size=len(world.stems)) < (sc.change if session else 0.0)

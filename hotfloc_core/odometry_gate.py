@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from hotfloc_core.config import OdometryGateConfig
-from hotfloc_core.geometry import interpolate_pose, invert, rre_deg
+from hotfloc_core.geometry import interpolate_pose, invert, rotation_z, rre_deg
 from hotfloc_core.types import LocalisationResult
 
 log = logging.getLogger(__name__)
@@ -258,10 +258,7 @@ def predict(ref: Fix, T_odom_body: np.ndarray, yaw_correction_deg: float = 0.0) 
     ``yaw_correction_deg`` about its own z (the odometry's estimated yaw bias x path)."""
     T = ref.T_map_body @ invert(ref.T_odom_body) @ T_odom_body
     if yaw_correction_deg:
-        a = math.radians(yaw_correction_deg)
-        c, s = math.cos(a), math.sin(a)
-        T = T.copy()
-        T[:3, :3] = T[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        T[:3, :3] = T[:3, :3] @ rotation_z(math.radians(yaw_correction_deg))
     return T
 
 
