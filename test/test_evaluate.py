@@ -114,6 +114,13 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
             est = estimate_pose(res, loc.database)
             np.testing.assert_allclose(np.reshape(row['T_map_est'], (4, 4)), est, atol=1e-6)
             assert row['accepted'] == res.accepted
+            # the settled registration's numbers are the Localiser's, for tracing a pose
+            settled, reg = row['settled'], res.registration
+            assert settled['matched_index'] == res.matched_index
+            assert settled['reason'] == res.reason and (res.accepted or res.reason)
+            assert settled['inliers'] == reg.inlier_count
+            assert settled['correspondences'] == reg.correspondences >= reg.inlier_count
+            assert settled['inlier_ratio'] == pytest.approx(reg.inlier_ratio)
 
 
 @pytest.mark.slow

@@ -43,6 +43,8 @@ class QueryRecord:
         registration; peers: their registration's inliers); None when there is none.
     passes_other_gates: whether the estimate passes the gates other than the confidence
         threshold (ours: inlier ratio and re-rank score); see hotfloc_core.eval.gates.
+    settled: ours: the settled registration's numbers and the localiser's reason
+        (``settled_summary``), written per query to the JSON; empty for peers.
     """
 
     stamp_ns: int
@@ -54,6 +56,7 @@ class QueryRecord:
     matched_index: int | None = None
     confidence: float | None = None
     passes_other_gates: bool = True
+    settled: dict = field(default_factory=dict)
 
 
 def radius_key(r: float) -> str:

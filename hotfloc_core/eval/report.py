@@ -67,7 +67,9 @@ def build_payload(run: EvalRun, *, radii_m: list[float], map_path: str, queries:
 def per_query_rows(run: EvalRun, success_rte_m: float = 2.0, success_rre_deg: float = 5.0
                    ) -> dict[str, list[dict]]:
     """{method: [{stamp_ns, top5 (map indices), T_map_est (16 floats row-major or None),
-    accepted, rte_m, rre_deg, success}]} in query order (for re-scoring and cross-checks)."""
+    accepted, rte_m, rre_deg, success[, settled]}]} in query order (for re-scoring and
+    cross-checks); ``settled`` (ours only): the settled registration's map entry, inliers,
+    correspondences, inlier ratio, fitness, yaw flatness, guided, refined and the reason."""
     from hotfloc_core.eval.metrics import pose_errors
 
     out = {}
@@ -81,6 +83,8 @@ def per_query_rows(run: EvalRun, success_rte_m: float = 2.0, success_rre_deg: fl
                          [float(v) for v in np.asarray(r.T_map_est).reshape(-1)],
                          'accepted': bool(r.accepted), 'rte_m': rte, 'rre_deg': rre,
                          'success': bool(rte < success_rte_m and rre < success_rre_deg)})
+            if r.settled:
+                rows[-1]['settled'] = dict(r.settled)
         out[method] = rows
     return out
 

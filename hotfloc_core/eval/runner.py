@@ -185,6 +185,25 @@ class _Peers:
         return out
 
 
+def settled_summary(res) -> dict:
+    """The settled registration of a LocalisationResult as JSON-ready numbers: map entry,
+    inliers, correspondences, inlier ratio, fitness, yaw flatness (None = not computed),
+    guided, ICP-refined, and the localiser's reason when it did not accept (for tracing a
+    wrong or missing pose without re-running)."""
+    reg = res.registration
+    out = {'matched_index': None if res.matched_index is None else int(res.matched_index),
+           'reason': res.reason}
+    if reg is not None:
+        flat = getattr(reg, 'yaw_flatness', None)
+        out.update({'inliers': int(reg.inlier_count),
+                    'correspondences': int(reg.correspondences),
+                    'inlier_ratio': float(reg.inlier_ratio), 'fitness': float(reg.fitness),
+                    'yaw_flatness': None if flat is None else float(flat),
+                    'guided': bool(getattr(reg, 'guided', False)),
+                    'refined': bool(reg.refined)})
+    return out
+
+
 def passes_other_gates(localiser: Localiser, res) -> bool:
     """Whether the settled registration passes every gate but ``accept.min_inliers`` (the
     threshold the precision-recall curve sweeps; hotfloc_core.eval.gates). A registration that
@@ -253,7 +272,7 @@ def run_evaluation(localiser: Localiser, queries: Iterable[tuple[Submap, np.ndar
                 query.stamp_ns, T_gt, np.array([c.index for c in res.candidates], np.int64),
                 estimate_pose(res, db), res.accepted, dict(res.timings_ms), res.matched_index,
                 None if reg is None else float(reg.inlier_count),
-                passes_other_gates(localiser, res)))
+                passes_other_gates(localiser, res), settled_summary(res)))
         if peer_runner is not None:
             got = peer_runner.run(query.stamp_ns, T_gt, query.points, records[pair_method][-1],
                                   localiser.top_k)
