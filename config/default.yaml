@@ -105,7 +105,7 @@ accept:  # Gates a registration must pass for the pose to be published.
   free_registrations: 2  # candidates, range [1, 100]
   promising_inliers: 40  # correspondences, range [0, 100000]
   continue_inliers: 40  # correspondences, range [0, 100000]
-  min_inliers: 70  # correspondences, range [3, 100000]
+  min_inliers: 90  # correspondences, range [3, 100000]
   agree_inliers: 40  # correspondences, range [0, 100000]
   agree_m: 1.0  # m, range [0.0, 100.0]
   agree_deg: 2.0  # deg, range [0.0, 180.0]

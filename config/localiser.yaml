@@ -22,7 +22,7 @@
     accept.free_registrations: 2  # adaptive: attempts made before a query without an attempt of continue_inliers is given up; unit candidates; range [1, 100]
     accept.promising_inliers: 40  # adaptive: head inliers (before ICP) that make an attempt worth refining (bench/policy.py: below 40 none of 261 validation attempts passed after ICP); unit correspondences; range [0, 100000]
     accept.continue_inliers: 40  # adaptive: registering goes on past free_registrations only while some attempt reached this many inliers (head or after ICP); 50: 2.10 -> 1.86 registrations per held-out query and ~10 % less time there, but 4 of 1116 benchmark queries less localised (docs/evaluation.md); unit correspondences; range [0, 100000]
-    accept.min_inliers: 70  # accept.min_inliers; unit correspondences; range [3, 100000]
+    accept.min_inliers: 90  # a registration passes alone with this many inliers; set for the shipped head 5b937f04 (it gives right and wrong poses more inliers than the previous head, whose gate was 70; docs/evaluation.md "Registration head"); unit correspondences; range [3, 100000]
     accept.agree_inliers: 40  # adaptive: two attempts against different map entries, each with at least this many inliers (and passing the other gates), whose map poses agree within agree_m / agree_deg are accepted (the one with more inliers); 0 = off (bench/policy.py); unit correspondences; range [0, 100000]
     accept.agree_m: 1.0  # accept.agree_m; unit m; range [0.0, 100.0]
     accept.agree_deg: 2.0  # accept.agree_deg; unit deg; range [0.0, 180.0]

@@ -342,7 +342,11 @@ class AcceptConfig:
                                      'or after ICP); 50: 2.10 -> 1.86 registrations per '
                                      'held-out query and ~10 % less time there, but 4 of 1116 '
                                      'benchmark queries less localised (docs/evaluation.md)')
-    min_inliers: int = spec(70, lo=3, hi=100_000, unit='correspondences')
+    min_inliers: int = spec(90, lo=3, hi=100_000, unit='correspondences',
+                            doc='a registration passes alone with this many inliers; set '
+                                'for the shipped head 5b937f04 (it gives right and wrong '
+                                'poses more inliers than the previous head, whose gate was '
+                                '70; docs/evaluation.md "Registration head")')
     agree_inliers: int = spec(40, lo=0, hi=100_000, unit='correspondences',
                               doc='adaptive: two attempts against different map entries, each '
                                   'with at least this many inliers (and passing the other '

@@ -11,6 +11,7 @@ import pytest
 import yaml
 from node_fixtures import NODE_OVERRIDES, make_test_map
 
+from hotfloc_core.config import HotflocConfig
 from hotfloc_core.eval.metrics import QueryRecord, compute_metrics
 from hotfloc_core.eval.runner import run_from_poses
 from hotfloc_core.geometry import make_transform
@@ -59,7 +60,8 @@ def test_offline_and_via_ros_publish_the_same(tmp_path, capsys):
     # localiser's decision, at the lowest recorded inlier count it publishes more
     curve = off['results']['none']['pr_curve']
     op = curve['operating_point']
-    assert op['threshold'] == NODE_OVERRIDES.get('accept', {}).get('min_inliers', 70)
+    assert op['threshold'] == NODE_OVERRIDES.get('accept', {}).get(
+        'min_inliers', HotflocConfig().accept.min_inliers)
     assert (op['recall'], op['wrong']) == (pytest.approx(0.4), pytest.approx(0.2))
     assert curve['threshold'][0] < op['threshold'] < curve['threshold'][-1]
     assert 'pr_curve' not in ros['results']['none']       # no rejected poses over DDS
