@@ -132,3 +132,24 @@ def test_rates_are_none_without_denominator_and_runtime_counts_every_query():
     assert m['num_queries'] == 0 and m['recall_at_1'] == {'3': None}
     assert m['success_rate_all'] is None and m['accepted_precision'] is None
     assert m['runtime_ms']['total']['mean'] == 5.0
+
+
+def test_wrong_poses_table_lists_only_accepted_misses_of_ours():
+    from hotfloc_core.eval.report import wrong_poses_table
+
+    def row(accepted, success, settled):
+        return {'stamp_ns': 7, 'top5': [1], 'T_map_est': None, 'accepted': accepted,
+                'rte_m': 3.25, 'rre_deg': 9.4, 'success': success, **settled}
+
+    reg = {'settled': {'matched_index': 4, 'reason': '', 'inliers': 132,
+                       'correspondences': 1473, 'inlier_ratio': 0.09, 'fitness': 0.903,
+                       'yaw_flatness': None, 'guided': False, 'refined': True}}
+    payload = {'per_query': {
+        'msgv': [row(True, True, reg), row(True, False, reg), row(False, False, reg)],
+        'scan_context': [row(True, False, {})]}}     # peers carry no settled registration
+    table = wrong_poses_table(payload)
+    body = table.splitlines()[2:]
+    assert len(body) == 1 and body[0].startswith('| msgv | 1 | 7 | 3.25 | 9.4 | 4 | 132 | 1473 ')
+    assert '| - | no |' in body[0]                   # flatness not computed, not guided
+    payload['per_query']['msgv'][1]['success'] = True
+    assert wrong_poses_table(payload) is None

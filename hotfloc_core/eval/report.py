@@ -218,6 +218,29 @@ def runtime_table(payload: dict) -> str:
     return '\n'.join(lines)
 
 
+def wrong_poses_table(payload: dict) -> str | None:
+    """Markdown table of every pose one of our re-rankers accepted outside the success
+    thresholds, with its settled registration (per_query ``settled``); None when there is none.
+    """
+    rows = []
+    for method, queries in payload.get('per_query', {}).items():
+        for i, q in enumerate(queries):
+            s = q.get('settled')
+            if s is None or not q['accepted'] or q['success']:
+                continue
+            flat = s.get('yaw_flatness')
+            rows.append(f"| {method} | {i} | {q['stamp_ns']} | {q['rte_m']:.2f} | "
+                        f"{q['rre_deg']:.1f} | {s.get('matched_index')} | {s.get('inliers')} | "
+                        f"{s.get('correspondences')} | {s.get('fitness', float('nan')):.3f} | "
+                        f"{'-' if flat is None else f'{flat:.2f}'} | "
+                        f"{'yes' if s.get('guided') else 'no'} |")
+    if not rows:
+        return None
+    return '\n'.join(['| method | query | stamp ns | RTE m | RRE deg | map entry | inliers | '
+                      'correspondences | fitness | yaw flatness | guided |',
+                      '|---|---|---|---|---|---|---|---|---|---|---|', *rows])
+
+
 def _gate_sections(payload: dict) -> list[str]:
     out = []
     gated = gated_peers_table(payload)
@@ -231,6 +254,11 @@ def _gate_sections(payload: dict) -> list[str]:
     pr = pr_table(payload)
     if pr is not None:
         out += ['## Acceptance threshold operating points (all evaluated queries)', '', pr, '']
+    wrong = wrong_poses_table(payload)
+    if wrong is not None:
+        out += ['## Wrong accepted poses (ours) and their settled registrations', '',
+                'Query = position in the evaluated order (`per_query` of the JSON); yaw '
+                'flatness "-" = not computed (an agreement or a near miss).', '', wrong, '']
     return out
 
 
