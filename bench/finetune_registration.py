@@ -10,6 +10,9 @@ worlds against each query's ground-truth nearest database submap (the trainer's 
     .venv/bin/python bench/finetune_registration.py weights/cpu-small.safetensors \\
         --train data/train/train --val data/train/val/mixed_2000 data/train/val/mixed_2001 \\
         --pairs 400 --steps 3000 --out runs/reg_finetune.safetensors
+
+`hotfloc train` runs the same fine-tune as its registration stage (``train.registration``,
+config/train_registration.yaml: the shipped head's recipe).
 """
 
 from __future__ import annotations
@@ -19,36 +22,6 @@ import json
 import sys
 import time
 from pathlib import Path
-
-
-def make_pairs(data, n: int, radius_m: float, seed: int, shift_m: float):
-    """n (query points, cand points, T_cand_query) with a random yaw / shift on the query."""
-    import numpy as np
-
-    from hotfloc_core.geometry import invert, make_transform, rotation_z
-
-    rng = np.random.default_rng(seed)
-    near = data.neighbours(radius_m)
-    anchors = [i for i in range(len(data))
-               if any(data.session[j] != data.session[i] for j in near[i])]
-    out = []
-    for a in rng.choice(anchors, size=n, replace=len(anchors) < n):
-        others = [j for j in near[a] if data.session[j] != data.session[a]]
-        c = int(rng.choice(others))
-        T_aug = make_transform(rotation_z(rng.uniform(-np.pi, np.pi)),
-                               [*rng.uniform(-shift_m, shift_m, 2), 0.0])
-        q = (data.points[a] @ T_aug[:3, :3].T + T_aug[:3, 3]).astype(np.float32)
-        out.append((q, data.points[c], data.T_cand_query(c, int(a)) @ invert(T_aug)))
-    return out
-
-
-def gt_pair_success(net, data, max_pairs: int, radius_m: float) -> dict[str, float]:
-    from hotfloc_core.train.validation import ValidationSplit, validate
-
-    split = ValidationSplit.make(data, radius_m, max_pairs)
-    m = validate(net, data, split, 'cpu', 10, radius_m, max_pairs)
-    return {k: m[k] for k in ('reg_success_gt_pairs', 'rte_m_gt_pairs', 'rre_deg_gt_pairs',
-                              'recall_at_1')}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,9 +46,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from hotfloc_core.config import HotflocConfig
     from hotfloc_core.model.network import load_network, save_derived
-    from hotfloc_core.model.registration_finetune import cache_pairs, finetune_registration_head
+    from hotfloc_core.model.registration_finetune import (
+        cache_pairs,
+        finetune_registration_head,
+        random_pairs,
+    )
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.datasets import SubmapSet
+    from hotfloc_core.train.validation import gt_pair_registration
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -85,12 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     val = SubmapSet.load(args.val, pre, args.cache)
     report: dict = {'weights': args.weights, 'pairs': args.pairs, 'steps': args.steps,
                     'lr': args.lr, 'seed': args.seed}
-    report['before'] = gt_pair_success(net, val, args.val_pairs, 3.0)
+    report['before'] = gt_pair_registration(net, val, args.val_pairs)
     print('before:', json.dumps(report['before']), flush=True)
     t0 = time.perf_counter()
     with torch.no_grad():       # not inference_mode: the cached levels feed autograd
-        cached = cache_pairs(net, make_pairs(train, args.pairs, args.radius, args.seed,
-                                             args.shift))
+        cached = cache_pairs(net, random_pairs(train, args.pairs, args.radius, args.seed,
+                                               args.shift))
     report['encode_s'] = time.perf_counter() - t0
     t0 = time.perf_counter()
     hist = finetune_registration_head(net.registration, cached, args.steps, lr=args.lr,
@@ -101,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     report['loss_first_tenth'] = h[:k].mean(0).tolist()
     report['loss_last_tenth'] = h[-k:].mean(0).tolist()
     net.eval()
-    report['after'] = gt_pair_success(net, val, args.val_pairs, 3.0)
+    report['after'] = gt_pair_registration(net, val, args.val_pairs)
     print('after:', json.dumps(report['after']), flush=True)
     if args.out:
         save_derived(net, args.weights, args.out, 'registration_finetune', {

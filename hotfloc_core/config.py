@@ -627,6 +627,30 @@ class TrainLocalContextConfig:
 
 
 @dataclass
+class TrainRegistrationConfig:
+    """Registration head stage of `hotfloc train` (model/registration_finetune.py): head only.
+
+    Runs after the polar and local context stages when steps > 0: pairs of submaps of
+    different sessions of one world within pair_radius_m, the query turned by a random yaw and
+    shifted up to shift_m (folded into the ground truth), encoded once by the frozen backbone;
+    then Adam steps on the head's coarse and fine matching losses. Resumes per stage: a
+    finished stage's file is reused, an unfinished one starts again (minutes)."""
+
+    steps: int = spec(0, lo=0, hi=10_000_000, unit='steps', doc='0 = no registration stage')
+    init_from: str = spec('', doc='weights file giving every other part of the network, when '
+                                  'no earlier stage ran in this command')
+    data: list[str] = spec([], doc='training worlds of this stage; empty = train.data')
+    pairs: int = spec(1000, lo=1, hi=1_000_000, unit='pairs', doc='cached cross-session pairs')
+    pair_radius_m: float = spec(4.0, lo=0.1, hi=500.0, unit='m')
+    shift_m: float = spec(3.0, lo=0.0, hi=100.0, unit='m', doc='random query shift per axis')
+    lr: float = spec(1e-3, lo=1e-7, hi=1.0, doc='Adam, constant')
+    seed: int = spec(0, lo=0, doc="pair draw and order (its own: the shipped head's run used 0)")
+    val_data: list[str] = spec([], doc='worlds whose ground-truth nearest pairs are registered '
+                                       'before and after (reported); empty = none')
+    val_pairs: int = spec(80, lo=1, hi=100_000, unit='pairs')
+
+
+@dataclass
 class TrainGenerateConfig:
     """Simulator worlds `hotfloc train` writes first where missing (train/worlds.py)."""
 
@@ -681,6 +705,7 @@ class TrainConfig:
     augment: TrainAugmentConfig = section(TrainAugmentConfig)
     polar: TrainPolarConfig = section(TrainPolarConfig)
     local_context: TrainLocalContextConfig = section(TrainLocalContextConfig)
+    registration: TrainRegistrationConfig = section(TrainRegistrationConfig)
     generate: TrainGenerateConfig = section(TrainGenerateConfig)
 
 

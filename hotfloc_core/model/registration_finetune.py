@@ -31,6 +31,31 @@ class CachedPair:
     T_cand_query: np.ndarray
 
 
+def random_pairs(data, n: int, radius_m: float, seed: int, shift_m: float
+                 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """n (query points (N, 3), cand points (M, 3), (4, 4) T_cand_query) pairs of a SubmapSet:
+    submaps of different sessions within ``radius_m`` (world frame), the query turned by a
+    random yaw about its origin and shifted up to ``shift_m`` in x and y (folded into the
+    ground truth); seeded, anchors drawn with replacement only when there are fewer than n."""
+    from hotfloc_core.geometry import invert, make_transform, rotation_z
+
+    rng = np.random.default_rng(seed)
+    near = data.neighbours(radius_m)
+    anchors = [i for i in range(len(data))
+               if any(data.session[j] != data.session[i] for j in near[i])]
+    if not anchors:
+        raise HotflocError(f'no cross-session submap pairs within {radius_m:g} m in the data')
+    out = []
+    for a in rng.choice(anchors, size=n, replace=len(anchors) < n):
+        others = [j for j in near[a] if data.session[j] != data.session[a]]
+        c = int(rng.choice(others))
+        T_aug = make_transform(rotation_z(rng.uniform(-np.pi, np.pi)),
+                               [*rng.uniform(-shift_m, shift_m, 2), 0.0])
+        q = (data.points[a] @ T_aug[:3, :3].T + T_aug[:3, 3]).astype(np.float32)
+        out.append((q, data.points[c], data.T_cand_query(c, int(a)) @ invert(T_aug)))
+    return out
+
+
 def _detached(levels: list[LevelFeatures]) -> list[LevelFeatures]:
     # clone() turns inference-mode tensors into normal ones usable under autograd
     return [LevelFeatures(lv.xyz.clone(), lv.feats.clone(), lv.parent.clone(), lv.batch.clone())

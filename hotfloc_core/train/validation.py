@@ -101,6 +101,17 @@ def validate(net, data: SubmapSet, split: ValidationSplit, device: str = 'cpu',
         net.train(was_training)
 
 
+def gt_pair_registration(net, data: SubmapSet, max_pairs: int, radius_m: float = 3.0
+                         ) -> dict[str, float]:
+    """Registration success (2 m / 5 deg), mean RTE / RRE of up to ``max_pairs`` queries
+    against their ground-truth nearest database submap, and the descriptor's R@1 (session 0
+    pooled = database, ``radius_m``): the registration stage's before / after report."""
+    split = ValidationSplit.make(data, radius_m, max_pairs)
+    m = validate(net, data, split, 'cpu', 10, radius_m, max_pairs)
+    return {k: m[k] for k in ('reg_success_gt_pairs', 'rte_m_gt_pairs', 'rre_deg_gt_pairs',
+                              'recall_at_1')}
+
+
 def _registration(net, data, split, q_levels, db_levels, top1, ok, max_pairs, rte_thr, rre_thr):
     chosen = np.flatnonzero(ok)[:max_pairs]
     if len(chosen) == 0 or getattr(net, 'registration', None) is None:

@@ -3,8 +3,9 @@
 Missing simulator worlds named by ``train.generate`` are written first (train/worlds.py), so one
 command makes the data and trains. With ``train.polar.steps`` > 0 the polar descriptor stage
 runs first (train/polar_trainer.py), then with ``train.local_context.steps`` > 0 the local
-context stage (SpectralGV's keypoint features; commands/train_local_context.py); then the two
-joint stages (stage 1 PR, stage 2 joint) run when they have epochs."""
+context stage (SpectralGV's keypoint features; commands/train_local_context.py), then with
+``train.registration.steps`` > 0 the registration head stage (commands/train_registration.py);
+then the two joint stages (stage 1 PR, stage 2 joint) run when they have epochs."""
 
 from __future__ import annotations
 
@@ -49,17 +50,27 @@ def run(args: argparse.Namespace) -> int:
     net = None
     joint = cfg.train.stage1.epochs + cfg.train.stage2.epochs
     local = cfg.train.local_context.steps > 0
+    reg = cfg.train.registration.steps > 0
+    records = None      # the file of the last finished stage (its records are kept)
     if cfg.train.polar.steps > 0:
         net, done = _run_polar(cfg, out, args)
-        if not done or (joint == 0 and not local):
+        if not done or (joint == 0 and not local and not reg):
             return _stage_end(args, out, 'polar', 'polar_final.safetensors', done)
+        records = out / 'polar_final.safetensors'
     if local:
         from hotfloc_ros.commands.train_local_context import FINAL_NAME, run_local_context
 
-        net, done = run_local_context(cfg, out, args, net,
-                                      records_from=out / 'polar_final.safetensors')
-        if not done or joint == 0:
+        net, done = run_local_context(cfg, out, args, net, records_from=records)
+        if not done or (joint == 0 and not reg):
             return _stage_end(args, out, 'local context', FINAL_NAME, done)
+        records = out / FINAL_NAME
+    if reg:
+        from hotfloc_ros.commands import train_registration
+
+        net, done = train_registration.run_registration(cfg, out, args, net,
+                                                        records_from=records)
+        if not done or joint == 0:
+            return _stage_end(args, out, 'registration', train_registration.FINAL_NAME, done)
     trainer = Trainer(cfg, out, net=net)
     if args.resume and trainer.checkpoint_path.is_file():
         trainer.resume()

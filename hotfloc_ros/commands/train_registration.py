@@ -1,0 +1,97 @@
+"""The registration head stage of `hotfloc train` (``train.registration.steps`` > 0).
+
+Runs after the polar and local context stages (on their network) or on its own from
+``train.registration.init_from``; head-only fine-tune on cached cross-session pairs
+(hotfloc_core/model/registration_finetune.py); writes ``OUT/registration_final.safetensors``
+(every other tensor and record of the start network kept, the stage's record added as
+``registration_finetune`` metadata). The stage is minutes long and resumes per stage: with
+``--resume`` a finished stage's file is loaded, an unfinished one starts again."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+FINAL_NAME = 'registration_final.safetensors'
+# Metadata of the start file that describes tensors this stage keeps unchanged.
+KEPT_METADATA = ('stage', 'global_step', 'train_seed', 'val_metrics', 'polar_train',
+                 'polar_fusion', 'local_context_train', 'inference_settings')
+
+
+def run_registration(cfg, out: Path, args: argparse.Namespace, net=None,
+                     records_from: Path | None = None):
+    """Fine-tune the head; returns (network, finished). ``net``: the previous stage's network,
+    whose file ``records_from`` holds the records the export keeps (without ``net`` they and
+    the network come from ``train.registration.init_from``)."""
+    import numpy as np
+    import torch
+
+    from hotfloc_core.config_base import to_dict
+    from hotfloc_core.errors import ConfigError
+    from hotfloc_core.model.network import load_network, read_metadata, save_network
+    from hotfloc_core.model.registration_finetune import (
+        cache_pairs,
+        finetune_registration_head,
+        random_pairs,
+    )
+    from hotfloc_core.preprocess import Preprocessor
+    from hotfloc_core.train.datasets import SubmapSet
+    from hotfloc_core.train.validation import gt_pair_registration
+
+    rc = cfg.train.registration
+    final = out / FINAL_NAME
+    if args.resume and final.is_file():
+        log.info('registration stage already finished: %s', final)
+        return load_network(final), True
+    if args.max_minutes is not None and args.max_minutes <= 0:
+        return net, False
+    torch.manual_seed(rc.seed)     # before a load, as bench/finetune_registration.py does
+    torch.set_num_threads(cfg.train.num_threads)
+    if net is None:
+        if not rc.init_from:
+            raise ConfigError('train.registration.init_from: a weights file is needed when no '
+                              'earlier stage runs before the registration stage')
+        records_from = Path(rc.init_from)
+        net = load_network(rc.init_from)
+    source_meta = read_metadata(records_from) if records_from and records_from.is_file() else {}
+    net = net.eval()
+    pre = Preprocessor.from_config(cfg.preprocess)
+    paths = rc.data or cfg.train.data
+    train = SubmapSet.load(paths, pre, cfg.train.cache_dir)
+    val = SubmapSet.load(rc.val_data, pre, cfg.train.cache_dir) if rc.val_data else None
+    record: dict = {'stage': 'hotfloc train (train.registration)', **to_dict(rc),
+                    'data': list(paths)}
+    if val is not None:
+        record['before'] = gt_pair_registration(net, val, rc.val_pairs)
+        log.info('registration stage, before: %s', record['before'])
+    t0 = time.perf_counter()
+    with torch.no_grad():       # not inference_mode: the cached levels feed autograd
+        cached = cache_pairs(net, random_pairs(train, rc.pairs, rc.pair_radius_m, rc.seed,
+                                               rc.shift_m))
+    record['encode_s'] = round(time.perf_counter() - t0, 1)
+    t0 = time.perf_counter()
+    hist = finetune_registration_head(net.registration, cached, rc.steps, lr=rc.lr,
+                                      seed=rc.seed)
+    record['finetune_s'] = round(time.perf_counter() - t0, 1)
+    record['steps_per_s'] = round(rc.steps / max(record['finetune_s'], 1e-9), 2)
+    h = np.asarray(hist)
+    k = max(1, len(h) // 10)
+    record['loss_first_tenth'] = h[:k].mean(0).tolist()
+    record['loss_last_tenth'] = h[-k:].mean(0).tolist()
+    net.eval()
+    if val is not None:
+        record['after'] = gt_pair_registration(net, val, rc.val_pairs)
+        log.info('registration stage, after: %s', record['after'])
+    meta = {k: v for k, v in source_meta.items() if k in KEPT_METADATA}
+    meta['registration_finetune'] = json.dumps(record)
+    save_network(net, final, meta)
+    print(f"hotfloc train: registration stage {rc.steps} steps in {record['finetune_s']} s "
+          f"({record['steps_per_s']} steps/s, {rc.pairs} pairs encoded in "
+          f"{record['encode_s']} s); coarse / fine loss {record['loss_first_tenth']} -> "
+          f"{record['loss_last_tenth']}")
+    return net, True
