@@ -266,6 +266,17 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
     lr: 0.002  # range [1e-07, 1.0]
     val_every: 200  # steps, range [1, 1000000]
     val_top_k: 20  # candidates, range [2, 1000]
+  registration:  # Registration head stage of `hotfloc train` (model/registration_finetune.py): head only.
+    steps: 0  # steps, range [0, 10000000]
+    init_from: ''
+    data: []
+    pairs: 1000  # pairs, range [1, 1000000]
+    pair_radius_m: 4.0  # m, range [0.1, 500.0]
+    shift_m: 3.0  # m, range [0.0, 100.0]
+    lr: 0.001  # range [1e-07, 1.0]
+    seed: 0  # range [0, ]
+    val_data: []
+    val_pairs: 80  # pairs, range [1, 100000]
   generate:  # Simulator worlds `hotfloc train` writes first where missing (train/worlds.py).
     train_seeds: ''
     fusion_seeds: ''
