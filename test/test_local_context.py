@@ -236,10 +236,7 @@ def test_hotfloc_train_local_context_stage_end_to_end(tmp_path):
     """`hotfloc train` with only train.local_context: --max-minutes 0 stops before a step,
     --resume finishes and --export writes a loadable model whose head was trained, whose other
     tensors and fingerprint are init_from's, and whose metadata records the stage."""
-    import yaml
-    from train_helpers import make_run
-
-    from hotfloc_ros.cli import main as cli_main
+    from train_helpers import make_run, train_stopped_then_resumed
 
     runs = [make_run(tmp_path / f'run{s}', seed=40 + s, n_per_session=8) for s in range(2)]
     model = {'backbone': {'channels': [8, 16, 8], 'num_heads': [2, 2, 2], 'num_blocks': [1, 1],
@@ -262,12 +259,7 @@ def test_hotfloc_train_local_context_stage_end_to_end(tmp_path):
                   'num_threads': 1, 'seed': 3, 'stage1': {'epochs': 0}, 'stage2': {'epochs': 0},
                   'local_context': {'steps': 6, 'init_from': str(init_path), 'pairs': 2,
                                     'val_every': 3, 'val_top_k': 4}}}
-    path = tmp_path / 'cfg.yaml'
-    path.write_text(yaml.safe_dump(config))
-    weights = tmp_path / 'w.safetensors'
-    assert cli_main(['train', str(path), '--max-minutes', '0', '--export', str(weights)]) == 0
-    assert not weights.exists()
-    assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
+    _, weights = train_stopped_then_resumed(tmp_path, config)
     net = load_network(weights)
     assert net.local_context is not None and net.fingerprint() == init.fingerprint()
     meta = read_metadata(weights)

@@ -7,8 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-import yaml
-from train_helpers import make_run
+from train_helpers import make_run, train_stopped_then_resumed
 
 from hotfloc_core.config import HotflocConfig, model_config_from_dict
 from hotfloc_core.errors import HotflocError
@@ -63,12 +62,7 @@ def test_hotfloc_train_registration_stage_changes_the_head_only(tmp_path):
                   'stage1': {'epochs': 0}, 'stage2': {'epochs': 0},
                   'registration': {'steps': 4, 'init_from': str(init_path), 'pairs': 3,
                                    'val_data': [str(runs[1])], 'val_pairs': 4}}}
-    path = tmp_path / 'cfg.yaml'
-    path.write_text(yaml.safe_dump(config))
-    weights = tmp_path / 'w.safetensors'
-    assert cli_main(['train', str(path), '--max-minutes', '0', '--export', str(weights)]) == 0
-    assert not weights.exists()
-    assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
+    path, weights = train_stopped_then_resumed(tmp_path, config)
     net = load_network(weights)
     before, after = init.state_dict(), net.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}

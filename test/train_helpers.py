@@ -51,3 +51,19 @@ def make_run(out: Path, seed: int, n_per_session: int = 8, spacing_m: float = 2.
                  for i in range(n_per_session)]
         write_session(out / 'folders' / f'session_{s:02d}', world, poses, rng)
     return out
+
+
+def train_stopped_then_resumed(tmp_path: Path, config: dict) -> tuple[Path, Path]:
+    """Write ``config`` as YAML; `hotfloc train` with --max-minutes 0 must export nothing,
+    then --resume --export must finish; returns (config path, exported weights path)."""
+    import yaml
+
+    from hotfloc_ros.cli import main as cli_main
+
+    path = tmp_path / 'cfg.yaml'
+    path.write_text(yaml.safe_dump(config))
+    weights = tmp_path / 'w.safetensors'
+    assert cli_main(['train', str(path), '--max-minutes', '0', '--export', str(weights)]) == 0
+    assert not weights.exists()
+    assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
+    return path, weights
