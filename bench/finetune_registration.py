@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 
@@ -41,19 +40,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--out', type=Path, default=None, help='write the fine-tuned weights here')
     args = ap.parse_args(argv)
 
-    import numpy as np
     import torch
 
     from hotfloc_core.config import HotflocConfig
     from hotfloc_core.model.network import load_network, save_derived
-    from hotfloc_core.model.registration_finetune import (
-        cache_pairs,
-        finetune_registration_head,
-        random_pairs,
-    )
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.datasets import SubmapSet
-    from hotfloc_core.train.validation import gt_pair_registration
+    from hotfloc_core.train.registration_stage import finetune_with_report
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -63,24 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     val = SubmapSet.load(args.val, pre, args.cache)
     report: dict = {'weights': args.weights, 'pairs': args.pairs, 'steps': args.steps,
                     'lr': args.lr, 'seed': args.seed}
-    report['before'] = gt_pair_registration(net, val, args.val_pairs)
-    print('before:', json.dumps(report['before']), flush=True)
-    t0 = time.perf_counter()
-    with torch.no_grad():       # not inference_mode: the cached levels feed autograd
-        cached = cache_pairs(net, random_pairs(train, args.pairs, args.radius, args.seed,
-                                               args.shift))
-    report['encode_s'] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    hist = finetune_registration_head(net.registration, cached, args.steps, lr=args.lr,
-                                      seed=args.seed)
-    report['finetune_s'] = time.perf_counter() - t0
-    h = np.asarray(hist)
-    k = max(1, len(h) // 10)
-    report['loss_first_tenth'] = h[:k].mean(0).tolist()
-    report['loss_last_tenth'] = h[-k:].mean(0).tolist()
-    net.eval()
-    report['after'] = gt_pair_registration(net, val, args.val_pairs)
-    print('after:', json.dumps(report['after']), flush=True)
+    report.update(finetune_with_report(net, train, val, pairs=args.pairs, steps=args.steps,
+                                       lr=args.lr, radius_m=args.radius, shift_m=args.shift,
+                                       seed=args.seed, val_pairs=args.val_pairs))
+    print('before:', json.dumps(report['before']), 'after:', json.dumps(report['after']),
+          flush=True)
     if args.out:
         save_derived(net, args.weights, args.out, 'registration_finetune', {
             'script': 'bench/finetune_registration.py', 'steps': args.steps,

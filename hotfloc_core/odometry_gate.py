@@ -316,13 +316,14 @@ class OdometryGate:
         b = self._bias()
         return f'; odometry yaw bias {b:+.2f} deg/m taken out' if abs(b) >= 0.005 else ''
 
-    def _learn_bias(self, ref: Fix, fix: Fix) -> None:
+    def _learn_bias(self, ref: Fix, fix: Fix, travelled: float) -> None:
         """Feed the yaw error of ``fix`` against ``ref``'s uncorrected odometry prediction
-        (both published, both with odometry) to the bias estimate."""
+        (both published, both with odometry; ``travelled``: the path between them, as
+        ``_against`` measured it) to the bias estimate."""
         if ref.T_odom_body is None or fix.T_odom_body is None:
             return
         self.yaw_bias.update(signed_yaw_error_deg(predict(ref, fix.T_odom_body), fix.T_map_body),
-                             self._travelled(ref, fix.stamp_ns, fix.T_odom_body))
+                             travelled)
 
     def _fresh(self, fix: Fix | None, stamp_ns: int, odometry: bool) -> bool:
         return fix is not None and abs(stamp_ns - fix.stamp_ns) <= self.cfg.max_gap_s * 1e9 \
@@ -360,7 +361,7 @@ class OdometryGate:
         ok, dt, dyaw, tol_t, tol_yaw, travelled = self._against(self.reference, stamp_ns,
                                                                 T_map_body, T_odom)
         if ok:
-            self._learn_bias(self.reference, fix)
+            self._learn_bias(self.reference, fix, travelled)
             self.reference, self.pending = fix, None
             self.stats.consistent += 1
             return self._set(GateDecision('consistent', True, '', dt, dyaw, tol_t, tol_yaw,
@@ -389,7 +390,7 @@ class OdometryGate:
         p_ok, *p_vals = self._against(self.pending, fix.stamp_ns, fix.T_map_body, T_odom)
         if not p_ok:
             return None
-        self._learn_bias(self.pending, fix)
+        self._learn_bias(self.pending, fix, p_vals[-1])     # p_vals ends with the path
         self.reference, self.pending = fix, None
         self.stats.confirmed += 1
         return self._set(GateDecision('confirmed', True, '', *p_vals))

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -28,20 +27,14 @@ def run_registration(cfg, out: Path, args: argparse.Namespace, net=None,
     """Fine-tune the head; returns (network, finished). ``net``: the previous stage's network,
     whose file ``records_from`` holds the records the export keeps (without ``net`` they and
     the network come from ``train.registration.init_from``)."""
-    import numpy as np
     import torch
 
     from hotfloc_core.config_base import to_dict
     from hotfloc_core.errors import ConfigError
     from hotfloc_core.model.network import load_network, read_metadata, save_network
-    from hotfloc_core.model.registration_finetune import (
-        cache_pairs,
-        finetune_registration_head,
-        random_pairs,
-    )
     from hotfloc_core.preprocess import Preprocessor
     from hotfloc_core.train.datasets import SubmapSet
-    from hotfloc_core.train.validation import gt_pair_registration
+    from hotfloc_core.train.registration_stage import finetune_with_report
 
     rc = cfg.train.registration
     final = out / FINAL_NAME
@@ -59,34 +52,16 @@ def run_registration(cfg, out: Path, args: argparse.Namespace, net=None,
         records_from = Path(rc.init_from)
         net = load_network(rc.init_from)
     source_meta = read_metadata(records_from) if records_from and records_from.is_file() else {}
-    net = net.eval()
     pre = Preprocessor.from_config(cfg.preprocess)
     paths = rc.data or cfg.train.data
     train = SubmapSet.load(paths, pre, cfg.train.cache_dir)
     val = SubmapSet.load(rc.val_data, pre, cfg.train.cache_dir) if rc.val_data else None
     record: dict = {'stage': 'hotfloc train (train.registration)', **to_dict(rc),
                     'data': list(paths)}
-    if val is not None:
-        record['before'] = gt_pair_registration(net, val, rc.val_pairs)
-        log.info('registration stage, before: %s', record['before'])
-    t0 = time.perf_counter()
-    with torch.no_grad():       # not inference_mode: the cached levels feed autograd
-        cached = cache_pairs(net, random_pairs(train, rc.pairs, rc.pair_radius_m, rc.seed,
-                                               rc.shift_m))
-    record['encode_s'] = round(time.perf_counter() - t0, 1)
-    t0 = time.perf_counter()
-    hist = finetune_registration_head(net.registration, cached, rc.steps, lr=rc.lr,
-                                      seed=rc.seed)
-    record['finetune_s'] = round(time.perf_counter() - t0, 1)
-    record['steps_per_s'] = round(rc.steps / max(record['finetune_s'], 1e-9), 2)
-    h = np.asarray(hist)
-    k = max(1, len(h) // 10)
-    record['loss_first_tenth'] = h[:k].mean(0).tolist()
-    record['loss_last_tenth'] = h[-k:].mean(0).tolist()
-    net.eval()
-    if val is not None:
-        record['after'] = gt_pair_registration(net, val, rc.val_pairs)
-        log.info('registration stage, after: %s', record['after'])
+    record.update(finetune_with_report(net, train, val, pairs=rc.pairs, steps=rc.steps,
+                                       lr=rc.lr, radius_m=rc.pair_radius_m,
+                                       shift_m=rc.shift_m, seed=rc.seed,
+                                       val_pairs=rc.val_pairs))
     meta = {k: v for k, v in source_meta.items() if k in KEPT_METADATA}
     meta['registration_finetune'] = json.dumps(record)
     save_network(net, final, meta)
