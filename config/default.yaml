@@ -129,6 +129,7 @@ accept:  # Gates a registration must pass for the pose to be published.
     near_miss_m: 1.0  # m, range [0.0, 100.0]
     near_miss_deg: 3.0  # deg, range [0.0, 180.0]
     near_miss_yaw_per_m_deg: 0.1  # deg per m travelled, range [0.0, 180.0]
+    early_accept: true
     max_speed_mps: 0.0  # m/s, range [0.0, 100.0]
 refine:  # ICP refinement of the best registrations on the fine-level octant centroids.
   candidates: 3  # registrations, range [0, 100]

@@ -304,6 +304,12 @@ class OdometryGateConfig:
                                               'evidence than an accepted fix: with '
                                               'yaw_per_m_deg 0.5 a 6.2 deg near miss was '
                                               'published)')
+    early_accept: bool = spec(True, doc='during registration, accept the first near miss that '
+                                        'the odometry prediction confirms (the near_miss_m / '
+                                        'near_miss_deg test) instead of registering more map '
+                                        'entries to find a pose with accept.min_inliers or an '
+                                        'agreeing pair: fewer registrations per submap, the '
+                                        'pose the promotion of a near miss would publish')
     max_speed_mps: float = spec(0.0, lo=0.0, hi=100.0, unit='m/s',
                                 doc="without odometry at a fix's stamp: the fix must lie "
                                     'within max_translation_m + this x the seconds since the '

@@ -321,23 +321,25 @@ class Localiser:
 
         return up_from_trunks(points)
 
-    def localise(self, submap: Submap, reranker: str | None = None) -> LocalisationResult:
-        """Run the whole pipeline on one submap (body frame). Never publishes an ungated pose."""
+    def localise(self, submap: Submap, reranker: str | None = None,
+                 prior=None) -> LocalisationResult:
+        """Run the whole pipeline on one submap (body frame). Never publishes an ungated pose.
+        ``prior``: see ``verify``."""
         t0 = time.perf_counter()
         query = self.encode(submap)
-        result = self.localise_encoded(query, reranker)
+        result = self.localise_encoded(query, reranker, prior=prior)
         result.timings_ms['total'] = _ms(t0)
         return result
 
     def localise_encoded(self, query: EncodedQuery, reranker: str | None = None,
-                         database=None) -> LocalisationResult:
+                         database=None, prior=None) -> LocalisationResult:
         """Stages 3-7 for an already encoded query (``reranker`` None = the default).
 
         timings_ms holds preprocess and encode (copied from the query), retrieve, rerank,
         register and total (sum of all stages for this query and re-ranker). The same as
-        ``verify(rank(query, reranker, database))``.
+        ``verify(rank(query, reranker, database), prior)``.
         """
-        return self.verify(self.rank(query, reranker, database))
+        return self.verify(self.rank(query, reranker, database), prior)
 
     def rank(self, query: EncodedQuery, reranker: str | None = None,
              database=None) -> RankedQuery:
@@ -375,14 +377,21 @@ class Localiser:
                 for j in order]
         return RankedQuery(query, candidates, [cand_levels[j] for j in order], db, timings)
 
-    def verify(self, ranked: RankedQuery) -> LocalisationResult:
+    def verify(self, ranked: RankedQuery, prior=None) -> LocalisationResult:
         """Stages 5-7 of a ``rank`` output: register candidates in re-ranked order (the
-        configured policy), gate, pose and covariance in the map frame."""
+        configured policy), gate, pose and covariance in the map frame.
+
+        ``prior``: an ``odometry_gate.OdometryPrior`` for this stamp (``OdometryGate.
+        early_prior``) or None. With the ``adaptive`` selection, the first near miss (an
+        attempt short of ``min_inliers`` with >= ``agree_inliers`` that passes every other
+        gate, as ``near_miss``) that ``prior.agrees`` with is accepted at once, marked
+        ``odometry_confirmed``: the pose the gate's promotion of that near miss would publish,
+        without registering the next candidates. The other selections ignore it."""
         timings = dict(ranked.timings_ms)
         with torch.inference_mode():
             t = time.perf_counter()
             result = self._register(ranked.query, ranked.candidates, ranked.cand_levels,
-                                    ranked.database)
+                                    ranked.database, prior)
             timings['register'] = _ms(t)
         timings['total'] = sum(timings[s] for s in
                                ('preprocess', 'encode', 'retrieve', 'rerank', 'register'))
@@ -435,7 +444,7 @@ class Localiser:
         return ', '.join(reasons)
 
     def _register(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,
-                  db) -> LocalisationResult:
+                  db, prior=None) -> LocalisationResult:
         """Register the first ``max_registrations`` candidates in re-ranked order.
 
         ``first_passing``: accept the first registration that passes the gates (each attempt
@@ -448,7 +457,7 @@ class Localiser:
         inliers) so evaluation can score it.
         """
         if self.selection == 'adaptive':
-            return self._register_adaptive(query, candidates, cand_levels, db)
+            return self._register_adaptive(query, candidates, cand_levels, db, prior)
         attempts = []                       # (rank, candidate, registration, levels)
         reasons = []
         first_passing = self.selection == 'first_passing'
@@ -487,7 +496,7 @@ class Localiser:
             reason='; '.join(reasons) or 'no registration attempted')
 
     def _register_adaptive(self, query: EncodedQuery, candidates: list[Candidate], cand_levels,
-                           db) -> LocalisationResult:
+                           db, prior=None) -> LocalisationResult:
         """``adaptive``: register in re-ranked order and stop at the first attempt that passes.
 
         An attempt is *promising* when the head found at least ``promising_inliers`` inliers;
@@ -500,7 +509,8 @@ class Localiser:
         put the query at the same map pose (within ``agree_m`` / ``agree_deg``) confirm each
         other: the one with more inliers is accepted. With ``confirm_neighbour``, after the
         ``free_registrations`` attempts, the map entry nearest the strongest near miss's pose is
-        registered next, once (``_neighbour_first``). Not accepted: the result carries the
+        registered next, once (``_neighbour_first``). With an odometry ``prior`` (``verify``),
+        a near miss that agrees with it is accepted. Not accepted: the result carries the
         attempt with most inliers (refined ones counted after refinement).
         """
         attempts, reasons = [], []          # attempts: (rank, candidate, registration)
@@ -533,6 +543,10 @@ class Localiser:
             if not why:
                 return self._accepted(query, candidates, cand, reg)
             reasons.append(f'#{rank} (map {cand.index}): {why}')
+            if prior is not None and self._near_miss(reg, cand) and \
+                    prior.agrees(cand.T_map_cand @ np.asarray(reg.T_cand_query, np.float64)):
+                return dataclasses.replace(self._accepted(query, candidates, cand, reg),
+                                           odometry_confirmed=True)
             pair = self._agreeing(near, cand, reg)
             if pair is not None:
                 log.debug('map entries %d and %d agree on the pose', *(c.index for c, _ in pair))
@@ -545,9 +559,7 @@ class Localiser:
             reasons.append('map returned no candidates')
         settled = max(attempts, key=lambda a: (int(a[2].inlier_count), -a[0]), default=None)
         near_miss = None
-        if settled and self.agree_inliers and \
-                settled[2].inlier_count >= self.agree_inliers and \
-                not self._gate(settled[2], settled[1], min_inliers=0, flatness=False):
+        if settled and self._near_miss(settled[2], settled[1]):
             T_map_cand = settled[1].T_map_cand
             near_miss = (T_map_cand @ np.asarray(settled[2].T_cand_query, dtype=np.float64),
                          covariance_to_map(settled[2].covariance, T_map_cand))
@@ -555,6 +567,12 @@ class Localiser:
             query.stamp_ns, False, None, None, candidates,
             settled[2] if settled else None, settled[1].index if settled else None, {},
             reason='; '.join(reasons) or 'no registration attempted', near_miss=near_miss)
+
+    def _near_miss(self, reg, cand: Candidate) -> bool:
+        """At least ``agree_inliers`` (on) and every gate but the inlier count and the yaw
+        flatness passed: what odometry or a second map entry may confirm."""
+        return bool(self.agree_inliers) and reg.inlier_count >= self.agree_inliers and \
+            not self._gate(reg, cand, min_inliers=0, flatness=False)
 
     def _neighbour_first(self, queue: list, T_map_query: np.ndarray, attempts: list,
                          db) -> list:

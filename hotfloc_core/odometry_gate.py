@@ -190,6 +190,31 @@ class Fix:
     T_odom_body: np.ndarray | None
 
 
+@dataclass(frozen=True)
+class OdometryPrior:
+    """Where the odometry since the last published fix puts the robot at one stamp, and the
+    near-miss tolerances around it (``accept.odometry.near_miss_*`` + drift): a pose that
+    ``agrees`` is confirmed by the odometry. The gate's promotion of a near miss and the
+    localiser's early acceptance (``early_accept``) apply this same test."""
+
+    stamp_ns: int
+    T_map_body: np.ndarray        # (4, 4) float64, the prediction (yaw bias taken out)
+    T_odom_body: np.ndarray       # (4, 4) float64, odometry at ``stamp_ns``
+    tolerance_m: float
+    tolerance_deg: float
+    travelled_m: float
+
+    def errors(self, T_map_body: np.ndarray) -> tuple[float, float]:
+        """(translation m, whole rotation deg) of a pose from the prediction (a near miss may
+        be tilted: all three axes count)."""
+        return pose_difference(self.T_map_body, T_map_body)[0], rre_deg(self.T_map_body,
+                                                                          T_map_body)
+
+    def agrees(self, T_map_body: np.ndarray) -> bool:
+        dt, drot = self.errors(T_map_body)
+        return dt <= self.tolerance_m and drot <= self.tolerance_deg
+
+
 @dataclass
 class GateDecision:
     """What the gate decided about one result (``status`` one of STATUSES).
@@ -232,6 +257,7 @@ class GateStats:
     confirmed: int = 0
     unchecked: int = 0     # published without a check (no odometry, no / stale reference)
     promoted: int = 0      # near misses published because the odometry confirmed them
+    early: int = 0         # near misses the localiser accepted early on the odometry prior
 
     def as_dict(self) -> dict[str, int]:
         return dataclasses.asdict(self)
@@ -415,42 +441,55 @@ class OdometryGate:
             return promoted
         decision = self.check(result.stamp_ns, result.T_map_query)
         if decision.published:
+            self.stats.early += int(result.odometry_confirmed)
             return result
         return dataclasses.replace(result, accepted=False, T_map_query=None, covariance=None,
                                    reason=decision.reason)
 
 
-    def _promote(self, result: LocalisationResult) -> LocalisationResult | None:
-        """The near miss of ``result`` as an accepted fix when the odometry since the (fresh)
-        reference (with ``confirm_first`` and no reference: the held first fix) puts it
-        within ``near_miss_m`` / ``near_miss_deg`` (+ drift: ``translation_per_m`` and
-        ``near_miss_yaw_per_m_deg``), else None."""
+    def prior(self, stamp_ns: int) -> OdometryPrior | None:
+        """The odometry prediction at ``stamp_ns`` from the (fresh) reference (with
+        ``confirm_first`` and no reference: the held first fix) with the near-miss tolerances
+        ``near_miss_m`` / ``near_miss_deg`` (+ drift: ``translation_per_m`` and
+        ``near_miss_yaw_per_m_deg``); None when the gate is off, ``near_miss_m`` is 0, or
+        there is no odometry at the stamp or no fix to predict from. Reads the state only."""
         c = self.cfg
-        if result.near_miss is None or not c.enabled or c.near_miss_m <= 0 or \
-                self.track is None:
+        if not c.enabled or c.near_miss_m <= 0 or self.track is None:
             return None
-        T_odom = self.track.at(result.stamp_ns)
+        T_odom = self.track.at(stamp_ns)
         if T_odom is None:
             return None
         ref = self.reference
-        if not self._fresh(ref, result.stamp_ns, True):
+        if not self._fresh(ref, stamp_ns, True):
             # confirm_first: a held first fix that the near miss agrees with confirms it
-            if not (c.confirm_first and self._fresh(self.pending, result.stamp_ns, True)):
+            if not (c.confirm_first and self._fresh(self.pending, stamp_ns, True)):
                 return None
             ref = self.pending
-        T, cov = result.near_miss
-        travelled = self._travelled(ref, result.stamp_ns, T_odom)
-        pred = predict(ref, T_odom, self._bias() * travelled)
-        # the whole rotation, not only the yaw: a near miss may be tilted
-        dt, dyaw = pose_difference(pred, T)[0], rre_deg(pred, T)
-        tol_t = c.near_miss_m + c.translation_per_m * travelled
-        tol_yaw = c.near_miss_deg + c.near_miss_yaw_per_m_deg * travelled
-        if dt > tol_t or dyaw > tol_yaw:
+        travelled = self._travelled(ref, stamp_ns, T_odom)
+        return OdometryPrior(int(stamp_ns), predict(ref, T_odom, self._bias() * travelled),
+                             T_odom, c.near_miss_m + c.translation_per_m * travelled,
+                             c.near_miss_deg + c.near_miss_yaw_per_m_deg * travelled, travelled)
+
+    def early_prior(self, stamp_ns: int) -> OdometryPrior | None:
+        """``prior`` for the localiser's early acceptance (None unless ``early_accept``)."""
+        return self.prior(stamp_ns) if self.cfg.early_accept else None
+
+    def _promote(self, result: LocalisationResult) -> LocalisationResult | None:
+        """The near miss of ``result`` as an accepted fix when it ``agrees`` with the
+        odometry ``prior`` at its stamp, else None."""
+        prior = None if result.near_miss is None else self.prior(result.stamp_ns)
+        if prior is None:
             return None
-        self.reference, self.pending = Fix(int(result.stamp_ns), np.asarray(T), T_odom), None
+        T, cov = result.near_miss
+        if not prior.agrees(T):
+            return None
+        dt, drot = prior.errors(T)
+        self.reference = Fix(int(result.stamp_ns), np.asarray(T), prior.T_odom_body)
+        self.pending = None
         self.stats.checked += 1
         self.stats.promoted += 1
-        self._set(GateDecision('promoted', True, '', dt, dyaw, tol_t, tol_yaw, travelled))
+        self._set(GateDecision('promoted', True, '', dt, drot, prior.tolerance_m,
+                               prior.tolerance_deg, prior.travelled_m))
         return dataclasses.replace(result, accepted=True, T_map_query=np.asarray(T),
                                    covariance=np.asarray(cov), reason='')
 
@@ -476,12 +515,16 @@ class GatedLocaliser:
         return self.gates[name]
 
     def localise(self, submap, reranker: str | None = None) -> LocalisationResult:
-        return self.gate(reranker).apply(self._localiser.localise(submap, reranker))
+        gate = self.gate(reranker)
+        return gate.apply(self._localiser.localise(submap, reranker,
+                                                   prior=gate.early_prior(submap.stamp_ns)))
 
     def localise_encoded(self, query, reranker: str | None = None,
                          database=None) -> LocalisationResult:
-        res = self._localiser.localise_encoded(query, reranker, database=database)
-        return self.gate(reranker).apply(res)
+        gate = self.gate(reranker)
+        res = self._localiser.localise_encoded(query, reranker, database=database,
+                                               prior=gate.early_prior(query.stamp_ns))
+        return gate.apply(res)
 
     def stats(self) -> dict[str, dict[str, int]]:
         """{re-ranker: GateStats as a dict}."""

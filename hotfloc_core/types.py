@@ -159,3 +159,6 @@ class LocalisationResult:
     # other gate passed): its T_map_query (4, 4) and map-frame covariance (6, 6), which the
     # odometry gate may publish when the odometry from the last published fix confirms it.
     near_miss: tuple[np.ndarray, np.ndarray] | None = None
+    # Accepted as a near miss that the odometry prior confirmed during registration
+    # (accept.odometry.early_accept), not by accept.min_inliers or an agreeing pair.
+    odometry_confirmed: bool = False

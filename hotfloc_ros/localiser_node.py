@@ -311,7 +311,8 @@ class LocaliserNode(Node):
                 with self._verify_lock:
                     apply_live_config(loc, cfg, pending)
             if self._back is None:          # one worker: the whole pipeline here
-                self._finish(loc.localise(submap), cfg, stamp_ns, decode_ms)
+                self._finish(loc.localise(submap, prior=self._prior(cfg, submap.stamp_ns)), cfg,
+                             stamp_ns, decode_ms)
                 return
             ranked = loc.rank(loc.encode(submap))
         except HotflocError as exc:
@@ -336,7 +337,7 @@ class LocaliserNode(Node):
             loc, ranked, cfg, stamp_ns, decode_ms = job
             try:
                 with self._verify_lock:
-                    result = loc.verify(ranked)
+                    result = loc.verify(ranked, self._prior(cfg, ranked.query.stamp_ns))
                 self._finish(result, cfg, stamp_ns, decode_ms)
             except HotflocError as exc:
                 self._report_error(f'{type(exc).__name__}: {exc}', stamp_ns)
@@ -346,13 +347,22 @@ class LocaliserNode(Node):
             finally:
                 self._back_busy_since = None
 
+    def _sync_gate(self, cfg) -> None:
+        """The odometry gate with the live config (and reset after a map swap)."""
+        if self._gate_reset.is_set():
+            self._gate_reset.clear()
+            self._gate.reset()
+        self._gate.cfg = cfg.accept.odometry
+
+    def _prior(self, cfg, stamp_ns: int):
+        """The gate's odometry prior for the localiser's early acceptance (or None)."""
+        self._sync_gate(cfg)
+        return self._gate.early_prior(stamp_ns)
+
     def _finish(self, result: LocalisationResult, cfg, stamp_ns: int, decode_ms: float) -> None:
         """Pass a localisation through the odometry gate and publish it."""
         try:
-            if self._gate_reset.is_set():
-                self._gate_reset.clear()
-                self._gate.reset()
-            self._gate.cfg = cfg.accept.odometry
+            self._sync_gate(cfg)
             result = self._gate.apply(result)
         except HotflocError as exc:
             self._report_error(f'{type(exc).__name__}: {exc}', stamp_ns)

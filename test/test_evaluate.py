@@ -93,8 +93,13 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
         assert op['wrong'] == pytest.approx(pub['wrong'])
     assert 'What the node publishes' in table
     # one shared encoding: identical encode timings across the re-rankers, per query
-    enc = {m: [q for q in data['per_query'][m]] for m in data['results']}
-    assert len({len(v) for v in enc.values()}) == 1
+    enc = {m: [q['runtime_ms']['encode'] for q in data['per_query'][m]] for m in data['results']}
+    assert len({tuple(v) for v in enc.values()}) == 1
+    # the per-query stage times are what the summary's means are taken over
+    for m, rows in data['per_query'].items():
+        totals = [q['runtime_ms']['total'] for q in rows]
+        assert np.mean(totals) == pytest.approx(data['results'][m]['runtime_ms']['total']['mean'])
+        assert all(q['runtime_ms']['total'] >= q['runtime_ms']['register'] for q in rows)
     # with k = 4 of 5 map entries every query finds its place in the top-5 at 10 m
     assert data['results']['none']['recall_at_5']['10'] == 1.0
     assert data['config']['retrieval']['top_k'] == 4

@@ -313,6 +313,54 @@ def test_adaptive_accepts_two_near_misses_that_agree_on_the_map_pose():
     assert net.registration.calls == [2, 0, 1, 3] and not res.accepted
 
 
+def test_adaptive_accepts_a_near_miss_that_the_odometry_prior_confirms_at_once():
+    from hotfloc_core.odometry_gate import OdometryPrior
+
+    loc, net = make(max_registrations=4, selection='adaptive', free_registrations=2,
+                    promising_inliers=40, continue_inliers=20, agree_inliers=40, agree_m=1.0,
+                    agree_deg=2.0)
+    loc.min_inliers = 70
+    at = {i: make_transform(np.eye(3), [5.0 - 10.0 * i, 0.0, 0.0]) for i in range(4)}
+    net.registration.table = {2: (at[2], 50, 0.5), 0: (at[0], 30, 0.5), 1: (at[1], 45, 0.5),
+                              3: (at[3], 90, 0.5)}
+
+    def prior(x, tol_m=1.0):
+        return OdometryPrior(0, make_transform(np.eye(3), [x, 0.0, 0.0]), np.eye(4), tol_m,
+                             3.0, 2.0)
+
+    # no prior: entry 2 (50) is a near miss, 0 is weak, entry 1 (45) agrees with 2: the pair
+    res = loc.localise(submap(2.0))                  # re-ranked order 2, 0, 1, 3
+    assert net.registration.calls == [2, 0, 1] and res.matched_index == 2
+    assert res.accepted and not res.odometry_confirmed
+    # the odometry puts the robot within 1 m of entry 2's pose: accepted after one attempt
+    net.registration.calls.clear()
+    res = loc.localise(submap(2.0), prior=prior(5.6))
+    assert net.registration.calls == [2] and res.accepted and res.odometry_confirmed
+    assert res.matched_index == 2 and res.registration.inlier_count == 50
+    np.testing.assert_allclose(res.T_map_query[:3, 3], [5.0, 0.0, 0.0])
+    # a prediction 1.5 m off confirms nothing: the search goes on as without it
+    net.registration.calls.clear()
+    res = loc.localise(submap(2.0), prior=prior(6.5))
+    assert net.registration.calls == [2, 0, 1] and not res.odometry_confirmed
+    # an attempt below agree_inliers is no near miss, however close to the prediction: the
+    # first near miss that the prior confirms is entry 1's
+    net.registration.calls.clear()
+    net.registration.table[2] = (at[2], 39, 0.5)
+    res = loc.localise(submap(2.0), prior=prior(5.0))
+    assert net.registration.calls == [2, 0, 1] and res.matched_index == 1
+    assert res.odometry_confirmed
+    # nor is one that fails another gate (the inlier ratio)
+    net.registration.calls.clear()
+    net.registration.table[2] = (at[2], 50, 0.001)
+    res = loc.localise(submap(2.0), prior=prior(5.0))
+    assert net.registration.calls == [2, 0, 1] and res.matched_index == 1
+    # the other selections ignore the prior
+    net.registration.table[2] = (at[2], 50, 0.5)
+    loc.selection = 'first_passing'
+    res = loc.localise(submap(2.0), prior=prior(5.0))
+    assert res.matched_index == 3 and not res.odometry_confirmed
+
+
 def test_registration_errors_are_reasons_not_crashes():
     loc, net = make()
     res = loc.localise(submap(3.0))           # empty table: every register() raises

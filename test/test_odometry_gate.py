@@ -276,11 +276,13 @@ class _ScriptedLocaliser:
     def __init__(self, gt: dict[int, np.ndarray], wrong: set[int]) -> None:
         self.gt, self.wrong = gt, wrong
         self.database = _Db()
+        self.priors = []        # the odometry prior each query came with
 
     def encode(self, submap, keep_points: bool = False):
         return SimpleNamespace(stamp_ns=int(submap.stamp_ns), points=None)
 
-    def localise_encoded(self, query, reranker=None, database=None):
+    def localise_encoded(self, query, reranker=None, database=None, prior=None):
+        self.priors.append(prior)
         T = self.gt[query.stamp_ns].copy()
         if query.stamp_ns in self.wrong:
             T[1, 3] += 45.0
@@ -310,6 +312,21 @@ def test_replay_reads_the_bag_odometry_and_gates_like_the_node(tmp_path):
     assert gated.stats()['msgv']['held'] == 2 and gated.stats()['msgv']['confirmed'] == 1
     # held fixes keep their estimate for the paper-protocol metrics
     assert run.records['msgv'][5].T_map_est is not None
+    # the localiser got the odometry prediction from the last published fix: none before the
+    # first fix; it puts the robot where it is while the odometry holds (query 3 comes after
+    # the held wrong fix 2: predicted from fix 1), off by the kidnap at queries 5 and 6 (the
+    # held fix 5 is no reference until 6 confirms it), right again from query 7 on
+    stamps = [int(s) for s in session.stamps_ns]
+    assert loc.priors[0] is None
+    for k in range(1, len(stamps)):
+        assert loc.priors[k] is not None and loc.priors[k].stamp_ns == stamps[k]
+        assert loc.priors[k].agrees(gt[stamps[k]]) == (k not in (5, 6)), k
+    assert loc.priors[3].travelled_m > loc.priors[4].travelled_m > 0
+    # with early_accept off the localiser gets no prior (the gate's promotion still has one)
+    off = GatedLocaliser(_ScriptedLocaliser(gt, wrong), OdometryGateConfig(early_accept=False),
+                         odo.track)
+    run_evaluation(off, open_source(tmp_path / 'kidnap'), ['msgv'], progress=False)
+    assert not any(off._localiser.priors)
     ungated = run_evaluation(_ScriptedLocaliser(gt, wrong), open_source(tmp_path / 'kidnap'),
                              ['msgv'], progress=False)
     assert all(r.accepted for r in ungated.records['msgv'])
@@ -340,8 +357,10 @@ def test_node_holds_a_jump_and_publishes_the_confirmed_kidnap():
 
     class Loc:
         database = _Db()
+        priors = []
 
-        def localise(self, submap):
+        def localise(self, submap, prior=None):
+            self.priors.append(prior)
             T = gt[submap.stamp_ns].copy()
             if submap.stamp_ns == wrong:
                 T[1, 3] += 45.0
@@ -377,6 +396,9 @@ def test_node_holds_a_jump_and_publishes_the_confirmed_kidnap():
         assert vals[2]['reason'].startswith('odometry_jump')
         assert statuses[2].level == WARN and statuses[6].level == OK
         assert vals[-1]['held_odometry'] == '2' and node.counters.accepted == 10
+        # the node hands the localiser the odometry prediction of its gate (early_accept)
+        assert Loc.priors[0] is None and Loc.priors[1].agrees(gt[int(session.stamps_ns[1])])
+        assert sum(p is not None for p in Loc.priors) == len(session.stamps_ns) - 1
     finally:
         node.shutdown()
         node.destroy_node()

@@ -14,8 +14,12 @@ gates (``QueryRecord.passes_other_gates``: ours, ``accept.min_inlier_ratio`` and
   queries passing the other gates);
 - wrong(t) = published and outside the success thresholds / evaluated queries.
 
-At our shipped threshold this re-gating reproduces the localiser's accept decision exactly (the
-settled registration is the most-inliers one among those passing); at other thresholds it re-gates
+At our shipped threshold this re-gating reproduces the localiser's inlier-gate decision (the
+settled registration is the most-inliers one among those passing); fixes published below it
+(an agreeing pair of map entries, a near miss that the odometry confirms: during registration,
+``accept.odometry.early_accept``, or after it, the gate's promotion) count only at thresholds at
+or below their inliers, so the curve's operating point can lie below the published rate; at
+other thresholds it re-gates
 the settled registration only (with ``most_inliers`` exact above the shipped threshold; below it,
 a query whose settled registration fails another gate stays silent even where a weaker attempt
 would have passed).

@@ -67,9 +67,11 @@ def build_payload(run: EvalRun, *, radii_m: list[float], map_path: str, queries:
 def per_query_rows(run: EvalRun, success_rte_m: float = 2.0, success_rre_deg: float = 5.0
                    ) -> dict[str, list[dict]]:
     """{method: [{stamp_ns, top5 (map indices), T_map_est (16 floats row-major or None),
-    accepted, rte_m, rre_deg, success[, settled]}]} in query order (for re-scoring and
-    cross-checks); ``settled`` (ours only): the settled registration's map entry, inliers,
-    correspondences, inlier ratio, fitness, yaw flatness, guided, refined and the reason."""
+    accepted, rte_m, rre_deg, success, runtime_ms[, settled]}]} in query order (for re-scoring,
+    cross-checks and latency percentiles); ``runtime_ms``: {stage: ms} of this query (the
+    stages it ran, ``total`` included); ``settled`` (ours only): the settled registration's map
+    entry, inliers, correspondences, inlier ratio, fitness, yaw flatness, guided, refined and
+    the reason."""
     from hotfloc_core.eval.metrics import pose_errors
 
     out = {}
@@ -82,7 +84,8 @@ def per_query_rows(run: EvalRun, success_rte_m: float = 2.0, success_rre_deg: fl
                          'T_map_est': None if r.T_map_est is None else
                          [float(v) for v in np.asarray(r.T_map_est).reshape(-1)],
                          'accepted': bool(r.accepted), 'rte_m': rte, 'rre_deg': rre,
-                         'success': bool(rte < success_rte_m and rre < success_rre_deg)})
+                         'success': bool(rte < success_rte_m and rre < success_rre_deg),
+                         'runtime_ms': {k: float(v) for k, v in r.timings_ms.items()}})
             if r.settled:
                 rows[-1]['settled'] = dict(r.settled)
         out[method] = rows
