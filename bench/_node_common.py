@@ -29,6 +29,10 @@ def add_load_arguments(p: argparse.ArgumentParser, duration_s: float) -> None:
     p.add_argument('--weights', default=None, help='weights of --map (default: seeded init)')
     p.add_argument('--queries', default=None, help='bag/folder of submaps to publish '
                    '(default: the sim submaps the map was built from)')
+    p.add_argument('--odom', default='auto', choices=('auto', 'none'),
+                   help="auto: publish the query bag's odometry (nav_msgs/Odometry on /odom, "
+                        'stamped like each submap, as a robot does; the node gates with it and '
+                        'accepts odometry-confirmed near misses early); none: submaps only')
     p.add_argument('--reranker', default='msgv', choices=('msgv', 'sgv', 'none'))
     p.add_argument('--max-points', type=int, default=None,
                    help='preprocess.max_points for the node (default: config default)')
@@ -124,15 +128,27 @@ def make_sim_map(out: Path, num_submaps: int = 8, seed: int = 3, max_points: int
     return weights, out / 'map', list(session.submaps)
 
 
-def load_clouds(path: str, limit: int = 50) -> list[np.ndarray]:
+def load_clouds(path: str, limit: int = 50, odometry: bool = False
+                ) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
+    """Up to ``limit`` submaps of a bag / folder, and with ``odometry`` the bag's odometry pose
+    T_odom_body (4, 4) at each submap's stamp (None: no odometry topic, a folder dataset, or a
+    submap outside the odometry)."""
     from hotfloc_core.io import open_source
+    from hotfloc_core.odometry_gate import read_bag_odometry
 
-    clouds = []
-    for submap, _ in open_source(path):
+    source = open_source(path)
+    clouds, stamps = [], []
+    for submap, _ in source:
         clouds.append(np.asarray(submap.points, np.float32))
+        stamps.append(int(submap.stamp_ns))
         if len(clouds) >= limit:
             break
-    return clouds
+    odo = read_bag_odometry(path, exclude=(str(getattr(source, 'pose_topic', '')),)) \
+        if odometry else None
+    poses = None if odo is None else [odo.track.at(s) for s in stamps]
+    if poses is not None and any(T is None for T in poses):
+        poses = None
+    return clouds, poses
 
 
 class Listener:
@@ -142,6 +158,7 @@ class Listener:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
@@ -166,6 +183,7 @@ class Listener:
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 100)
         self.pub = self.node.create_publisher(
             PointCloud2, '/cloud', QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        self.odom_pub = self.node.create_publisher(Odometry, '/odom', 50)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self._spin, daemon=True)
@@ -215,12 +233,14 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
     tmp = Path(tempfile.mkdtemp(prefix=f'hotfloc_{name}_'))
     if args.map:
         weights, map_path = args.weights, Path(args.map)
-        clouds = load_clouds(args.queries) if args.queries else None
-        if clouds is None:
+        if not args.queries:
             raise SystemExit('--map needs --queries (the submaps to publish)')
+        clouds, odom = load_clouds(args.queries, odometry=args.odom == 'auto')
     else:
         print('building a tiny simulated map ...', flush=True)
         weights, map_path, clouds = make_sim_map(tmp, max_points=args.max_points)
+        odom = None
+    print(f'odometry: {"the bag odometry at each submap" if odom else "none"}', flush=True)
     params = {'map_path': str(map_path), 'weights': str(weights or ''),
               'reranker': args.reranker, 'reliability': args.reliability}
     if args.max_points:
@@ -260,8 +280,10 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
         print(f'publishing at {args.rate:g} Hz for {args.duration:g} s ...', flush=True)
         while time.monotonic() - t0 < args.duration and proc.poll() is None:
             stamp = time.time_ns()
-            cloud = clouds[len(published) % len(clouds)]
-            listener.pub.publish(points_to_pointcloud2(cloud, stamp, 'base_link'))
+            k = len(published) % len(clouds)
+            if odom:        # before the cloud: the node interpolates odometry at its stamp
+                listener.odom_pub.publish(odometry_msg(odom[k], stamp))
+            listener.pub.publish(points_to_pointcloud2(clouds[k], stamp, 'base_link'))
             published.append(stamp)
             next_t += period
             now = time.monotonic()
@@ -302,6 +324,19 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
         rss_start_mb=float(m[0]), rss_end_mb=float(m[-1]), rss_max_mb=float(m.max()),
         rss_growth_mb=float(m[-1] - m[0]), rss_slope_mb_per_min=slope, node_alive=alive,
         stage_ms_p50=stages)
+
+
+def odometry_msg(T_odom_body: np.ndarray, stamp_ns: int):
+    """nav_msgs/Odometry (odom -> base_link) of one pose at ``stamp_ns``."""
+    from nav_msgs.msg import Odometry
+
+    from hotfloc_ros.conversions import matrix_to_pose, ns_to_stamp
+
+    msg = Odometry()
+    msg.header.stamp = ns_to_stamp(int(stamp_ns))
+    msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
+    msg.pose.pose = matrix_to_pose(T_odom_body)
+    return msg
 
 
 def _p50_report(listener: Listener, published: list[int]) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -564,3 +565,29 @@ def test_yaw_bias_is_learnt_from_published_fixes_and_a_kidnap_is_still_held():
     before = est._bias()
     est.yaw_bias.update(before * 5.0 + 7.5, 5.0)          # one odd pair, 7.5 deg off
     assert abs(est._bias() - before) < 0.3
+
+
+@pytest.mark.ros
+def test_node_bench_sends_the_bag_odometry_with_each_submap(tmp_path):
+    """bench/node.py --odom auto: each published submap comes with the bag's odometry pose at
+    the submap's own stamp (restamped like the submap), so the node's gate and early acceptance
+    see what a robot's odometry would give them."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'bench'))
+    from _node_common import load_clouds, odometry_msg
+
+    from hotfloc_core.sim.writers import write_bag
+    from hotfloc_ros.conversions import pose_to_matrix, stamp_to_ns
+
+    session = _kidnap_session()
+    write_bag(tmp_path / 'kidnap', session)
+    clouds, poses = load_clouds(str(tmp_path / 'kidnap'), limit=6, odometry=True)
+    assert len(clouds) == len(poses) == 6
+    sub = [int(np.searchsorted(session.trajectory.stamps_ns, s)) for s in session.stamps_ns[:6]]
+    for T, i in zip(poses, sub):
+        np.testing.assert_allclose(T, session.T_odom_body[i], atol=1e-6)
+    msg = odometry_msg(poses[3], 123_000_000_456)
+    assert stamp_to_ns(msg.header.stamp) == 123_000_000_456 and msg.child_frame_id == 'base_link'
+    np.testing.assert_allclose(pose_to_matrix(msg.pose.pose), poses[3], atol=1e-9)
+    assert load_clouds(str(tmp_path / 'kidnap'), limit=6)[1] is None        # --odom none
