@@ -55,7 +55,9 @@ def result_status(result: LocalisationResult, counters: NodeCounters, hardware_i
     level = OK if result.accepted else WARN
     message = 'pose accepted' if result.accepted else f'rejected: {result.reason or "no match"}'
     pairs = [('stamp_ns', str(result.stamp_ns)), ('accepted', str(bool(result.accepted))),
-             ('reason', result.reason or '')]
+             ('reason', result.reason or ''),
+             # accepted below accept.min_inliers because the odometry prediction confirmed it
+             ('odometry_confirmed', 'true' if result.odometry_confirmed else 'false')]
     pairs += [(f'{stage}_ms', f'{ms:.2f}') for stage, ms in result.timings_ms.items()]
     cands = result.candidates
     pairs += [('candidate_ids', _fmt(c.index for c in cands)),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -104,7 +106,10 @@ def test_diagnostics_levels_and_values():
     assert [float(x) for x in v['rerank_scores'].split(',')] == pytest.approx([0.9, 0.7, 0.5,
                                                                               0.3])
     assert v['inliers'] == '40' and v['register_ms'] == '5.50' and v['dropped'] == '2'
-    assert v['refined'] == 'false'
+    assert v['refined'] == 'false' and v['odometry_confirmed'] == 'false'
+    early = dataclasses.replace(_result(True, np.random.default_rng(5)), odometry_confirmed=True)
+    assert diag.status_values(diag.result_status(early, counters, 'hw'))[
+        'odometry_confirmed'] == 'true'
     warn = diag.result_status(_result(False, np.random.default_rng(5)), counters, 'hw')
     assert warn.level == DiagnosticStatus.WARN and 'inliers 4 < 12' in warn.message
     err = diag.error_status('InputError: no z field', 7, counters, 'hw')

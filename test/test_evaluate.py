@@ -123,6 +123,7 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
             settled, reg = row['settled'], res.registration
             assert settled['matched_index'] == res.matched_index
             assert settled['reason'] == res.reason and (res.accepted or res.reason)
+            assert settled['odometry_confirmed'] == res.odometry_confirmed
             assert settled['inliers'] == reg.inlier_count
             assert settled['correspondences'] == reg.correspondences >= reg.inlier_count
             assert settled['inlier_ratio'] == pytest.approx(reg.inlier_ratio)
