@@ -106,7 +106,14 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
     for name in ('report.md', 'metrics.json', 'trajectory.png', 'recall_at_n.png',
                  'error_cdf.png', 'runtime.png', 'precision_recall.png'):
         assert (root / 'report' / name).stat().st_size > 100
-    assert '## Results' in (root / 'report' / 'report.md').read_text()
+    report_md = (root / 'report' / 'report.md').read_text()
+    assert '## Results' in report_md
+    # latency percentiles from the per-query times
+    totals = [q['runtime_ms']['total'] for q in data['per_query']['msgv']]
+    row = next(line for line in report_md.splitlines()
+               if line.startswith(f'| msgv | {len(totals)} | '))
+    assert row.split(' | ')[2] == f'{np.percentile(totals, 50):.0f}'
+    assert row.split(' | ')[4] == f'{max(totals):.0f}'
 
     # The same queries through the Localiser API give the same ranking and pose.
     loc = Localiser.from_config(cfg, root / 'map', weights)

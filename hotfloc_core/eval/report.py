@@ -221,6 +221,25 @@ def runtime_table(payload: dict) -> str:
     return '\n'.join(lines)
 
 
+def latency_table(payload: dict) -> str:
+    """Markdown table of per-query latency percentiles (ms) of the whole query and of the
+    registration, per method, from the per-query rows (``runtime_ms``), every processed query
+    (the means of the runtime table are over the same queries)."""
+    lines = ['| method | queries | total p50 | total p95 | total max | register p50 | '
+             'register p95 |', '|---|---|---|---|---|---|---|']
+    for method, queries in payload.get('per_query', {}).items():
+        total = [q['runtime_ms']['total'] for q in queries if 'total' in q.get('runtime_ms', {})]
+        reg = [q['runtime_ms']['register'] for q in queries
+               if 'register' in q.get('runtime_ms', {})]
+        if not total:
+            continue
+        t50, t95, tmax = np.percentile(total, [50, 95, 100])
+        r50, r95 = np.percentile(reg, [50, 95]) if reg else (None, None)
+        lines.append(f'| {method} | {len(total)} | {t50:.0f} | {t95:.0f} | {tmax:.0f} | '
+                     f"{_num(r50, '.0f')} | {_num(r95, '.0f')} |")
+    return '\n'.join(lines)
+
+
 def wrong_poses_table(payload: dict) -> str | None:
     """Markdown table of every pose one of our re-rankers accepted outside the success
     thresholds, with its settled registration (per_query ``settled``); None when there is none.
@@ -292,6 +311,7 @@ def write_markdown(payload: dict, path: str | Path, plots: list[Path] | None = N
         *_gate_sections(payload),
         '## Results, paper protocol (percent; gates ignored)', '', results_table(payload), '',
         '## Runtime (ms, mean ± std per query)', '', runtime_table(payload), '',
+        '## Latency (ms per query: percentiles)', '', latency_table(payload), '',
         '## Gates', '', '| method | accepted | precision of accepted |', '|---|---|---|',
     ]
     for label, m in method_rows(payload):
