@@ -388,6 +388,7 @@ class Localiser:
         ``odometry_confirmed``: the pose the gate's promotion of that near miss would publish,
         without registering the next candidates. The other selections ignore it."""
         timings = dict(ranked.timings_ms)
+        self._work = {'registrations': 0, 'icp_runs': 0}
         with torch.inference_mode():
             t = time.perf_counter()
             result = self._register(ranked.query, ranked.candidates, ranked.cand_levels,
@@ -396,6 +397,7 @@ class Localiser:
         timings['total'] = sum(timings[s] for s in
                                ('preprocess', 'encode', 'retrieve', 'rerank', 'register'))
         result.timings_ms = timings
+        result.work = dict(self._work)
         return result
 
     def _rerank(self, name: str, query: EncodedQuery, cand_levels, scores: np.ndarray,
@@ -765,6 +767,7 @@ class Localiser:
         """``refine_registration`` of ``reg`` on the fine levels with the refine settings."""
         net = self.network.registration
         lv = net.fine_level
+        self._count('icp_runs')
         tree, grid = self._cand_geometry(levels, db, index, self.refine.search)
         return refine_registration(
             reg, query.levels[lv].xyz.detach().cpu().numpy(),
@@ -829,12 +832,19 @@ class Localiser:
         """One registration (pose-guided with ``guide``, T_cand_query (4, 4)); the map entry's
         preparation comes from the candidate cache."""
         head = self.network.registration
+        self._count('registrations')
         kwargs = {} if guide is None else {'guide': guide,
                                            'guide_radius_m': self.refine.guided_radius_m}
         if self.candidate_cache.size and hasattr(head, 'prepare'):
             prepared = self.candidate_cache.prepared(db, index, levels, head)
             return head.register(q_levels, levels, cand_prepared=prepared, **kwargs)
         return head.register(q_levels, levels, **kwargs)
+
+
+    def _count(self, what: str) -> None:
+        work = getattr(self, '_work', None)
+        if work is not None:
+            work[what] += 1
 
 
 def seen_share(polar_map: torch.Tensor) -> float:

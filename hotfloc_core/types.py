@@ -162,3 +162,6 @@ class LocalisationResult:
     # Accepted as a near miss that the odometry prior confirmed during registration
     # (accept.odometry.early_accept), not by accept.min_inliers or an agreeing pair.
     odometry_confirmed: bool = False
+    # Work done for this result: {'registrations': registration-head calls, 'icp_runs': ICP
+    # refinements} (empty where not counted).
+    work: dict[str, int] = field(default_factory=dict)

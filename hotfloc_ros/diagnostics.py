@@ -58,6 +58,7 @@ def result_status(result: LocalisationResult, counters: NodeCounters, hardware_i
              ('reason', result.reason or ''),
              # accepted below accept.min_inliers because the odometry prediction confirmed it
              ('odometry_confirmed', 'true' if result.odometry_confirmed else 'false')]
+    pairs += [(k, str(v)) for k, v in result.work.items()]   # registrations, icp_runs
     pairs += [(f'{stage}_ms', f'{ms:.2f}') for stage, ms in result.timings_ms.items()]
     cands = result.candidates
     pairs += [('candidate_ids', _fmt(c.index for c in cands)),

@@ -131,6 +131,8 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
             assert settled['matched_index'] == res.matched_index
             assert settled['reason'] == res.reason and (res.accepted or res.reason)
             assert settled['odometry_confirmed'] == res.odometry_confirmed
+            assert settled['registrations'] == res.work['registrations'] >= 1
+            assert settled['icp_runs'] == res.work['icp_runs'] >= 0
             assert settled['inliers'] == reg.inlier_count
             assert settled['correspondences'] == reg.correspondences >= reg.inlier_count
             assert settled['inlier_ratio'] == pytest.approx(reg.inlier_ratio)

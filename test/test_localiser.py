@@ -332,10 +332,12 @@ def test_adaptive_accepts_a_near_miss_that_the_odometry_prior_confirms_at_once()
     res = loc.localise(submap(2.0))                  # re-ranked order 2, 0, 1, 3
     assert net.registration.calls == [2, 0, 1] and res.matched_index == 2
     assert res.accepted and not res.odometry_confirmed
+    assert res.work['registrations'] == 3         # counted per query, for the benchmarks
     # the odometry puts the robot within 1 m of entry 2's pose: accepted after one attempt
     net.registration.calls.clear()
     res = loc.localise(submap(2.0), prior=prior(5.6))
     assert net.registration.calls == [2] and res.accepted and res.odometry_confirmed
+    assert res.work['registrations'] == 1
     assert res.matched_index == 2 and res.registration.inlier_count == 50
     np.testing.assert_allclose(res.T_map_query[:3, 3], [5.0, 0.0, 0.0])
     # a prediction 1.5 m off confirms nothing: the search goes on as without it

@@ -189,11 +189,13 @@ def settled_summary(res) -> dict:
     """The settled registration of a LocalisationResult as JSON-ready numbers: map entry,
     inliers, correspondences, inlier ratio, fitness, yaw flatness (None = not computed),
     guided, ICP-refined, whether the odometry confirmed it (``odometry_confirmed``: accepted
-    below the inlier gate during registration), and the localiser's reason when it did not
+    below the inlier gate during registration), the query's ``registrations`` and ``icp_runs``
+    (``LocalisationResult.work``), and the localiser's reason when it did not
     accept (for tracing a wrong or missing pose without re-running)."""
     reg = res.registration
     out = {'matched_index': None if res.matched_index is None else int(res.matched_index),
-           'reason': res.reason, 'odometry_confirmed': bool(res.odometry_confirmed)}
+           'reason': res.reason, 'odometry_confirmed': bool(res.odometry_confirmed),
+           **{k: int(v) for k, v in res.work.items()}}
     if reg is not None:
         flat = getattr(reg, 'yaw_flatness', None)
         out.update({'inliers': int(reg.inlier_count),
