@@ -239,6 +239,11 @@ class Localiser:
             torch.set_num_threads(cfg.runtime.num_threads)
         network = load_network(weights, dev)
         network.eval()
+        if network.registration is not None:     # the config's inference settings rule
+            for change in network.registration.apply_inference_settings(
+                    cfg.model.registration):
+                log.info('model.registration.%s (config; the weights were saved with the '
+                         'other value)', change)
         database = MapDatabase.from_config(map_path, cfg.retrieval,
                                            expected_fingerprint=network.fingerprint(),
                                            verify=verify_map, skip_damaged=skip_damaged)

@@ -6,6 +6,7 @@ ranking and pose through evaluate as through the Localiser API.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -221,3 +222,23 @@ def test_via_ros_ranks_like_in_process(setup):
         assert a['accepted'] == b['accepted']
         if a['accepted']:
             np.testing.assert_allclose(a['T_map_est'], b['T_map_est'], atol=1e-5)
+
+
+def test_the_config_sets_the_registration_inference_settings_of_loaded_weights(setup):
+    """model.registration's inference settings come from the config, not only from the
+    weights file: changing them needs no retraining and no new map (same fingerprint)."""
+    root, cfg, cfg_path, weights = setup
+    stored = Localiser.from_config(cfg, root / 'map', weights).network.registration
+    assert stored.patch_size == cfg.model.registration.patch_size
+    changed = dataclasses.replace(cfg, model=dataclasses.replace(
+        cfg.model, registration=dataclasses.replace(
+            cfg.model.registration, patch_size=16, sinkhorn_iterations=7, hypotheses='yaw')))
+    loc = Localiser.from_config(changed, root / 'map', weights)   # the map still opens
+    head = loc.network.registration
+    assert (head.patch_size, head.optimal_transport.iterations, head.hypotheses) == \
+        (16, 7, 'yaw')
+    assert head.apply_inference_settings(changed.model.registration) == []
+    # and the registrations use them: every patch of the query is at most 16 wide
+    submap, _ = next(iter(open_source(root / 'queries')))
+    q = loc.encode(submap)
+    assert head.prepare(q.levels)['patches'].index.shape[1] <= 16

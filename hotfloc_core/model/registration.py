@@ -29,7 +29,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
-from hotfloc_core.config import LGR_HYPOTHESES, RegistrationConfig
+from hotfloc_core.config import LGR_HYPOTHESES, REGISTRATION_INFERENCE_KEYS, RegistrationConfig
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.model.covariance import registration_covariance
 from hotfloc_core.model.geotransformer import GeometricTransformer
@@ -164,6 +164,23 @@ class RegistrationHead(nn.Module):
                    spectral_top=cfg.spectral_top, ground_levelling=cfg.ground_levelling)
 
     # ------------------------------------------------------------------ features
+    def apply_inference_settings(self, cfg: RegistrationConfig) -> list[str]:
+        """Take ``cfg``'s inference settings (``REGISTRATION_INFERENCE_KEYS``: no tensor and
+        no map entry depends on them) where they differ from this head's (a loaded weights file
+        brings the values it was saved with); -> ``'key: old -> new'`` per change."""
+        changed = []
+        for key in REGISTRATION_INFERENCE_KEYS:
+            target, attr = (self.optimal_transport, 'iterations') \
+                if key == 'sinkhorn_iterations' else (self, key)
+            old, new = getattr(target, attr), getattr(cfg, key)
+            if old != new:
+                if key == 'hypotheses' and new not in LGR_HYPOTHESES:
+                    raise RegistrationError(f"registration.hypotheses '{new}' is not one of "
+                                            f'{list(LGR_HYPOTHESES)}')
+                setattr(target, attr, type(old)(new))
+                changed.append(f'{key}: {old} -> {new}')
+        return changed
+
     def _check_levels(self, levels: list[LevelFeatures], name: str) -> None:
         if len(levels) != len(self.level_dims):
             raise InputError(f'{name}: expected {len(self.level_dims)} levels, got {len(levels)}')
