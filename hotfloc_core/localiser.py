@@ -845,8 +845,8 @@ class Localiser:
             return head.register(q_levels, levels, cand_prepared=prepared, **kwargs)
         return head.register(q_levels, levels, **kwargs)
 
-
     def _count(self, what: str) -> None:
+        """One more ``what`` ('registrations', 'icp_runs') for the query ``verify`` runs."""
         work = getattr(self, '_work', None)
         if work is not None:
             work[what] += 1
