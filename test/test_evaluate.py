@@ -115,6 +115,8 @@ def test_evaluate_all_json_contract_report_and_api_parity(setup, capsys):
                if line.startswith(f'| msgv | {len(totals)} | '))
     assert row.split(' | ')[2] == f'{np.percentile(totals, 50):.0f}'
     assert row.split(' | ')[4] == f'{max(totals):.0f}'
+    regs = np.mean([q['settled']['registrations'] for q in data['per_query']['msgv']])
+    assert row.split(' | ')[7] == f'{regs:.2f}'
 
     # The same queries through the Localiser API give the same ranking and pose.
     loc = Localiser.from_config(cfg, root / 'map', weights)

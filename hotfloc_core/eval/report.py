@@ -226,7 +226,8 @@ def latency_table(payload: dict) -> str:
     registration, per method, from the per-query rows (``runtime_ms``), every processed query
     (the means of the runtime table are over the same queries)."""
     lines = ['| method | queries | total p50 | total p95 | total max | register p50 | '
-             'register p95 |', '|---|---|---|---|---|---|---|']
+             'register p95 | registrations / query | ICP runs / query |',
+             '|---|---|---|---|---|---|---|---|---|']
     for method, queries in payload.get('per_query', {}).items():
         total = [q['runtime_ms']['total'] for q in queries if 'total' in q.get('runtime_ms', {})]
         reg = [q['runtime_ms']['register'] for q in queries
@@ -235,9 +236,17 @@ def latency_table(payload: dict) -> str:
             continue
         t50, t95, tmax = np.percentile(total, [50, 95, 100])
         r50, r95 = np.percentile(reg, [50, 95]) if reg else (None, None)
+        work = [_mean_of(queries, k) for k in ('registrations', 'icp_runs')]
         lines.append(f'| {method} | {len(total)} | {t50:.0f} | {t95:.0f} | {tmax:.0f} | '
-                     f"{_num(r50, '.0f')} | {_num(r95, '.0f')} |")
+                     f"{_num(r50, '.0f')} | {_num(r95, '.0f')} | "
+                     + ' | '.join(_num(w) for w in work) + ' |')
     return '\n'.join(lines)
+
+
+def _mean_of(queries: list[dict], key: str) -> float | None:
+    """Mean of a per-query ``settled`` count over the queries that have it (ours only)."""
+    v = [q['settled'][key] for q in queries if key in (q.get('settled') or {})]
+    return float(np.mean(v)) if v else None
 
 
 def wrong_poses_table(payload: dict) -> str | None:
