@@ -3,10 +3,11 @@
 ``runtime.precision`` (config): 'fp32' (the default), 'bf16' or 'auto'. 'auto' picks bf16 on a
 CPU whose flags (Linux ``/proc/cpuinfo``) include ``avx512_bf16`` or ``amx_bf16`` and float32
 elsewhere (without those instructions bf16 matmuls are emulated and slower than float32; on CUDA
-the choice is unmeasured, so 'auto' keeps float32 there). Only the encoder (backbone and polar
-branch) runs under autocast: its outputs are cast back to float32 (docs/performance.md
-"Encoder": 15-24 % faster 20k-point encodes on a 2-core AMD EPYC VM with avx512_bf16, local
-features within cosine 0.99999 of float32, 4 fewer of 1579 benchmark queries localised).
+the choice is unmeasured, so 'auto' keeps float32 there). Only the octree backbone runs under
+autocast, its local features cast back to float32; the polar descriptor branch stays float32,
+so retrieval and re-ranking are float32's exactly (docs/performance.md "Encoder": ~17 % faster
+20k-point encodes on a 2-core AMD EPYC VM with avx512_bf16, local features within cosine
+0.99995 of float32).
 """
 
 from __future__ import annotations

@@ -65,9 +65,9 @@ def test_bf16_encode_keeps_the_contract_and_stays_close_to_float32():
     ref = net.encode(clouds)
     low = net.encode(clouds, torch.bfloat16)
     assert low.global_desc.dtype == torch.float32 and low.polar_maps.dtype == torch.float32
-    torch.testing.assert_close(low.global_desc.norm(dim=1), torch.ones(2))
-    cos = (low.global_desc * ref.global_desc).sum(1)
-    assert float(cos.min()) > 0.995
+    # the polar descriptor branch stays float32: retrieval and re-ranking are float32's exactly
+    assert torch.equal(low.global_desc, ref.global_desc)
+    assert torch.equal(low.polar_maps, ref.polar_maps)
     for a, b in zip(low.levels, ref.levels):
         assert a.feats.dtype == torch.float32 and torch.equal(a.xyz, b.xyz)
         sim = torch.nn.functional.cosine_similarity(a.feats, b.feats, dim=1)

@@ -92,11 +92,19 @@ class HOTFLoc(nn.Module):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
-    def forward(self, clouds: list[Tensor]) -> Encoding:
-        """Encode with autograd (training); clouds: list of (N_i, 3) float32 metres."""
+    def forward(self, clouds: list[Tensor], backbone_autocast: torch.dtype | None = None
+                ) -> Encoding:
+        """Encode with autograd (training); clouds: list of (N_i, 3) float32 metres.
+        ``backbone_autocast``: run the octree backbone alone under that autocast dtype (its
+        level features are cast back to float32; the descriptor branch stays float32)."""
         device = self.device
         clouds = [torch.as_tensor(c, dtype=torch.float32).to(device) for c in clouds]
-        out = self.backbone(clouds)
+        if backbone_autocast is None:
+            out = self.backbone(clouds)
+        else:
+            with torch.autocast(device.type, dtype=backbone_autocast):
+                out = self.backbone(clouds)
+            out = dataclasses.replace(out, feats=[f.float() for f in out.feats])
         polar_maps = None
         if self.polar is not None:
             polar_maps, global_desc = self.polar.maps_and_descriptors(self.polar.bev(clouds))
@@ -113,17 +121,20 @@ class HOTFLoc(nn.Module):
                autocast: torch.dtype | None = None) -> Encoding:
         """Batched inference (eval mode, no autograd) -> Encoding (B = len(clouds)).
 
-        ``autocast``: run the forward pass under ``torch.autocast`` with that dtype (bf16 on a
-        CPU with native bf16, ``hotfloc_core.precision``); the outputs are float32 either way
-        (the descriptors re-normalised after the cast)."""
+        ``autocast``: run the octree backbone under ``torch.autocast`` with that dtype (bf16 on
+        a CPU with native bf16, ``hotfloc_core.precision``); the polar descriptor branch stays
+        float32, so retrieval and re-ranking are float32's to the bit, and the local features
+        come back float32. A pooling model (no polar branch) pools under autocast too (its
+        descriptor re-normalised after the cast)."""
         with eval_mode(self), torch.inference_mode():
             if autocast is None:
                 return self.forward(clouds)
+            if self.polar is not None:
+                return self.forward(clouds, backbone_autocast=autocast)
             with torch.autocast(self.device.type, dtype=autocast):
                 enc = self.forward(clouds)
             levels = [dataclasses.replace(lv, feats=lv.feats.float()) for lv in enc.levels]
-            polar = None if enc.polar_maps is None else enc.polar_maps.float()
-            return Encoding(levels, F.normalize(enc.global_desc.float(), dim=1), polar)
+            return Encoding(levels, F.normalize(enc.global_desc.float(), dim=1), None)
 
     def config_json(self) -> str:
         return json.dumps(dataclasses.asdict(self.model_cfg), sort_keys=True)
