@@ -278,6 +278,7 @@ train:  # `hotfloc train`: data, two-stage schedule (stage 1 PR only, stage 2 jo
     seed: 0  # range [0, ]
     val_data: []
     val_pairs: 80  # pairs, range [1, 100000]
+    new_head: false
   generate:  # Simulator worlds `hotfloc train` writes first where missing (train/worlds.py).
     train_seeds: ''
     fusion_seeds: ''

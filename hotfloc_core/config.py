@@ -654,6 +654,10 @@ class TrainRegistrationConfig:
     val_data: list[str] = spec([], doc='worlds whose ground-truth nearest pairs are registered '
                                        'before and after (reported); empty = none')
     val_pairs: int = spec(80, lo=1, hi=100_000, unit='pairs')
+    new_head: bool = spec(False, doc="replace the start network's registration head by a fresh "
+                                     "one of model.registration's shape (seeded by seed) and "
+                                     'train that: a smaller or larger head on the same backbone '
+                                     '(bench/model_cost.py prices shapes)')
 
 
 @dataclass

@@ -78,3 +78,32 @@ def test_hotfloc_train_registration_stage_changes_the_head_only(tmp_path):
     assert cli_main(['train', str(path), '--resume', '--export', str(weights)]) == 0
     assert (tmp_path / 'out' / 'registration_final.safetensors').stat().st_mtime_ns == stamp
     assert HotflocConfig().train.registration.steps == 0   # the default tree runs no such stage
+
+
+def test_registration_stage_trains_a_new_head_of_the_configured_shape(tmp_path):
+    """train.registration.new_head: the start file's backbone and polar branch, a fresh head of
+    model.registration's shape; the exported file loads with that shape."""
+    run = make_run(tmp_path / 'run0', seed=40, n_per_session=8)
+    torch.manual_seed(0)
+    init = HOTFLoc.from_config(model_config_from_dict(MODEL))
+    init_path = tmp_path / 'init.safetensors'
+    save_network(init, init_path)
+    small = {'hidden_dim': 16, 'num_heads': 2, 'blocks': ['self', 'cross'],
+             'num_correspondences': 32}
+    config = {
+        'preprocess': {'crop_radius_m': 15.0, 'max_points': 2000},
+        'model': {**MODEL, 'registration': small},
+        'train': {'data': [str(run)], 'cache_dir': str(tmp_path / 'cache'),
+                  'out_dir': str(tmp_path / 'out'), 'num_threads': 1,
+                  'stage1': {'epochs': 0}, 'stage2': {'epochs': 0},
+                  'registration': {'steps': 3, 'init_from': str(init_path), 'pairs': 3,
+                                   'new_head': True}}}
+    path, weights = train_stopped_then_resumed(tmp_path, config)
+    net = load_network(weights)
+    assert net.model_cfg.registration.hidden_dim == 16
+    assert net.model_cfg.registration.blocks == ['self', 'cross']
+    assert len(net.registration.transformer.layers) == 2
+    before, after = init.state_dict(), net.state_dict()
+    kept = [k for k in before if not k.startswith('registration.')]
+    assert kept and all(torch.equal(before[k], after[k]) for k in kept)
+    assert after['registration.transformer.in_proj.weight'].shape[0] == 16

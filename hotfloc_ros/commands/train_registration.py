@@ -22,6 +22,23 @@ KEPT_METADATA = ('stage', 'global_step', 'train_seed', 'val_metrics', 'polar_tra
                  'polar_fusion', 'local_context_train', 'inference_settings')
 
 
+def with_new_head(net, reg_cfg, seed: int):
+    """``net`` with a fresh registration head of ``reg_cfg``'s shape (torch seed ``seed``) and
+    that shape in its model config, so the saved file describes the new head."""
+    import dataclasses
+
+    import torch
+
+    from hotfloc_core.model.registration import RegistrationHead
+
+    torch.manual_seed(seed)
+    net.registration = RegistrationHead.from_config(reg_cfg, net.level_dims).to(net.device)
+    net.model_cfg = dataclasses.replace(net.model_cfg, registration=reg_cfg)
+    log.info('registration stage: a new head (hidden %d, blocks %s, %d correspondences)',
+             reg_cfg.hidden_dim, '/'.join(reg_cfg.blocks), reg_cfg.num_correspondences)
+    return net
+
+
 def run_registration(cfg, out: Path, args: argparse.Namespace, net=None,
                      records_from: Path | None = None):
     """Fine-tune the head; returns (network, finished). ``net``: the previous stage's network,
@@ -51,6 +68,8 @@ def run_registration(cfg, out: Path, args: argparse.Namespace, net=None,
                               'earlier stage runs before the registration stage')
         records_from = Path(rc.init_from)
         net = load_network(rc.init_from)
+    if rc.new_head:
+        net = with_new_head(net, cfg.model.registration, rc.seed)
     source_meta = read_metadata(records_from) if records_from and records_from.is_file() else {}
     pre = Preprocessor.from_config(cfg.preprocess)
     paths = rc.data or cfg.train.data
