@@ -23,7 +23,12 @@ import torch
 
 from hotfloc_core import precision
 from hotfloc_core.candidate_cache import CandidateCache
-from hotfloc_core.config import POSE_SELECTIONS, HotflocConfig
+from hotfloc_core.config import (
+    POSE_SELECTIONS,
+    REGISTRATION_INFERENCE_KEYS,
+    HotflocConfig,
+    RegistrationConfig,
+)
 from hotfloc_core.database import is_aerial_map
 from hotfloc_core.errors import InputError, RegistrationError
 from hotfloc_core.geometry import rre_deg, rte_m
@@ -239,9 +244,9 @@ class Localiser:
             torch.set_num_threads(cfg.runtime.num_threads)
         network = load_network(weights, dev)
         network.eval()
-        if network.registration is not None:     # the config's inference settings rule
+        if network.registration is not None:
             for change in network.registration.apply_inference_settings(
-                    cfg.model.registration):
+                    cfg.model.registration, changed_inference_keys(cfg.model.registration)):
                 log.info('model.registration.%s (config; the weights were saved with the '
                          'other value)', change)
         database = MapDatabase.from_config(map_path, cfg.retrieval,
@@ -850,6 +855,16 @@ class Localiser:
         work = getattr(self, '_work', None)
         if work is not None:
             work[what] += 1
+
+
+def changed_inference_keys(reg_cfg) -> tuple[str, ...]:
+    """The registration inference settings (``REGISTRATION_INFERENCE_KEYS``) that ``reg_cfg``
+    sets to other values than the defaults: those a config changes on a loaded head; the rest
+    keep the values the weights file was saved with (a file trained with another
+    ``num_correspondences`` keeps it under the default config)."""
+    default = RegistrationConfig()
+    return tuple(k for k in REGISTRATION_INFERENCE_KEYS
+                 if getattr(reg_cfg, k) != getattr(default, k))
 
 
 def seen_share(polar_map: torch.Tensor) -> float:

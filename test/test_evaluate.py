@@ -240,6 +240,17 @@ def test_the_config_sets_the_registration_inference_settings_of_loaded_weights(s
     assert (head.patch_size, head.optimal_transport.iterations, head.hypotheses) == \
         (16, 7, 'yaw')
     assert head.apply_inference_settings(changed.model.registration) == []
+    # a file saved with another value keeps it under a config that leaves the key at its
+    # default (a head trained with 128 correspondences keeps 128 under config/default.yaml)
+    from hotfloc_core.model.network import load_network, save_network
+    net = load_network(weights)
+    net.registration.num_correspondences = 48
+    net.model_cfg.registration.num_correspondences = 48
+    own = root / 'own_settings.safetensors'
+    save_network(net, own)
+    assert net.fingerprint() == load_network(weights).fingerprint()   # no map depends on it
+    kept = Localiser.from_config(cfg, root / 'map', own).network.registration
+    assert kept.num_correspondences == 48 and kept.patch_size == stored.patch_size
     # and the registrations use them: every patch of the query is at most 16 wide
     submap, _ = next(iter(open_source(root / 'queries')))
     q = loc.encode(submap)

@@ -164,12 +164,15 @@ class RegistrationHead(nn.Module):
                    spectral_top=cfg.spectral_top, ground_levelling=cfg.ground_levelling)
 
     # ------------------------------------------------------------------ features
-    def apply_inference_settings(self, cfg: RegistrationConfig) -> list[str]:
-        """Take ``cfg``'s inference settings (``REGISTRATION_INFERENCE_KEYS``: no tensor and
-        no map entry depends on them) where they differ from this head's (a loaded weights file
-        brings the values it was saved with); -> ``'key: old -> new'`` per change."""
+    def apply_inference_settings(self, cfg: RegistrationConfig,
+                                 keys: tuple[str, ...] = REGISTRATION_INFERENCE_KEYS
+                                 ) -> list[str]:
+        """Take ``cfg``'s inference settings (of ``keys``, default all of
+        ``REGISTRATION_INFERENCE_KEYS``: no tensor and no map entry depends on them) where they
+        differ from this head's (a loaded weights file brings the values it was saved with);
+        -> ``'key: old -> new'`` per change."""
         changed = []
-        for key in REGISTRATION_INFERENCE_KEYS:
+        for key in keys:
             target, attr = (self.optimal_transport, 'iterations') \
                 if key == 'sinkhorn_iterations' else (self, key)
             old, new = getattr(target, attr), getattr(cfg, key)
