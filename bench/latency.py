@@ -39,21 +39,25 @@ FORESTS = ('eucalypt_dense_1', 'eucalypt_dense_2', 'open_woodland_1', 'pine_plan
 STAGES = ('preprocess', 'encode', 'retrieve', 'rerank', 'register', 'total')
 
 
-def map_of(world: str) -> Path:
-    """bench/heldout.py's map of a held-out world (``eucalypt_dense_1`` -> ``..._s1``)."""
+def map_of(world: str, maps: Path | None = None) -> Path:
+    """bench/heldout.py's map of a held-out world (``eucalypt_dense_1`` -> ``..._s1``), under
+    ``maps`` instead of its maps folder when given."""
     preset, _, seed = world.rpartition('_')
-    return HELDOUT / 'maps' / f'{preset}_s{seed}'
+    return (maps or HELDOUT / 'maps') / f'{preset}_s{seed}'
 
 
-def evaluate(world: str, config: str | None, out: Path) -> dict:
+def evaluate(world: str, config: str | None, out: Path, weights: str | None = None,
+             maps: Path | None = None) -> dict:
     """One ``hotfloc evaluate --reranker msgv --json`` of a held-out forest -> its JSON."""
     from hotfloc_ros.cli import main
 
     bag = HELDOUT / 'worlds' / world / 'bags' / 'session_01'
-    argv = ['evaluate', str(bag), '--map', str(map_of(world)), '--reranker', 'msgv',
+    argv = ['evaluate', str(bag), '--map', str(map_of(world, maps)), '--reranker', 'msgv',
             '--no-progress', '--no-verify', '--json', str(out)]
     if config:
         argv += ['--config', config]
+    if weights:
+        argv += ['--weights', weights]
     if main(argv) != 0:
         raise SystemExit(f'hotfloc evaluate failed on {world}')
     return json.loads(out.read_text())
@@ -94,6 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--config', default=None, help='YAML config A (default: config/default.yaml)')
     ap.add_argument('--against', default=None, help='YAML config B, run right after A per forest')
     ap.add_argument('--forests', default=','.join(FORESTS), help='held-out worlds, comma list')
+    ap.add_argument('--weights', default=None, help='weights of config A (default: shipped)')
+    ap.add_argument('--maps', default=None,
+                    help="config A's maps folder (maps built with --weights: `hotfloc build-map "
+                         "bench_out/heldout/worlds/W/bags/session_00 -o MAPS/<preset>_s<seed> "
+                         "--weights W`)")
     ap.add_argument('--out', default=None, help='keep the evaluate JSONs here')
     ap.add_argument('--json', default=None, help='write the summaries here')
     args = ap.parse_args(argv)
@@ -103,11 +112,15 @@ def main(argv: list[str] | None = None) -> int:
         {'A': args.config, 'B': args.against}
     runs: dict[str, list[dict]] = {k: [] for k in configs}
     probe = [load_and_probe_text()]
+    maps = Path(args.maps) if args.maps else None
     for world in args.forests.split(','):
-        if not (map_of(world) / 'manifest.json').exists():
-            raise SystemExit(f'{map_of(world)}: no map; run bench/heldout.py first')
+        for m in {map_of(world), map_of(world, maps)}:
+            if not (m / 'manifest.json').exists():
+                raise SystemExit(f'{m}: no map; run bench/heldout.py first (or build it)')
         for key, config in configs.items():
-            runs[key].append(evaluate(world, config, out / f'{key}_{world}.json'))
+            a = key == 'A'
+            runs[key].append(evaluate(world, config, out / f'{key}_{world}.json',
+                                      args.weights if a else None, maps if a else None))
     probe.append(load_and_probe_text())
     summary = {k: summarise(v) for k, v in runs.items()}
     for key, s in summary.items():
