@@ -228,7 +228,7 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
     """Start a node, publish submaps at ``args.rate`` for ``args.duration`` s, measure."""
     import psutil
 
-    from hotfloc_ros.conversions import points_to_pointcloud2
+    from hotfloc_ros.conversions import matrix_to_odometry, points_to_pointcloud2
 
     tmp = Path(tempfile.mkdtemp(prefix=f'hotfloc_{name}_'))
     if args.map:
@@ -282,7 +282,7 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
             stamp = time.time_ns()
             k = len(published) % len(clouds)
             if odom:        # before the cloud: the node interpolates odometry at its stamp
-                listener.odom_pub.publish(odometry_msg(odom[k], stamp))
+                listener.odom_pub.publish(matrix_to_odometry(odom[k], stamp))
             listener.pub.publish(points_to_pointcloud2(clouds[k], stamp, 'base_link'))
             published.append(stamp)
             next_t += period
@@ -324,19 +324,6 @@ def run_load(args: argparse.Namespace, name: str) -> LoadReport:
         rss_start_mb=float(m[0]), rss_end_mb=float(m[-1]), rss_max_mb=float(m.max()),
         rss_growth_mb=float(m[-1] - m[0]), rss_slope_mb_per_min=slope, node_alive=alive,
         stage_ms_p50=stages)
-
-
-def odometry_msg(T_odom_body: np.ndarray, stamp_ns: int):
-    """nav_msgs/Odometry (odom -> base_link) of one pose at ``stamp_ns``."""
-    from nav_msgs.msg import Odometry
-
-    from hotfloc_ros.conversions import matrix_to_pose, ns_to_stamp
-
-    msg = Odometry()
-    msg.header.stamp = ns_to_stamp(int(stamp_ns))
-    msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
-    msg.pose.pose = matrix_to_pose(T_odom_body)
-    return msg
 
 
 def _p50_report(listener: Listener, published: list[int]) -> float:

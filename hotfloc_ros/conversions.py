@@ -106,6 +106,19 @@ def odometry_to_matrix(msg) -> tuple[int, np.ndarray]:
     return stamp_to_ns(msg.header.stamp), pose_to_matrix(msg.pose.pose)
 
 
+def matrix_to_odometry(T_odom_body: np.ndarray, stamp_ns: int, frame_id: str = 'odom',
+                       child_frame_id: str = 'base_link'):
+    """(4, 4) T_odom_body at ``stamp_ns`` -> nav_msgs/Odometry (pose only; the inverse of
+    ``odometry_to_matrix``)."""
+    from nav_msgs.msg import Odometry
+
+    msg = Odometry()
+    msg.header.stamp = ns_to_stamp(int(stamp_ns))
+    msg.header.frame_id, msg.child_frame_id = frame_id, child_frame_id
+    msg.pose.pose = matrix_to_pose(T_odom_body)
+    return msg
+
+
 def covariance_to_msg(cov: np.ndarray | None) -> list[float]:
     """6x6 covariance -> 36 floats for PoseWithCovariance: symmetric, finite, variances >= 1e-6.
 

@@ -221,18 +221,12 @@ def _bag_odometry(cfg: HotflocConfig, queries, source):
 def _publish_odometry(pub, odom, start: int, stamp_ns: int) -> int:
     """Publish odometry samples from index ``start`` up to the first one at or after
     ``stamp_ns`` (the node interpolates at the submap stamp); returns the next index."""
-    from nav_msgs.msg import Odometry
-
-    from hotfloc_ros.conversions import matrix_to_pose, ns_to_stamp
+    from hotfloc_ros.conversions import matrix_to_odometry
 
     stamps, poses = odom
     i = start
     while i < len(stamps):
-        msg = Odometry()
-        msg.header.stamp = ns_to_stamp(int(stamps[i]))
-        msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
-        msg.pose.pose = matrix_to_pose(poses[i])
-        pub.publish(msg)
+        pub.publish(matrix_to_odometry(poses[i], int(stamps[i])))
         i += 1
         if stamps[i - 1] >= stamp_ns:
             break

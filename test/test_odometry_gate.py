@@ -575,10 +575,10 @@ def test_node_bench_sends_the_bag_odometry_with_each_submap(tmp_path):
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'bench'))
-    from _node_common import load_clouds, odometry_msg
+    from _node_common import load_clouds
 
     from hotfloc_core.sim.writers import write_bag
-    from hotfloc_ros.conversions import pose_to_matrix, stamp_to_ns
+    from hotfloc_ros.conversions import matrix_to_odometry, odometry_to_matrix
 
     session = _kidnap_session()
     write_bag(tmp_path / 'kidnap', session)
@@ -587,7 +587,8 @@ def test_node_bench_sends_the_bag_odometry_with_each_submap(tmp_path):
     sub = [int(np.searchsorted(session.trajectory.stamps_ns, s)) for s in session.stamps_ns[:6]]
     for T, i in zip(poses, sub):
         np.testing.assert_allclose(T, session.T_odom_body[i], atol=1e-6)
-    msg = odometry_msg(poses[3], 123_000_000_456)
-    assert stamp_to_ns(msg.header.stamp) == 123_000_000_456 and msg.child_frame_id == 'base_link'
-    np.testing.assert_allclose(pose_to_matrix(msg.pose.pose), poses[3], atol=1e-9)
+    msg = matrix_to_odometry(poses[3], 123_000_000_456)   # what the bench publishes
+    stamp, T = odometry_to_matrix(msg)
+    assert stamp == 123_000_000_456 and msg.child_frame_id == 'base_link'
+    np.testing.assert_allclose(T, poses[3], atol=1e-9)
     assert load_clouds(str(tmp_path / 'kidnap'), limit=6)[1] is None        # --odom none
